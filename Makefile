@@ -23,4 +23,4 @@ test: setup
 	$(BIN)/python -m pytest $(PYTEST_ARGS)
 
 lint: setup
-	$(BIN)/ruff check cvm_bench tests bench
+	$(BIN)/ruff check cvm_bench tests benchmarks

@@ -15,7 +15,7 @@ import sys
 COMMAND_MODULES = [
     "cvm_bench.doctor",
     "cvm_bench.solve",
-    "cvm_bench.bench.commands",
+    "cvm_bench.suites.commands",
     "cvm_bench.train",
 ]
 

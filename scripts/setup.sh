@@ -29,7 +29,7 @@ fi
 # 2. a CPU Vulkan driver new enough for SAPIEN (no-op with a usable one)
 bash scripts/setup_vulkan.sh
 
-# 2b. a headless browser for the HTML report's test (tests/bench/test_report.py): Debian's chromium
+# 2b. a headless browser for the HTML report's test (tests/suites/test_report.py): Debian's chromium
 if ! command -v chromium >/dev/null 2>&1 && ! command -v chromium-browser >/dev/null 2>&1; then
   cmd="apt-get update && apt-get install -y --no-install-recommends chromium"
   if [ "$(id -u)" -eq 0 ]; then

@@ -26,7 +26,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 
 Obs = dict[str, torch.Tensor]
 OBS_KEYS = ("state", "rgb", "depth")

@@ -17,7 +17,7 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 
 Obs = dict[str, torch.Tensor]
 

@@ -46,47 +46,23 @@ from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import VecEnv, make_vec_env, resolve_sim_backend
 from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.networks import ActorCritic
-from cvm_bench.agents.storage import RolloutBatch, compute_gae, flatten_time
+from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.io import atomic_torch_save, atomic_write_text
+from cvm_bench.agents.storage import compute_gae, flatten_time
 
 CKPT_FORMAT = "cvm-bench-checkpoint"
 CKPT_VERSION = 1
-PLAIN_PPO = ("ppo", "none")
-
-
-def method_names() -> list[str]:
-    """Valid ``--method`` values: ``ppo`` (plain PPO) and every registered intrinsic reward."""
-    return ["ppo", *[n for n in intrinsic_registry.names() if n != "ppo"]]
 
 
 def check_method(method: str) -> str:
-    """The intrinsic-registry name of ``method``; ValueError listing valid methods when unknown."""
-    if method == "ppo":
-        return "none"
-    try:
-        intrinsic_registry.check_name(method)
-    except ValueError as e:
-        raise ValueError(f"unknown method {method!r}; valid methods: {', '.join(method_names())} ({e})") from None
+    """``method`` when registered (``ppo`` is plain PPO); ValueError listing the valid methods otherwise."""
+    intrinsic_registry.check_name(method)
     return method
 
 
 def _seed_from(*ints: int) -> int:
     """A 31-bit seed derived from integers (independent streams for resets, eval, sampling)."""
     return int(np.random.SeedSequence([int(i) & 0xFFFFFFFF for i in ints]).generate_state(1)[0] % (2**31 - 1))
-
-
-def _atomic_write_text(path: Path, text: str) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    tmp.write_text(text)
-    os.replace(tmp, path)
-
-
-def _atomic_torch_save(obj: Any, path: Path) -> None:
-    tmp = path.with_name(f".{path.name}.tmp{os.getpid()}")
-    with open(tmp, "wb") as f:
-        torch.save(obj, f)
-        f.flush()
-        os.fsync(f.fileno())
-    os.replace(tmp, path)
 
 
 def _json_float(x: float | None) -> float | None:
@@ -597,7 +573,7 @@ def _truncate_metrics(path: Path, max_iteration: int) -> None:
                 keep.append(line)
         except (json.JSONDecodeError, KeyError, TypeError):
             break  # a torn last line from a kill
-    _atomic_write_text(path, "".join(line + "\n" for line in keep))
+    atomic_write_text(path, "".join(line + "\n" for line in keep))
 
 
 def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, progress: bool = True) -> dict:
@@ -638,7 +614,7 @@ def _train(cfg: TrainConfig, out: Path, ckpt: dict | None, progress: bool) -> di
             trainer.load_state_dict(ckpt)
         else:
             meta = run_metadata()
-            _atomic_write_text(out / "config.json", json.dumps({**asdict(cfg), **meta}, indent=2, default=str) + "\n")
+            atomic_write_text(out / "config.json", json.dumps({**asdict(cfg), **meta}, indent=2, default=str) + "\n")
         return _run_loop(trainer, out, progress)
     finally:
         trainer.close()
@@ -701,20 +677,20 @@ def _run_loop(trainer: PPOTrainer, out: Path, progress: bool) -> dict:
         if writer is not None:
             writer.close()
     final = final_record(trainer)
-    _atomic_write_text(out / "final.json", json.dumps(final, indent=2) + "\n")
+    atomic_write_text(out / "final.json", json.dumps(final, indent=2) + "\n")
     return final
 
 
 def _save_records(eval_dir: Path, records: list[dict]) -> None:
     eval_dir.mkdir(parents=True, exist_ok=True)
     for i, rec in enumerate(records):
-        _atomic_write_text(eval_dir / f"episode_{i:03d}.json", json.dumps(rec) + "\n")
+        atomic_write_text(eval_dir / f"episode_{i:03d}.json", json.dumps(rec) + "\n")
 
 
 def _save_checkpoint(trainer: PPOTrainer, out: Path) -> None:
     d = out / "checkpoints"
     d.mkdir(parents=True, exist_ok=True)
-    _atomic_torch_save(trainer.state_dict(), d / f"ckpt_{trainer.iteration:06d}.pt")
+    atomic_torch_save(trainer.state_dict(), d / f"ckpt_{trainer.iteration:06d}.pt")
     for old in checkpoint_paths(out)[: -trainer.cfg.keep_checkpoints]:
         old.unlink(missing_ok=True)
 

@@ -18,12 +18,13 @@ from __future__ import annotations
 
 import json
 import os
-import tempfile
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
+
+from cvm_bench.io import atomic_write, atomic_write_text
 
 CACHE_VERSION = "v1"
 DISTRACTOR_KINDS = ("box", "cylinder", "sphere", "capsule", "hull")
@@ -69,21 +70,12 @@ class ObjectAsset:
 
 
 def _atomic_export(mesh: trimesh.Trimesh, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=path.suffix)
-    os.close(fd)
-    try:
-        mesh.export(tmp)
-        os.replace(tmp, path)
-    finally:
-        if os.path.exists(tmp):
-            os.remove(tmp)
+    file_type = path.suffix.lstrip(".")
+    atomic_write(path, lambda f: mesh.export(f, file_type=file_type))
 
 
 def _atomic_json(obj: dict, path: Path) -> None:
-    fd, tmp = tempfile.mkstemp(dir=path.parent, suffix=".json")
-    with os.fdopen(fd, "w") as f:
-        json.dump(obj, f, indent=1, sort_keys=True)
-    os.replace(tmp, path)
+    atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True))
 
 
 def _tube(spine: np.ndarray, radii: np.ndarray, n_around: int) -> trimesh.Trimesh:

@@ -7,7 +7,8 @@ import torch
 
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import StepResult
-from cvm_bench.agents.intrinsic.base import EnvSpec, IntrinsicReward
+from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.ppo import PPOTrainer, check_method, load_checkpoint
 
@@ -188,9 +189,11 @@ def test_separate_intrinsic_value_head():
 
 
 def test_unknown_method_lists_valid_ones():
-    with pytest.raises(ValueError, match="valid methods: ppo, .*none"):
+    with pytest.raises(ValueError, match="Did you mean 'cvm'.*Valid names: .*cvm.*ppo"):
         check_method("cvmm")
-    assert check_method("ppo") == "none"
+    with pytest.raises(ValueError, match="Did you mean 'ppo'"):  # plain PPO has one name
+        check_method("none")
+    assert check_method("ppo") == "ppo"
 
 
 def test_trainer_state_roundtrip_continues_identically(tmp_path):

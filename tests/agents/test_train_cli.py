@@ -56,7 +56,7 @@ def test_train_subprocess_smoke(tmp_path):
     "args, message",
     [
         (["--task", "PushCub-v1", "--steps", "10"], "unknown task 'PushCub-v1'. Did you mean 'PushCube-v1'"),
-        (["--task", "PushCube-v1", "--method", "cvn", "--steps", "10"], "unknown method 'cvn'; valid methods: ppo"),
+        (["--task", "PushCube-v1", "--method", "cvn", "--steps", "10"], "unknown method 'cvn'. Did you mean 'cvm'?"),
         (["--task", "PushCube-v1", "--steps", "10", "--set", "lr=1"], "unknown TrainConfig key"),
     ],
 )

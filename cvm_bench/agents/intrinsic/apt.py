@@ -27,7 +27,7 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     ForwardDynamics,
     InverseDynamics,
@@ -41,7 +41,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
 )
 from cvm_bench.agents.intrinsic.normalize import RunningMeanStd
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 def knn_mean_distance(y: torch.Tensor, k: int, max_particles: int, generator: torch.Generator,

@@ -24,47 +24,10 @@ State: everything that decides future bonuses must be restorable by
 
 from __future__ import annotations
 
-from dataclasses import dataclass, field
-
 import torch
 from torch import nn
 
-from cvm_bench.agents.storage import RolloutBatch
-
-
-@dataclass(frozen=True)
-class EnvSpec:
-    """What an intrinsic module needs to know about the environment batch.
-
-    obs_shapes: per observation key, the shape of ONE env's observation, e.g.
-        ``{"state": (42,)}`` or ``{"state": (29,), "rgb": (128, 128, 9)}``.
-        Keys follow ManiSkill's ``FlattenRGBDObservationWrapper``: ``state``
-        (float), ``rgb`` (uint8, H x W x 3*cameras), ``depth`` (H x W x cameras).
-    action_shape: shape of one env's action; ``()`` for discrete actions.
-    num_actions: number of discrete actions, or None for continuous actions.
-    num_envs: N, the number of parallel envs.
-    device: the batch device (where ``RolloutBatch`` tensors live).
-    """
-
-    obs_shapes: dict[str, tuple[int, ...]]
-    action_shape: tuple[int, ...]
-    num_actions: int | None
-    num_envs: int
-    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
-
-    @property
-    def is_image(self) -> bool:
-        return "rgb" in self.obs_shapes or "depth" in self.obs_shapes
-
-    @property
-    def action_dim(self) -> int:
-        """Width of an action as a model input (one-hot width when discrete)."""
-        if self.num_actions is not None:
-            return self.num_actions
-        n = 1
-        for s in self.action_shape:
-            n *= s
-        return n
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 class IntrinsicReward(nn.Module):

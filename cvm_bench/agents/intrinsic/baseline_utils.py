@@ -24,9 +24,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cvm_bench.agents.intrinsic.base import EnvSpec, IntrinsicReward
+from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.encoders import PolicyMixtureBuffer, action_input, encode_chunked, make_phi
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 from cvm_bench.agents.storage import flatten_time as flat_obs  # (T, N, ...) -> (T*N, ...) per key
 
 Obs = dict[str, torch.Tensor]

@@ -11,10 +11,12 @@ import math
 import torch
 from torch import nn
 
-from cvm_bench.agents.intrinsic.base import EnvSpec, IntrinsicReward
+from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.encoders import ENCODERS, DriftProbe, PolicyMixtureBuffer, encode_chunked
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch, flatten_time
+from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.storage import flatten_time
 
 _MODES = ("ema", "exact")
 _SHARES = ("per_env", "shared")

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     InverseDynamics,
     TrainedReward,
@@ -35,7 +35,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
     to_floats,
 )
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 @register("e3b-pm", description="E3B with its embedding trained on the policy-mixture buffer (CVM Table 3)",

@@ -33,7 +33,7 @@ import copy
 import torch
 from torch import nn
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     TrainedReward,
     action_input,
@@ -45,7 +45,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
     to_floats,
 )
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 class RewardEnsemble(nn.Module):

@@ -27,8 +27,8 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
-from cvm_bench.agents.storage import Obs, RolloutBatch
+from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.types import Obs, RolloutBatch
 
 __all__ = [
     "ENCODERS",

@@ -32,7 +32,7 @@ import math
 
 import torch
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     LatentSchedule,
     TrainedReward,
@@ -46,7 +46,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
     to_floats,
 )
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 def episode_ends(dones: torch.Tensor) -> torch.Tensor:

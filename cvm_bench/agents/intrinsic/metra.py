@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     LatentSchedule,
     TrainedReward,
@@ -41,7 +41,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
     to_floats,
 )
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 @register("metra", description="METRA: temporal-distance-constrained skills (Park et al., 2024)")

@@ -1,4 +1,4 @@
-"""``none``: the zero bonus (the plain-PPO row of the paper's tables)."""
+"""``ppo``: the zero bonus, i.e. plain PPO (the PPO row of the paper's tables)."""
 
 from __future__ import annotations
 
@@ -6,10 +6,10 @@ import torch
 
 from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
-@register("none", description="no intrinsic bonus (plain PPO)")
+@register("ppo", description="no intrinsic bonus (plain PPO)")
 class NoBonus(IntrinsicReward):
     """Zero bonus: ``compute`` returns zeros (T, N) float32 on the batch device; nothing to train."""
 

@@ -12,7 +12,8 @@ import pkgutil
 from collections.abc import Callable
 from typing import Any
 
-from cvm_bench.agents.intrinsic.base import EnvSpec, IntrinsicReward
+from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.intrinsic.base import IntrinsicReward
 
 _REGISTRY: dict[str, tuple[Callable[..., IntrinsicReward], dict[str, Any], str]] = {}
 _LOADED = False
@@ -64,8 +65,10 @@ def check_name(name: str) -> None:
     if name not in _REGISTRY:
         valid = sorted(_REGISTRY)
         close = difflib.get_close_matches(name, valid, n=1)
+        if name.lower() in {"none", "plain", "plain-ppo"}:
+            close = ["ppo"]  # plain PPO has one name
         hint = f" Did you mean {close[0]!r}?" if close else ""
-        raise ValueError(f"unknown intrinsic reward {name!r}.{hint} Valid names: {', '.join(valid)}")
+        raise ValueError(f"unknown method {name!r}.{hint} Valid names: {', '.join(valid)}")
 
 
 def make(name: str, spec: EnvSpec, **cfg: Any) -> IntrinsicReward:

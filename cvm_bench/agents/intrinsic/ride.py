@@ -23,7 +23,7 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     ForwardDynamics,
     InverseDynamics,
@@ -36,7 +36,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
     to_floats,
 )
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 def hash_features(obs: dict[str, torch.Tensor], pool: int = 8) -> torch.Tensor:

@@ -23,7 +23,7 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     LatentSchedule,
     TrainedReward,
@@ -36,7 +36,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
 )
 from cvm_bench.agents.intrinsic.normalize import RunningMeanStd
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 @register("rle", description="Random Latent Exploration (Mahankali et al., 2024)")

@@ -28,7 +28,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.baseline_utils import (
     TrainedReward,
     check_positive,
@@ -41,7 +41,7 @@ from cvm_bench.agents.intrinsic.baseline_utils import (
 )
 from cvm_bench.agents.intrinsic.normalize import ObsNormalizer
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 class _Predictor(nn.Module):

@@ -10,7 +10,7 @@ import torch
 from cvm_bench.agents.intrinsic import EnvSpec, make, names
 from cvm_bench.agents.intrinsic.apt import knn_mean_distance
 from cvm_bench.agents.intrinsic.hilp import episode_ends
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 BASELINES = ["rnd", "rle", "ride", "eme", "e3b", "e3b-pm", "metra", "hilp", "apt", "apt-pm"]
 T, N, D, A = 6, 3, 5, 2
@@ -89,7 +89,7 @@ def rollout_latents(module, batch: RolloutBatch) -> RolloutBatch:
 
 # ----------------------------------------------------------------------------- every registered name
 def test_registry_holds_every_baseline():
-    assert set(BASELINES + ["none"]) <= set(names())
+    assert set(BASELINES + ["ppo"]) <= set(names())
 
 
 @pytest.mark.parametrize("name", names())

@@ -10,10 +10,10 @@ import torch
 
 from cvm_bench.agents.intrinsic import make
 from cvm_bench.agents.intrinsic import names as registry_names
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.cvm import CVM, CVMBonus
 from cvm_bench.agents.intrinsic.encoders import BehavioralEncoder, DynamicsEncoder, TemporalDistanceEncoder
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 F64 = torch.float64
 

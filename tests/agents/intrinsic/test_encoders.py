@@ -5,7 +5,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cvm_bench.agents.intrinsic.base import EnvSpec
+from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.encoders import (
     BehavioralEncoder,
     DriftProbe,
@@ -15,7 +15,7 @@ from cvm_bench.agents.intrinsic.encoders import (
     encode_chunked,
     make_phi,
 )
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 STATE_SPEC = EnvSpec(obs_shapes={"state": (6,)}, action_shape=(2,), num_actions=None, num_envs=4)
 

@@ -5,7 +5,7 @@ A suite file::
     name = "quick"                        # required; also the default output folder name
     description = "..."                   # optional
     tasks = ["CVM-RoomCoverage-Easy-v1"]  # required, non-empty, distinct
-    methods = ["none", "cvm", "rnd"]      # required: registered methods or variant labels
+    methods = ["ppo", "cvm", "rnd"]      # required: registered methods or variant labels
     seeds = [0, 1]                        # required, distinct ints
     steps = 40000                         # required: env steps per run (TrainConfig.total_steps)
 
@@ -69,8 +69,8 @@ def train_config_fields() -> tuple[str, ...]:
 
 
 def builtin_suites() -> list[str]:
-    """Names of the suites shipped in ``cvm_bench/bench/suites/``."""
-    folder = resources.files("cvm_bench.bench") / "suites"
+    """Names of the suites shipped in ``cvm_bench/suites/builtin/``."""
+    folder = resources.files("cvm_bench.suites") / "builtin"
     return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".toml"))
 
 
@@ -81,7 +81,7 @@ def resolve_suite_path(name_or_path: str | Path) -> Path:
         if not p.is_file():
             raise SuiteError(f"suite file {p} does not exist (built-in suites: {', '.join(builtin_suites())})")
         return p
-    builtin = resources.files("cvm_bench.bench") / "suites" / f"{name_or_path}.toml"
+    builtin = resources.files("cvm_bench.suites") / "builtin" / f"{name_or_path}.toml"
     if not builtin.is_file():
         raise SuiteError(f"unknown suite {str(name_or_path)!r}: not a file and not a built-in suite "
                          f"(built-in suites: {', '.join(builtin_suites())})")
@@ -166,8 +166,6 @@ class Suite:
                 raise SuiteError(f"suite {self.path or self.name}: unknown task {t!r} "
                                  f"(registered CVM tasks: {', '.join(cvm) or 'none'})")
         for entry in self.methods:
-            if self.base_method(entry) == "ppo":  # TrainConfig's name for plain PPO (= "none")
-                continue
             try:
                 registry.check_name(self.base_method(entry))
             except ValueError as e:

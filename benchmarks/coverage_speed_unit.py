@@ -7,7 +7,7 @@ a busy shared CPU does not count) per call and per env, and the share of it spen
 open3d's cast_rays. All rows are measured in one process, one after the other, so their
 ratios are comparable; absolute numbers depend on the machine.
 
-    python bench/coverage_speed_unit.py [--calls 200] [--envs 1,16,64] [--cell-size 0.05] [--json]
+    python benchmarks/coverage_speed_unit.py [--calls 200] [--envs 1,16,64] [--cell-size 0.05] [--json]
 """
 
 from __future__ import annotations

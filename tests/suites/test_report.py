@@ -4,9 +4,9 @@ from __future__ import annotations
 
 import numpy as np
 import pytest
-from bench_browser import browser_dom, check_report_in_browser
+from browser import browser_dom, check_report_in_browser
 
-from cvm_bench.bench.plots import aggregate_curves
+from cvm_bench.suites.plots import aggregate_curves
 from cvm_bench.cli import main
 
 EASY = "CVM-RoomCoverage-Easy-v1"
@@ -28,12 +28,12 @@ def test_aggregate_curves_by_hand():
 def test_report_loads_in_chromium_with_every_image(tmp_path, make_run, capsys):
     for seed, s in enumerate([0.5, 0.7]):
         make_run(tmp_path, EASY, "cvm", seed, s, coverage=0.5)
-        make_run(tmp_path, EASY, "none", seed, s / 2, coverage=0.3)
+        make_run(tmp_path, EASY, "ppo", seed, s / 2, coverage=0.3)
         make_run(tmp_path, EASY, "rnd", seed, s / 3, coverage=0.2)
     assert main(["report", str(tmp_path)]) == 0
     assert "4 plots" in capsys.readouterr().out  # success, coverage, log det, drift
     index = tmp_path / "report" / "index.html"
-    dom = check_report_in_browser(index, tmp_path, {"cvm", "none", "rnd"})
+    dom = check_report_in_browser(index, tmp_path, {"cvm", "ppo", "rnd"})
     assert "Exploration coverage" in dom and "Learning curves" in dom
     # the check can fail: a missing image is caught
     next((tmp_path / "report" / "plots").glob("*drift.png")).unlink()

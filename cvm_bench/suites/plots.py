@@ -13,8 +13,8 @@ from pathlib import Path
 
 import numpy as np
 
-from cvm_bench.bench.leaderboard import short_task, task_sort_key
-from cvm_bench.bench.results import ADHOC_SUITE, Group, RecordError
+from cvm_bench.suites.leaderboard import short_task, task_sort_key
+from cvm_bench.suites.results import ADHOC_SUITE, Group, RecordError
 
 # metric name -> (candidate (metrics.jsonl key, y label) pairs: the first key a run has is used; scale)
 CURVES = {

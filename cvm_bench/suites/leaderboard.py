@@ -17,7 +17,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cvm_bench.bench.results import ADHOC_SUITE, Group, Stat, stat
+from cvm_bench.suites.results import ADHOC_SUITE, Group, Stat, stat
 
 # Paper column order (Table 2) and short names; other tasks follow, sorted.
 TASK_ORDER = ("CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1",
@@ -27,8 +27,7 @@ TASK_SHORT = {
     "CVM-RoomCoverage-Hard-v1": "Nav-hard", "CVM-Grasp-v1": "Grasp", "CVM-Handover-v1": "Handover",
     "CVM-TargetedHandover-v1": "Targeted Handover",
 }
-BASELINE_METHOD = "none"  # plain PPO: the throughput baseline
-BASELINE_ALIASES = ("none", "ppo")  # TrainConfig accepts "ppo" for plain PPO too
+BASELINE_METHOD = "ppo"  # plain PPO: the throughput baseline
 FORMATS = ("md", "csv", "html")
 
 
@@ -199,7 +198,7 @@ def throughput_table_from_json(data: dict, source: str = "") -> Table:
         if with_cpu:
             cells += [one(m["steps_per_cpu_s"], "steps/s"), one(m.get("overhead_cpu_pct"))]
         rows.append(Row(method=name, cells=cells))
-    rows.sort(key=lambda r: (r.method not in BASELINE_ALIASES, -r.cells[0].stat.mean))
+    rows.sort(key=lambda r: (r.method != BASELINE_METHOD, -r.cells[0].stat.mean))
     where = f" ({source})" if source else ""
     reps = data.get("repeats", 1)
     return Table(
@@ -207,10 +206,10 @@ def throughput_table_from_json(data: dict, source: str = "") -> Table:
         title=f"Throughput on {short_task(data.get('task', '?'))}{where}",
         caption=(f"Table 4-style: env steps/s of training, {data.get('steps', '?'):,} steps per method"
                  + (f", median of {reps} round-robin repeats" if reps > 1 else "")
-                 + ", one method at a time in one invocation; overhead = (sps_none - sps) / sps_none."
+                 + ", one method at a time in one invocation; overhead = (sps_ppo - sps) / sps_ppo."
                  + (" The CPU columns divide by the CPU seconds of each run's process tree (robust to other "
                     "jobs sharing the machine)." if with_cpu else "")),
-        columns=["steps/s", "Overhead vs none"] + (["steps per CPU s", "CPU overhead"] if with_cpu else []),
+        columns=["steps/s", "Overhead vs ppo"] + (["steps per CPU s", "CPU overhead"] if with_cpu else []),
         rows=rows, ranked=False,
     )
 
@@ -218,7 +217,7 @@ def throughput_table_from_json(data: dict, source: str = "") -> Table:
 def throughput_table_from_runs(groups: list[Group], suite: str, reward_free: bool, task: str) -> Table | None:
     """Table 4-style from the training runs' own steps/s (runs may have shared the machine unevenly)."""
     gs = [g for g in groups if g.task == task]
-    base = next((g for g in gs if g.runs[0].method in BASELINE_ALIASES), None)
+    base = next((g for g in gs if g.runs[0].method == BASELINE_METHOD), None)
     if base is None or len(gs) < 2:
         return None
     base_sps = base.stat("sps")
@@ -240,11 +239,11 @@ def throughput_table_from_runs(groups: list[Group], suite: str, reward_free: boo
         key=f"throughput-runs-{suite}-{task}".replace("(", "").replace(")", ""),
         title=f"Throughput on {short_task(task)}{_suite_title(suite, reward_free)}",
         caption=("Table 4-style from the training runs: env steps/s, mean ± std over seeds; overhead vs the "
-                 "`none` (plain PPO) runs. Runs that shared a machine unevenly distort the wall-clock figures"
+                 "`ppo` (plain PPO) runs. Runs that shared a machine unevenly distort the wall-clock figures"
                  + ("; the CPU columns (env steps per CPU second of each run's process tree, evaluation "
                     "included) barely move with other load" if with_cpu else "")
                  + ". `cvm-bench throughput` measures one method at a time."),
-        columns=["steps/s", "Overhead vs none"] + (["steps per CPU s", "CPU overhead"] if with_cpu else []),
+        columns=["steps/s", "Overhead vs ppo"] + (["steps per CPU s", "CPU overhead"] if with_cpu else []),
         rows=rows, ranked=False,
     )
 

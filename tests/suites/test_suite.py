@@ -6,13 +6,13 @@ import json
 
 import pytest
 
-from cvm_bench.bench.suite import SuiteError, builtin_suites, load_suite, parse_suite
+from cvm_bench.suites.suite import SuiteError, builtin_suites, load_suite, parse_suite
 from cvm_bench.cli import main
 
 GOOD = """
 name = "t"
 tasks = ["A-v1", "B-v1"]
-methods = ["none", "cvm", "cvm-b"]
+methods = ["ppo", "cvm", "cvm-b"]
 seeds = [0, 1]
 steps = 500
 
@@ -35,7 +35,7 @@ def test_builtin_suites_parse_with_the_documented_shapes():
     assert set(builtin_suites()) >= {"quick", "paper", "ablations", "unsupervised"}
     quick = load_suite("quick")
     assert quick.tasks == ("CVM-RoomCoverage-Easy-v1",)
-    assert quick.methods == ("none", "cvm", "rnd", "e3b") and len(quick.seeds) == 2
+    assert quick.methods == ("ppo", "cvm", "rnd", "e3b") and len(quick.seeds) == 2
     paper = load_suite("paper")
     assert len(paper.tasks) == 6 and len(paper.methods) == 8 and len(paper.seeds) == 10
     assert len(paper.runs()) == 480 and len({r.run_id for r in paper.runs()}) == 480
@@ -52,8 +52,8 @@ def test_overrides_merge_defaults_then_task_then_method():
     s = parse_suite(GOOD, "good.toml")
     runs = {r.run_id: r for r in s.runs()}
     assert len(runs) == 2 * 3 * 2
-    a = runs["A-v1__none__s0"].config
-    assert a == {"num_envs": 2, "method_kwargs": {"beta": 0.5, "ridge": 0.1}, "task": "A-v1", "method": "none",
+    a = runs["A-v1__ppo__s0"].config
+    assert a == {"num_envs": 2, "method_kwargs": {"beta": 0.5, "ridge": 0.1}, "task": "A-v1", "method": "ppo",
                  "seed": 0, "total_steps": 500}
     b = runs["B-v1__cvm-b__s1"]
     assert b.label == "CVM b" and b.entry == "cvm-b"
@@ -63,7 +63,7 @@ def test_overrides_merge_defaults_then_task_then_method():
     assert "label" not in b.config
     # seed-major order: the first len(tasks)*len(methods) runs are seed 0
     assert {r.seed for r in s.runs()[:6]} == {0}
-    assert runs["A-v1__none__s0"].config_hash != runs["A-v1__none__s1"].config_hash
+    assert runs["A-v1__ppo__s0"].config_hash != runs["A-v1__ppo__s1"].config_hash
 
 
 @pytest.mark.parametrize("text, needles", [
@@ -110,19 +110,19 @@ def test_builtin_suites_name_only_registered_tasks_and_methods():
         parse_suite(GOOD, "x.toml").check_registries()
     typo = parse_suite(GOOD.replace('tasks = ["A-v1", "B-v1"]', 'tasks = ["PushCube-v1"]')
                        .replace('[task_overrides."B-v1"]', '[task_overrides."PushCube-v1"]')
-                       .replace('"none", "cvm"', '"none", "cvn"'), "x.toml")
+                       .replace('"ppo", "cvm"', '"ppo", "cvn"'), "x.toml")
     with pytest.raises(SuiteError, match="'cvn'.*Did you mean 'cvm'"):
         typo.check_registries()
 
 
 def test_dry_run_lists_every_run_and_trains_nothing(tmp_path, capsys):
     f = tmp_path / "s.toml"
-    f.write_text('name = "d"\ntasks = ["PushCube-v1"]\nmethods = ["none", "rnd"]\nseeds = [3, 4]\nsteps = 10\n')
+    f.write_text('name = "d"\ntasks = ["PushCube-v1"]\nmethods = ["ppo", "rnd"]\nseeds = [3, 4]\nsteps = 10\n')
     assert main(["run", str(f), "--out", str(tmp_path / "out"), "--dry-run"]) == 0
     out, err = capsys.readouterr()
     summary = json.loads(out.strip().splitlines()[-1])
     assert summary["runs"] == 4 and summary["skipped"] == 0
-    assert summary["pending"] == ["PushCube-v1__none__s3", "PushCube-v1__rnd__s3", "PushCube-v1__none__s4",
+    assert summary["pending"] == ["PushCube-v1__ppo__s3", "PushCube-v1__rnd__s3", "PushCube-v1__ppo__s4",
                                   "PushCube-v1__rnd__s4"]
     assert err.count("pending") == 4 and not (tmp_path / "out").exists()
 
@@ -131,7 +131,7 @@ def test_gpu_sized_suite_is_refused_on_a_cpu_machine(tmp_path, capsys):
     import torch
 
     if torch.cuda.is_available():  # the check only applies without a GPU; assert it is skipped there
-        from cvm_bench.bench.runner import check_cpu_sized
+        from cvm_bench.suites.runner import check_cpu_sized
 
         check_cpu_sized(load_suite("paper"), gpus=1)
         return

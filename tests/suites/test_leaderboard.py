@@ -9,7 +9,7 @@ import re
 
 import pytest
 
-from cvm_bench.bench import leaderboard, results
+from cvm_bench.suites import leaderboard, results
 from cvm_bench.cli import main
 
 EASY, GRASP = "CVM-RoomCoverage-Easy-v1", "CVM-Grasp-v1"
@@ -23,12 +23,12 @@ def runs_dir(tmp_path, make_run):
     for seed, (s, c) in enumerate([(0.5, 0.4), (0.7, 0.6), (0.9, 0.5)]):
         make_run(tmp_path, EASY, "cvm", seed, s, coverage=c, sps=950.0)
     for seed, (s, c) in enumerate([(0.1, 0.2), (0.2, 0.2), (0.3, 0.2)]):
-        make_run(tmp_path, EASY, "none", seed, s, coverage=c, sps=1000.0)
+        make_run(tmp_path, EASY, "ppo", seed, s, coverage=c, sps=1000.0)
     # Grasp: cvm 0.8, 1.0 -> 90 % +- 14.1 %; none 1.0, 1.0 -> 100 % +- 0 %
     for seed, s in enumerate([0.8, 1.0]):
         make_run(tmp_path, GRASP, "cvm", seed, s)
     for seed, s in enumerate([1.0, 1.0]):
-        make_run(tmp_path, GRASP, "none", seed, s)
+        make_run(tmp_path, GRASP, "ppo", seed, s)
     return tmp_path
 
 
@@ -45,16 +45,16 @@ def test_success_table_mean_std_rank_bold(runs_dir):
     rows = {r.method: r for r in succ.rows}
     easy_cvm = rows["cvm"].cells[0].stat
     assert easy_cvm.n == 3 and easy_cvm.mean == pytest.approx(70.0) and easy_cvm.std == pytest.approx(20.0)
-    assert rows["none"].cells[0].stat.std == pytest.approx(10.0)
+    assert rows["ppo"].cells[0].stat.std == pytest.approx(10.0)
     assert rows["cvm"].cells[1].stat.std == pytest.approx(14.1421356)
     # averages: cvm (70 + 90) / 2 = 80, none (20 + 100) / 2 = 60 -> cvm ranks first
     assert rows["cvm"].cells[2].stat.mean == pytest.approx(80.0)
-    assert [r.method for r in succ.rows] == ["cvm", "none"] and rows["cvm"].rank == 1 and rows["none"].rank == 2
-    assert rows["cvm"].cells[0].bold and not rows["none"].cells[0].bold
-    assert rows["none"].cells[1].bold and not rows["cvm"].cells[1].bold
+    assert [r.method for r in succ.rows] == ["cvm", "ppo"] and rows["cvm"].rank == 1 and rows["ppo"].rank == 2
+    assert rows["cvm"].cells[0].bold and not rows["ppo"].cells[0].bold
+    assert rows["ppo"].cells[1].bold and not rows["cvm"].cells[1].bold
     md = leaderboard.render_md(tables)
     assert "| 1 | cvm | **70.0% ± 20.0%** | 90.0% ± 14.1% (n=2) | **80.0%** |" in md, md
-    assert "| 2 | none | 20.0% ± 10.0% | **100.0% ± 0.0% (n=2)** | 60.0% |" in md, md
+    assert "| 2 | ppo | 20.0% ± 10.0% | **100.0% ± 0.0% (n=2)** | 60.0% |" in md, md
 
 
 def test_coverage_and_throughput_tables(runs_dir):
@@ -65,7 +65,7 @@ def test_coverage_and_throughput_tables(runs_dir):
     assert c.mean == pytest.approx(50.0) and c.sem == pytest.approx(10.0 / 3 ** 0.5)
     tp = next(t for k, t in tables.items() if k.startswith("throughput-runs") and "Easy" in k)
     rows = {r.method: r for r in tp.rows}
-    assert rows["none"].cells[1].stat.mean == pytest.approx(0.0)
+    assert rows["ppo"].cells[1].stat.mean == pytest.approx(0.0)
     assert rows["cvm"].cells[1].stat.mean == pytest.approx(5.0)  # (1000 - 950) / 1000
 
 
@@ -82,7 +82,7 @@ def test_html_has_a_row_per_method(runs_dir, capsys):
     assert main(["leaderboard", str(runs_dir), "--format", "html"]) == 0
     out = capsys.readouterr().out
     table = re.search(r'<table class="leaderboard" id="success[^"]*">(.*?)</table>', out, re.S).group(1)
-    assert re.findall(r'<tr data-method="([^"]+)"', table) == ["cvm", "none"]
+    assert re.findall(r'<tr data-method="([^"]+)"', table) == ["cvm", "ppo"]
 
 
 def test_refuses_to_pool_different_budgets(tmp_path, make_run):
@@ -95,7 +95,7 @@ def test_refuses_to_pool_different_budgets(tmp_path, make_run):
 
 def test_refuses_to_compare_methods_under_different_task_configs(tmp_path, make_run, capsys):
     make_run(tmp_path, EASY, "cvm", 0, 0.5)
-    make_run(tmp_path, EASY, "none", 0, 0.5, env_kwargs={"max_episode_steps": 10})
+    make_run(tmp_path, EASY, "ppo", 0, 0.5, env_kwargs={"max_episode_steps": 10})
     assert main(["leaderboard", str(tmp_path)]) == 2
     err = capsys.readouterr().err
     assert "'env_kwargs'" in err and "max_episode_steps" in err and "refusing" in err
@@ -103,7 +103,7 @@ def test_refuses_to_compare_methods_under_different_task_configs(tmp_path, make_
 
 def test_method_settings_do_not_block_comparison_but_split_within_a_method(tmp_path, make_run):
     make_run(tmp_path, EASY, "cvm", 0, 0.5, int_coef=0.1)
-    make_run(tmp_path, EASY, "none", 0, 0.5, int_coef=1.0)  # other methods may differ in method settings
+    make_run(tmp_path, EASY, "ppo", 0, 0.5, int_coef=1.0)  # other methods may differ in method settings
     assert len(results.pool(results.load_runs(tmp_path).finished)) == 2
     make_run(tmp_path, EASY, "cvm", 1, 0.5, int_coef=0.2)
     with pytest.raises(results.PoolingError, match="'int_coef'"):
@@ -113,7 +113,7 @@ def test_method_settings_do_not_block_comparison_but_split_within_a_method(tmp_p
 def test_corrupt_records_are_named_and_the_others_still_aggregate(runs_dir, capsys):
     bad_json = runs_dir / f"{EASY}__cvm__s2" / "final.json"
     bad_json.write_text('{"task": "CVM-Ro')
-    wrong = runs_dir / f"{EASY}__none__s2" / "final.json"
+    wrong = runs_dir / f"{EASY}__ppo__s2" / "final.json"
     fin = json.loads(wrong.read_text())
     fin["success_rate"] = 7.0
     wrong.write_text(json.dumps(fin))
@@ -151,24 +151,24 @@ def test_throughput_file_becomes_table_4(tmp_path, make_run, capsys):
     make_run(tmp_path, EASY, "cvm", 0, 0.5)
     (tmp_path / f"throughput_{EASY}.json").write_text(json.dumps({
         "task": EASY, "steps": 2000, "repeats": 3, "methods": {
-            "none": {"steps_per_s": 400.0, "overhead_pct": 0.0, "steps_per_cpu_s": 200.0, "overhead_cpu_pct": 0.0},
+            "ppo": {"steps_per_s": 400.0, "overhead_pct": 0.0, "steps_per_cpu_s": 200.0, "overhead_cpu_pct": 0.0},
             "cvm": {"steps_per_s": 380.0, "overhead_pct": 5.0, "steps_per_cpu_s": 190.0, "overhead_cpu_pct": 5.0},
         }}))
     assert main(["leaderboard", str(tmp_path)]) == 0
     out = capsys.readouterr().out
     assert "median of 3 round-robin repeats" in out
-    assert "| none | 400 | 0.0% | 200 | 0.0% |" in out and "| cvm | 380 | 5.0% | 190 | 5.0% |" in out
+    assert "| ppo | 400 | 0.0% | 200 | 0.0% |" in out and "| cvm | 380 | 5.0% | 190 | 5.0% |" in out
 
 
 def test_run_throughput_table_uses_cpu_seconds_when_recorded(tmp_path, make_run, capsys):
     # 1000 steps: none 100 and 100 CPU s -> 10 steps per CPU s; cvm 100 and 122.22 CPU s -> 10 and 8.18,
     # mean 9.09 -> CPU overhead 9.09 %
     for seed, c in enumerate([100.0, 100.0]):
-        make_run(tmp_path, EASY, "none", seed, 0.5, sps=50.0, cpu_s=c)
+        make_run(tmp_path, EASY, "ppo", seed, 0.5, sps=50.0, cpu_s=c)
     for seed, c in enumerate([100.0, 1000 / (8 + 2 / 11)]):
         make_run(tmp_path, EASY, "cvm", seed, 0.5, sps=60.0, cpu_s=c)
     tp = next(t for t in _tables(tmp_path) if t.key.startswith("throughput-runs"))
-    assert tp.columns == ["steps/s", "Overhead vs none", "steps per CPU s", "CPU overhead"]
+    assert tp.columns == ["steps/s", "Overhead vs ppo", "steps per CPU s", "CPU overhead"]
     rows = {r.method: r for r in tp.rows}
     assert rows["cvm"].cells[1].stat.mean == pytest.approx(-20.0)  # wall clock: 60 vs 50 steps/s
     assert rows["cvm"].cells[2].stat.mean == pytest.approx(10 - 10 / 11)

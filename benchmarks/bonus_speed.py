@@ -1,9 +1,9 @@
 """Throughput of ``CVMBonus.scan``: transitions/s for N envs, dim 32, per_env and shared.
 
-    python bench/bonus_speed.py                    # N in {1, 64, 1024}, float32, CPU
-    python bench/bonus_speed.py --threads 1 --json
-    python bench/bonus_speed.py --device cuda      # same table on a GPU
-    python bench/bonus_speed.py --long 1000000     # also: finite after 1e6 steps (N=1)
+    python benchmarks/bonus_speed.py                    # N in {1, 64, 1024}, float32, CPU
+    python benchmarks/bonus_speed.py --threads 1 --json
+    python benchmarks/bonus_speed.py --device cuda      # same table on a GPU
+    python benchmarks/bonus_speed.py --long 1000000     # also: finite after 1e6 steps (N=1)
 
 A transition is one (env, step) bonus: ``T * N`` per scan. Each configuration is
 warmed up once, then timed over ``--repeats`` scans of ``--steps`` steps; the best

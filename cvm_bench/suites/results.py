@@ -16,12 +16,12 @@ from __future__ import annotations
 
 import json
 import math
-import os
-import tempfile
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
+
+from cvm_bench import io
 
 FINAL_REQUIRED = {"task": str, "method": str, "seed": int, "total_steps": int}
 FINAL_NUMBERS = ("success_rate", "sps")  # required keys, a number or null (no evaluation / no timing)
@@ -52,19 +52,9 @@ class PoolingError(ValueError):
 
 
 def atomic_write_json(path: str | Path, obj: Any) -> None:
-    """Write ``obj`` as JSON to ``path`` via a temp file + rename, so readers never see a partial file."""
-    path = Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=f".{path.name}.", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "w") as f:
-            json.dump(obj, f, indent=1, sort_keys=True, default=str)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
+    """Write ``obj`` as JSON to ``path`` atomically (``cvm_bench.io``), creating its directory."""
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    io.atomic_write_text(path, json.dumps(obj, indent=1, sort_keys=True, default=str))
 
 
 def _read_json(path: Path) -> Any:

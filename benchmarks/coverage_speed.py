@@ -6,7 +6,7 @@ side by side on the same (shared) machine. The coverage share is the time spent 
 ``_update_coverage`` (one batched raycast for the fog-of-war reveal and the state's depth scan,
 then marking the map) over the whole step time.
 
-    python bench/coverage_speed.py --steps 2000 [--json]
+    python benchmarks/coverage_speed.py --steps 2000 [--json]
 """
 
 from __future__ import annotations

@@ -49,14 +49,14 @@ def add_parser(sub) -> None:
     p.add_argument("--gif", action="store_true", help="also write the reveal as an animated GIF next to the PNG")
     p.set_defaults(func=coverage_map_cmd)
 
-    from cvm_bench.bench import throughput
+    from cvm_bench.suites import throughput
 
     throughput.add_parser(sub)
 
 
 def _load_groups(root: str, strict: bool = False):
     """(groups, throughput files, n_errors) for ``root``; problems are printed to stderr."""
-    from cvm_bench.bench import leaderboard, results
+    from cvm_bench.suites import leaderboard, results
 
     loaded = results.load_runs(root)
     for e in loaded.errors:
@@ -71,7 +71,7 @@ def _load_groups(root: str, strict: bool = False):
 
 
 def leaderboard_cmd(args: argparse.Namespace) -> int:
-    from cvm_bench.bench import leaderboard
+    from cvm_bench.suites import leaderboard
 
     groups, tp, _ = _load_groups(args.dir, args.strict)
     if not groups and not tp:
@@ -85,10 +85,10 @@ def leaderboard_cmd(args: argparse.Namespace) -> int:
 
 
 def run_suite_cmd(args: argparse.Namespace) -> int:
-    from cvm_bench.bench import suite
+    from cvm_bench.suites import suite
 
     s = suite.load_suite(args.suite, steps=args.steps)
-    from cvm_bench.bench import runner
+    from cvm_bench.suites import runner
 
     out = Path(args.out) if args.out else Path("runs") / s.name
     summary = runner.run_suite(s, out, ray_address=args.ray, max_parallel=args.max_parallel,
@@ -99,7 +99,7 @@ def run_suite_cmd(args: argparse.Namespace) -> int:
 
 
 def report_cmd(args: argparse.Namespace) -> int:
-    from cvm_bench.bench import report
+    from cvm_bench.suites import report
 
     info = report.write_report(args.dir, args.out)
     for note in info.errors:
@@ -109,7 +109,7 @@ def report_cmd(args: argparse.Namespace) -> int:
 
 
 def coverage_map_cmd(args: argparse.Namespace) -> int:
-    from cvm_bench.bench import maps
+    from cvm_bench.suites import maps
 
     path, record = maps.load_episode(args.run_dir, args.episode)
     episode = int(path.stem.split("_")[1])

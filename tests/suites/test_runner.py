@@ -19,13 +19,13 @@ from pathlib import Path
 
 import pytest
 
-from cvm_bench.bench import results
-from cvm_bench.bench.runner import LOCK_NAME
-from cvm_bench.bench.suite import load_suite
+from cvm_bench.suites import results
+from cvm_bench.suites.runner import LOCK_NAME
+from cvm_bench.suites.suite import load_suite
 from cvm_bench.cli import main
 
 TASK = "CVM-RoomCoverage-Easy-v1"
-METHODS = ("none", "rnd")
+METHODS = ("ppo", "rnd")
 SUITE = f"""
 name = "smoke"
 tasks = ["{TASK}"]
@@ -190,7 +190,7 @@ def test_coverage_map_of_a_real_evaluation_episode(suite_run, tmp_path, capsys):
 
 
 def test_report_of_the_real_runs_in_chromium(suite_run, tmp_path, capsys):
-    from bench_browser import check_report_in_browser
+    from browser import check_report_in_browser
 
     report = tmp_path / "report"
     assert main(["report", str(suite_run["out"]), "--out", str(report)]) == 0
@@ -204,8 +204,8 @@ def test_throughput_json(capsys):
                  "--json"]) == 0
     res = _last_json(capsys.readouterr().out)
     assert res["task"] == "PushCube-v1" and res["steps"] == 100
-    assert list(res["methods"]) == ["none", "rnd"]  # the baseline is added first
-    none, rnd = res["methods"]["none"], res["methods"]["rnd"]
+    assert list(res["methods"]) == ["ppo", "rnd"]  # the baseline is added first
+    none, rnd = res["methods"]["ppo"], res["methods"]["rnd"]
     assert none["overhead_pct"] == 0.0 and none["steps_per_s"] > 0 and rnd["steps_per_s"] > 0
     assert rnd["overhead_pct"] == pytest.approx(100 * (1 - rnd["steps_per_s"] / none["steps_per_s"]))
     assert rnd["overhead_cpu_pct"] == pytest.approx(100 * (1 - rnd["steps_per_cpu_s"] / none["steps_per_cpu_s"]))

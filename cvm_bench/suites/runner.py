@@ -1,6 +1,6 @@
 """Run a suite: every (task, method, seed) as its own training process; locally or on Ray; resumable.
 
-Each run is a child process ``python -m cvm_bench.bench.runner --worker RUN_DIR``
+Each run is a child process ``python -m cvm_bench.suites.runner --worker RUN_DIR``
 that trains ``bench.json``'s config with ``cvm_bench.agents.ppo.train(...,
 resume=True)``. That gives
 
@@ -34,8 +34,8 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
-from cvm_bench.bench.results import atomic_write_json
-from cvm_bench.bench.suite import RunSpec, Suite, config_hash
+from cvm_bench.suites.results import atomic_write_json
+from cvm_bench.suites.suite import RunSpec, Suite, config_hash
 
 BUSY_EXIT = 75        # EX_TEMPFAIL: another process holds the run's lock
 MISMATCH_EXIT = 3     # the run folder holds a run of a different config
@@ -134,7 +134,7 @@ def execute_run(bench: dict[str, Any], run_dir: str, threads: int = 1, gpu: int 
         logf.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} runner pid {os.getpid()} starts {bench['run_id']}\n")
         logf.flush()
         proc = subprocess.Popen(
-            [sys.executable, "-m", "cvm_bench.bench.runner", "--worker", str(d), "--request", str(request),
+            [sys.executable, "-m", "cvm_bench.suites.runner", "--worker", str(d), "--request", str(request),
              "--threads", str(threads)],
             stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_worker_env(threads, gpu))
         with _CHILDREN_LOCK:
@@ -490,7 +490,7 @@ def _cpu_seconds() -> float:
 
 
 def main(argv: list[str] | None = None) -> int:
-    p = argparse.ArgumentParser(prog="python -m cvm_bench.bench.runner",
+    p = argparse.ArgumentParser(prog="python -m cvm_bench.suites.runner",
                                 description="internal: train one suite run (started by `cvm-bench run`)")
     p.add_argument("--worker", required=True, help="the run folder")
     p.add_argument("--request", required=True, help="the run's bench.json content (a temp file)")

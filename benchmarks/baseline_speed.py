@@ -1,9 +1,9 @@
 """Cost of every registered intrinsic reward: parameters, lines of code, compute/update throughput.
 
-    python bench/baseline_speed.py                      # N=64, T=50, state obs (D=42, 8-d actions), CPU
-    python bench/baseline_speed.py --image              # + 64x64 rgb (the CNN encoders)
-    python bench/baseline_speed.py --threads 1 --json   # one JSON object on the last line
-    python bench/baseline_speed.py --device cuda --num-envs 1024
+    python benchmarks/baseline_speed.py                      # N=64, T=50, state obs (D=42, 8-d actions), CPU
+    python benchmarks/baseline_speed.py --image              # + 64x64 rgb (the CNN encoders)
+    python benchmarks/baseline_speed.py --threads 1 --json   # one JSON object on the last line
+    python benchmarks/baseline_speed.py --device cuda --num-envs 1024
 
 A transition is one (env, step) bonus, ``T * N`` per ``compute``. Each method is warmed up
 with one compute + update on a first rollout, then ``compute`` is timed over ``--repeats``
@@ -21,7 +21,7 @@ import time
 import torch
 
 from cvm_bench.agents.intrinsic import EnvSpec, make, names
-from cvm_bench.agents.storage import RolloutBatch
+from cvm_bench.agents.types import RolloutBatch
 
 
 def _sync(device: torch.device) -> None:

@@ -3,10 +3,10 @@
 Every method trains the same task for the same number of env steps with the
 same envs and seeds, each in its own child process (``runner.execute_run``),
 one at a time so they never compete for the CPU. With ``repeats > 1`` the
-methods run round-robin (none, cvm, rnd, none, cvm, rnd, ...) and the median
+methods run round-robin (ppo, cvm, rnd, ppo, cvm, rnd, ...) and the median
 steps/s of each method is kept, which evens out slow drifts of the machine's
 load. Steps/s is the trainer's own ``final.json["sps"]``: env steps divided by
-training time (evaluation excluded). Overhead = (sps_none - sps) / sps_none. On a
+training time (evaluation excluded). Overhead = (sps_ppo - sps) / sps_ppo. On a
 shared machine wall-clock steps/s swings with the other jobs' load, so each run's
 CPU seconds (``usage.json``) are reported too: env steps per CPU second of the
 run's process tree, and the overhead computed from those.
@@ -21,11 +21,11 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from cvm_bench.bench.results import atomic_write_json, load_run
-from cvm_bench.bench.runner import USAGE_NAME, execute_run
-from cvm_bench.bench.suite import config_hash
+from cvm_bench.suites.results import atomic_write_json, load_run
+from cvm_bench.suites.runner import USAGE_NAME, execute_run
+from cvm_bench.suites.suite import config_hash
 
-BASELINE = "none"
+BASELINE = "ppo"
 
 
 def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), num_envs: int | None = None,
@@ -36,7 +36,7 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
     Result: {"task", "steps", "num_envs", "seeds", "repeats", "methods": {name: {"steps_per_s",
     "overhead_pct", "steps_per_cpu_s", "overhead_cpu_pct", "runs": [steps/s of each run],
     "runs_per_cpu_s": [...]}}}; the ``*_cpu_*`` figures divide by the CPU seconds of training
-    (the run's process tree), which other jobs on a shared machine barely change. ``none`` (plain PPO) is added first
+    (the run's process tree), which other jobs on a shared machine barely change. ``ppo`` (plain PPO) is added first
     when missing. Raises ValueError for an unknown method or a failed run (naming its log).
     """
     if steps < 1 or repeats < 1 or not seeds:
@@ -44,13 +44,13 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
     methods = [m for m in dict.fromkeys(methods) if m]
     if not methods:
         raise ValueError("--methods is empty")
-    if BASELINE not in methods and "ppo" not in methods:
+    if BASELINE not in methods:
         methods = [BASELINE, *methods]
     from cvm_bench.agents.ppo import check_method
 
     for m in methods:
         check_method(m)
-    base = "ppo" if "ppo" in methods and BASELINE not in methods else BASELINE
+    base = BASELINE
     tmp = None
     if runs_dir is None:
         tmp = tempfile.TemporaryDirectory(prefix="cvm-bench-throughput-")
@@ -100,7 +100,7 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
 def add_parser(sub) -> None:
     p = sub.add_parser("throughput", help="env steps/s of several methods side by side, overhead vs plain PPO")
     p.add_argument("--task", required=True)
-    p.add_argument("--methods", required=True, help="comma-separated, e.g. none,cvm,rnd (none is added if missing)")
+    p.add_argument("--methods", required=True, help="comma-separated, e.g. ppo,cvm,rnd (ppo is added if missing)")
     p.add_argument("--steps", type=int, default=20_000, help="env steps per run (default 20000)")
     p.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
     p.add_argument("--num-envs", type=int, default=None, help="parallel envs (default: the trainer's)")
@@ -112,7 +112,7 @@ def add_parser(sub) -> None:
 
 
 def run(args) -> int:
-    from cvm_bench.bench import leaderboard
+    from cvm_bench.suites import leaderboard
 
     try:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]

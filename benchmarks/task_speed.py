@@ -1,8 +1,8 @@
 """Simulation speed of the manipulation tasks next to ManiSkill's TwoRobotPickCube-v1, in one run.
 
-    python bench/task_speed.py                       # state obs, CPU sim, one env, 3 rounds x 300 steps
-    python bench/task_speed.py --steps 500 --rounds 5 --json
-    python bench/task_speed.py --tasks CVM-Grasp-v1 --obs-mode rgb --steps 50
+    python benchmarks/task_speed.py                       # state obs, CPU sim, one env, 3 rounds x 300 steps
+    python benchmarks/task_speed.py --steps 500 --rounds 5 --json
+    python benchmarks/task_speed.py --tasks CVM-Grasp-v1 --obs-mode rgb --steps 50
 
 Each task's env is built once; then ``--rounds`` rounds go round-robin over the tasks, each stepping
 ``--steps`` random actions (seeded; the env resets where an episode ends, the resets are timed too).

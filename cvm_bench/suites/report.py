@@ -13,7 +13,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
-from cvm_bench.bench import leaderboard, maps, plots, results
+from cvm_bench.suites import leaderboard, maps, plots, results
 
 STYLE = """
 body { font-family: system-ui, sans-serif; margin: 2em auto; max-width: 1200px; color: #222; }

@@ -1,0 +1,100 @@
+"""The core's data types: what the trainers hand to every plug-in.
+
+``EnvSpec`` describes one env batch; ``RolloutBatch`` is one time-major rollout
+``(T, N, ...)`` on one device. The trainers (``agents/ppo.py``) and the intrinsic
+rewards (``agents/intrinsic/``) both import them from here, so the core does not
+depend on the plug-in package.
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass, field
+
+import torch
+
+Obs = dict[str, torch.Tensor]
+
+
+@dataclass(frozen=True)
+class EnvSpec:
+    """What an intrinsic module needs to know about the environment batch.
+
+    obs_shapes: per observation key, the shape of ONE env's observation, e.g.
+        ``{"state": (42,)}`` or ``{"state": (29,), "rgb": (128, 128, 9)}``.
+        Keys follow ManiSkill's ``FlattenRGBDObservationWrapper``: ``state``
+        (float), ``rgb`` (uint8, H x W x 3*cameras), ``depth`` (H x W x cameras).
+    action_shape: shape of one env's action; ``()`` for discrete actions.
+    num_actions: number of discrete actions, or None for continuous actions.
+    num_envs: N, the number of parallel envs.
+    device: the batch device (where ``RolloutBatch`` tensors live).
+    """
+
+    obs_shapes: dict[str, tuple[int, ...]]
+    action_shape: tuple[int, ...]
+    num_actions: int | None
+    num_envs: int
+    device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+
+    @property
+    def is_image(self) -> bool:
+        return "rgb" in self.obs_shapes or "depth" in self.obs_shapes
+
+    @property
+    def action_dim(self) -> int:
+        """Width of an action as a model input (one-hot width when discrete)."""
+        if self.num_actions is not None:
+            return self.num_actions
+        n = 1
+        for s in self.action_shape:
+            n *= s
+        return n
+
+
+
+@dataclass
+class RolloutBatch:
+    """One rollout of T steps from N envs.
+
+    obs: observation s_t per key, (T, N, *shape) -- keys as in ``EnvSpec.obs_shapes``
+        (``state`` float32, ``rgb``/``depth`` as the env gives them).
+    next_obs: s_{t+1} per key, (T, N, *shape). Where an episode ended at step t this is
+        the FINAL observation of that episode (not the reset observation), so
+        ``(obs[t], next_obs[t])`` is always a real transition.
+    actions: a_t, (T, N, *action_shape); int64 (T, N) for discrete actions.
+    rewards: extrinsic reward r_ext(s_t, a_t), (T, N) float32.
+    terminated: (T, N) bool, the episode ended in a terminal state at step t.
+    truncated: (T, N) bool, the episode was cut by the time limit at step t.
+    latents: z the policy was conditioned on, (T, N, latent_dim), or None.
+    logprobs, values: filled by PPO, (T, N) float32, or None.
+    policy_version: index of the policy update that produced the acting policy
+        (0 before the first update); the policy-mixture buffer tags data with it.
+    """
+
+    obs: Obs
+    next_obs: Obs
+    actions: torch.Tensor
+    rewards: torch.Tensor
+    terminated: torch.Tensor
+    truncated: torch.Tensor
+    latents: torch.Tensor | None = None
+    logprobs: torch.Tensor | None = None
+    values: torch.Tensor | None = None
+    policy_version: int = 0
+
+    @property
+    def dones(self) -> torch.Tensor:
+        """(T, N) bool: the episode ended at step t (terminated or truncated)."""
+        return self.terminated | self.truncated
+
+    @property
+    def num_steps(self) -> int:
+        return self.rewards.shape[0]
+
+    @property
+    def num_envs(self) -> int:
+        return self.rewards.shape[1]
+
+    @property
+    def device(self) -> torch.device:
+        return self.rewards.device
+
