@@ -27,6 +27,9 @@ class EnvSpec:
     num_actions: number of discrete actions, or None for continuous actions.
     num_envs: N, the number of parallel envs.
     device: the batch device (where ``RolloutBatch`` tensors live).
+    domain: ``"navigation"`` or ``"manipulation"``: the task family, which keys the
+        defaults the paper sets per domain (e.g. the policy-mixture buffer capacity,
+        Table 8). The env batch fills it from the task class's ``domain`` attribute.
     """
 
     obs_shapes: dict[str, tuple[int, ...]]
@@ -34,6 +37,7 @@ class EnvSpec:
     num_actions: int | None
     num_envs: int
     device: torch.device = field(default_factory=lambda: torch.device("cpu"))
+    domain: str = "manipulation"
 
     @property
     def is_image(self) -> bool:
