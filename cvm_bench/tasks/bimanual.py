@@ -32,8 +32,8 @@ from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
-from transforms3d.euler import euler2quat
 
+from cvm_bench.tasks.common import ARM_BASE_Y, arm_base_poses, check_action, check_robot_uids
 from cvm_bench.tasks.objects import ObjectAsset, distractor_asset, pepper_asset
 
 _BASE_ENV_KWARGS = frozenset(inspect.signature(BaseEnv.__init__).parameters) - {"self"}
@@ -60,8 +60,8 @@ class BimanualPepperEnv(BaseEnv):
     SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam")]
     agent: MultiAgent[tuple[PandaWristCam, PandaWristCam]]
 
-    ROBOT_Y = 0.75
-    """Distance (m) of each arm's base from the table centre line y = 0."""
+    ROBOT_Y = ARM_BASE_Y
+    """Distance (m) of each arm's base from the table centre line y = 0 (``common.ARM_BASE_Y``)."""
     LIFT_HEIGHT = 0.10
     """The pepper counts as lifted when raised this much (m) above its resting height."""
     MAX_DISTRACTORS = 8
@@ -95,6 +95,7 @@ class BimanualPepperEnv(BaseEnv):
             raise ValueError(
                 f"robot_init_qpos_noise must be a number in [0, 0.5], got {robot_init_qpos_noise!r}"
             )
+        robot_uids = check_robot_uids(type(self).__name__, robot_uids, self.SUPPORTED_ROBOTS)
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.num_distractors_range = self._parse_num_distractors(num_distractors)
         if isinstance(camera_size, bool) or not isinstance(camera_size, int) or not 16 <= camera_size <= 1024:
@@ -146,13 +147,7 @@ class BimanualPepperEnv(BaseEnv):
         return CameraConfig("render_camera", pose, 512, 512, 1.0, 0.01, 100)
 
     def _load_agent(self, options: dict):
-        super()._load_agent(
-            options,
-            [
-                sapien.Pose([0, -self.ROBOT_Y, 0], q=euler2quat(0, 0, np.pi / 2)),
-                sapien.Pose([0, self.ROBOT_Y, 0], q=euler2quat(0, 0, -np.pi / 2)),
-            ],
-        )
+        super()._load_agent(options, list(arm_base_poses()))
 
     @property
     def left_agent(self) -> PandaWristCam:
@@ -234,10 +229,7 @@ class BimanualPepperEnv(BaseEnv):
             b = len(env_idx)
             self.table_scene.initialize(env_idx)  # table pose (and a robot pose we overwrite below)
             rest = torch.tensor(self.REST_QPOS, dtype=torch.float32)
-            for agent, base in (
-                (self.left_agent, sapien.Pose([0, -self.ROBOT_Y, 0], q=euler2quat(0, 0, np.pi / 2))),
-                (self.right_agent, sapien.Pose([0, self.ROBOT_Y, 0], q=euler2quat(0, 0, -np.pi / 2))),
-            ):
+            for agent, base in zip((self.left_agent, self.right_agent), arm_base_poses()):
                 qpos = rest + torch.randn((b, len(rest))) * self.robot_init_qpos_noise
                 qpos[:, -2:] = 0.04
                 agent.reset(qpos)
@@ -314,37 +306,9 @@ class BimanualPepperEnv(BaseEnv):
             actor.set_pose(Pose.create_from_pq(p=xyz[:, s], q=_yaw_quat(yaw[:, s])))
 
     # ---------------------------------------------------------------- actions
-    def step(self, action):
-        self._check_action(action)
-        return super().step(action)
-
-    def _check_action(self, action) -> None:
-        """ValueError for a NaN/inf action or one whose shape is not (N, d) / (d,) per robot."""
-        if action is None:
-            return
-        if isinstance(action, dict) and "control_mode" in action:
-            action = action["action"]
-        if not isinstance(action, dict):
-            raise ValueError(
-                f"{type(self).__name__} takes a dict action {{robot uid: (num_envs, d) or (d,)}} with shapes "
-                f"{self._expected_action_shapes()}; wrap the env in "
-                "mani_skill.utils.wrappers.FlattenActionSpaceWrapper to pass one flat array"
-            )
-        expected = self._expected_action_shapes()
-        if set(action) != set(expected):
-            raise ValueError(f"action keys {sorted(action)} != robot uids {sorted(expected)}")
-        for uid, a in action.items():
-            a = torch.as_tensor(a)
-            (dim,) = expected[uid]
-            if tuple(a.shape) not in {(dim,), (self.num_envs, dim)}:
-                raise ValueError(
-                    f"action for {uid!r} has shape {tuple(a.shape)}; expected ({dim},) or ({self.num_envs}, {dim})"
-                )
-            if not bool(torch.isfinite(a).all()):  # one host sync per step: NaN must fail loudly
-                raise ValueError(f"action for {uid!r} contains NaN or inf: {a}")
-
-    def _expected_action_shapes(self) -> dict[str, tuple[int, ...]]:
-        return {uid: tuple(space.shape) for uid, space in self._orig_single_action_space.items()}
+    def _step_action(self, action):
+        check_action(self, action)  # the hook both task families share (cvm_bench.tasks.common)
+        return super()._step_action(action)
 
     # ----------------------------------------------------------- observations
     def _object_poses(self) -> torch.Tensor:

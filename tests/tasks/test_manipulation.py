@@ -127,8 +127,13 @@ def test_bad_actions_and_kwargs(task):
     with pytest.raises(ValueError, match="NaN"):
         env.step(bad)
     short = dict(good, **{"panda_wristcam-1": np.zeros(5, dtype=np.float32)})
-    with pytest.raises(ValueError, match=r"expected \(8,\)"):
+    with pytest.raises(ValueError, match=r"shape \(5,\); expected one of \[\(8,\), \(1, 8\)\]"):
         env.step(short)
+    inf = {k: np.full_like(v, np.inf) for k, v in good.items()}
+    with pytest.raises(ValueError, match="NaN or inf"):
+        env.step(inf)
+    with pytest.raises(ValueError, match="robot uids"):
+        env.step({"panda_wristcam-0": good["panda_wristcam-0"]})
     with pytest.raises(ValueError, match="dict action"):
         env.step(np.zeros(16, dtype=np.float32))
     env.close()
@@ -140,6 +145,8 @@ def test_bad_actions_and_kwargs(task):
         gym.make(task, camera_size=3)
     with pytest.raises(TypeError, match="not_a_kwarg"):
         gym.make(task, not_a_kwarg=1)
+    with pytest.raises(ValueError, match=r"unsupported robot_uids 'panda'; supported: \('panda_wristcam'"):
+        gym.make(task, robot_uids="panda")
 
 
 @pytest.mark.parametrize("control_mode", ["pd_joint_delta_pos", "pd_joint_pos", "pd_ee_delta_pose"])

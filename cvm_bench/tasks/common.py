@@ -1,0 +1,158 @@
+"""What the task families share: the action-validation hook, the arm base poses, the robot_uids check.
+
+Both families (manipulation: :mod:`cvm_bench.tasks.bimanual`; navigation:
+:mod:`cvm_bench.tasks.room_coverage`) call :func:`check_action` first thing in their
+``_step_action`` override and :func:`check_robot_uids` first thing in ``__init__``.
+See docs/architecture.md for where the task modules sit in the package.
+"""
+
+from __future__ import annotations
+
+from typing import Any
+
+import numpy as np
+import sapien
+import torch
+from gymnasium import spaces
+from transforms3d.euler import euler2quat
+
+__all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_robot_uids"]
+
+# ----------------------------------------------------------------- arm base poses
+ARM_BASE_Y = 0.75
+"""Distance (m) of each Panda's base from the table centre line y = 0 (bimanual scene)."""
+
+
+def arm_base_poses() -> tuple[sapien.Pose, sapien.Pose]:
+    """World poses of the (left, right) arm bases: y = -ARM_BASE_Y facing +y, y = +ARM_BASE_Y facing -y.
+
+    Fresh ``sapien.Pose`` objects on every call (they are mutable), used both when the agents are
+    loaded and when every episode puts the bases back.
+    """
+    return (
+        sapien.Pose([0.0, -ARM_BASE_Y, 0.0], q=euler2quat(0, 0, np.pi / 2)),
+        sapien.Pose([0.0, ARM_BASE_Y, 0.0], q=euler2quat(0, 0, -np.pi / 2)),
+    )
+
+
+# ------------------------------------------------------------------- robot uids
+def _normalise_uids(robot_uids: Any) -> Any:
+    """Lists (e.g. from JSON/TOML env_kwargs) become tuples, the form ManiSkill's _load_agent expects."""
+    if isinstance(robot_uids, list):
+        return tuple(_normalise_uids(u) for u in robot_uids)
+    if isinstance(robot_uids, tuple) and len(robot_uids) == 1:
+        return robot_uids[0]  # BaseEnv unwraps one-element tuples the same way
+    return robot_uids
+
+
+def check_robot_uids(task: str, robot_uids: Any, supported: list) -> Any:
+    """Return ``robot_uids`` normalised (lists -> tuples), or raise a ValueError naming the valid ones.
+
+    ManiSkill only warns about a robot outside ``SUPPORTED_ROBOTS`` and then fails later with an
+    AttributeError deep in scene loading; the tasks' scenes, observations and rewards are written for
+    their robots only, so anything else is refused here, before any scene is built.
+    """
+    uids = _normalise_uids(robot_uids)
+    if uids not in supported:
+        raise ValueError(
+            f"{task}: unsupported robot_uids {robot_uids!r}; supported: {', '.join(repr(s) for s in supported)}"
+        )
+    return uids
+
+
+# --------------------------------------------------------------- action hook
+# ManiSkill's own check, BaseAgent.set_action, cannot serve as the hook: it tests NaN only (inf passes),
+# only on the CPU sim, never the shape (a wrong shape fails inside a controller, or is silently
+# broadcast), and a MultiAgent dict with a missing key ends in a KeyError. Discrete actions (the rover)
+# are not checked at all. So both families call check_action from their _step_action override, the one
+# place every action passes (env.step and every wrapper) before ManiSkill converts it.
+
+
+def _as_tensor(value: Any) -> torch.Tensor:
+    if isinstance(value, torch.Tensor):
+        return value
+    return torch.as_tensor(np.asarray(value))
+
+
+def _check_leaf(name: str, value: Any, space: spaces.Space, num_envs: int) -> None:
+    try:
+        a = _as_tensor(value)
+    except (TypeError, ValueError) as e:
+        raise ValueError(f"{name}: cannot read {value!r} as an array ({e}); expected {_describe(space)}") from None
+    if isinstance(space, spaces.Discrete):
+        shapes = {(), (num_envs,)}
+    elif isinstance(space, spaces.Box):
+        shapes = {tuple(space.shape), (num_envs, *space.shape)}
+    else:
+        raise ValueError(f"{name}: unsupported action space {space}")
+    if tuple(a.shape) not in shapes:
+        raise ValueError(
+            f"{name} has shape {tuple(a.shape)}; expected one of {sorted(shapes, key=len)} for {_describe(space)} "
+            f"with num_envs={num_envs}"
+        )
+    # Values are checked on the host only: on a CUDA tensor the check would cost a device sync per step
+    # (ManiSkill's own NaN check is CPU-sim only for the same reason).
+    if a.device.type != "cpu" or a.numel() == 0:
+        return
+    if isinstance(space, spaces.Discrete):
+        lo, hi = int(space.start), int(space.start + space.n)
+        bad = (a < lo) | (a >= hi)
+        if a.is_floating_point():
+            bad = bad | ~torch.isfinite(a) | (a != a.round())
+        if bool(bad.any()):
+            raise ValueError(f"{name} = {value!r}: not an integer in range({lo}, {hi}) ({_describe(space)})")
+    elif a.is_floating_point() and not bool(torch.isfinite(a).all()):
+        raise ValueError(f"{name} contains NaN or inf: {value!r}; expected finite values for {_describe(space)}")
+
+
+def _describe(space: spaces.Space) -> str:
+    if isinstance(space, spaces.Box):
+        return f"Box(shape={tuple(space.shape)}, low={float(np.min(space.low)):g}, high={float(np.max(space.high)):g})"
+    return str(space)
+
+
+def check_action(env: Any, action: Any) -> None:
+    """Raise a ValueError for an action the env cannot take; return None otherwise.
+
+    ``env`` is the ManiSkill ``BaseEnv`` (its ``_orig_single_action_space`` and ``num_envs`` define
+    what is valid). Valid: ``None`` (no control); for a Box space, shape ``S`` or ``(num_envs, *S)``,
+    finite (out-of-bounds values are clipped by ManiSkill, as documented for ``BaseEnv.step``); for a
+    Discrete space, shape ``()`` or ``(num_envs,)``, integer values in range; for a Dict space (one
+    entry per robot), a dict with exactly its keys, each entry valid. ``{"control_mode": m, "action": a}``
+    (ManiSkill's mode switch) checks ``a`` against the current space when ``m`` is the current mode, and
+    only for finite values otherwise. Numpy arrays, CPU/CUDA tensors and Python numbers are accepted;
+    values are only checked for host (CPU) data.
+    """
+    if action is None:
+        return
+    task = type(env).__name__
+    space = env._orig_single_action_space
+    num_envs = int(env.num_envs)
+    if isinstance(action, dict) and "control_mode" in action and "action" in action:
+        if action["control_mode"] != env.control_mode:
+            _check_finite(f"{task} action", action["action"])
+            return
+        action = action["action"]
+    if isinstance(space, spaces.Dict):
+        if not isinstance(action, dict):
+            raise ValueError(
+                f"{task} takes a dict action {{robot uid: array}} with entries "
+                f"{ {k: _describe(s) for k, s in space.items()} }, got {type(action).__name__}; wrap the env "
+                "in mani_skill.utils.wrappers.FlattenActionSpaceWrapper to pass one flat array"
+            )
+        if set(action) != set(space.keys()):
+            raise ValueError(f"{task} action keys {sorted(action)} != robot uids {sorted(space.keys())}")
+        for uid, sub in space.items():
+            _check_leaf(f"{task} action for {uid!r}", action[uid], sub, num_envs)
+        return
+    if isinstance(action, dict):
+        raise ValueError(f"{task} takes an array action for {_describe(space)}, got a dict with keys {sorted(action)}")
+    _check_leaf(f"{task} action", action, space, num_envs)
+
+
+def _check_finite(name: str, value: Any) -> None:
+    leaves = value.values() if isinstance(value, dict) else [value]
+    for leaf in leaves:
+        a = _as_tensor(leaf)
+        if a.device.type == "cpu" and a.is_floating_point() and not bool(torch.isfinite(a).all()):
+            raise ValueError(f"{name} contains NaN or inf: {value!r}")
