@@ -1,0 +1,332 @@
+"""Offline demonstration datasets: roll out a task's scripted solver, store ManiSkill trajectories.
+
+``collect(task, ...)`` plays the solver of ``task`` (``cvm_bench.tasks.solutions``) for
+``episodes`` seeded episodes and writes, in ``out_dir``::
+
+    trajectories.h5     ManiSkill trajectory layout: traj_<i>/{obs/<key>, actions, rewards,
+                        terminated, truncated, success}; obs holds T+1 rows (the reset
+                        observation first), the others T rows
+    trajectories.json   {"env_info": {"env_id", "env_kwargs", "max_episode_steps"},
+                        "episodes": [{"episode_id", "episode_seed", "reset_kwargs",
+                        "control_mode", "elapsed_steps", "success", ...}]}
+    card.json           the dataset card: task, solver, seeds, noise, success rate, size (MB)
+    shards/ep_<i>.npz   one file per finished episode: what makes collection resumable
+
+Observation keys follow the trainers' ``VecEnv`` (``state`` float32, ``rgb``/``depth``
+from ManiSkill's ``FlattenRGBDObservationWrapper``), so a policy trained on the dataset
+runs unchanged in the evaluation envs. Discrete actions are stored as (T, 1) int64, so
+ManiSkill's ``ManiSkillTrajectoryDataset`` (which ``vstack``s actions) reads them too.
+
+Episode i is reset with seed ``seed + i``; action noise is drawn from a generator seeded
+by (seed, i), so a resumed collection writes the same bytes as an uninterrupted one.
+Every file goes through :mod:`cvm_bench.io` (atomic writes).
+"""
+
+from __future__ import annotations
+
+import io
+import json
+import os
+import sys
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from cvm_bench.io import atomic_write_bytes, atomic_write_json
+
+FORMAT = "cvm-bench-offline-dataset"
+VERSION = 1
+H5_NAME, JSON_NAME, CARD_NAME = "trajectories.h5", "trajectories.json", "card.json"
+OBS_MODES = ("state", "rgb", "depth", "rgbd")
+
+# The paper's dataset sizes (Tables 6 and 7): teleoperated trajectories per navigation tier,
+# expert demonstrations per manipulation task.
+DEFAULT_EPISODES: dict[str, int] = {
+    "CVM-RoomCoverage-Easy-v1": 150,
+    "CVM-RoomCoverage-Medium-v1": 170,
+    "CVM-RoomCoverage-Hard-v1": 200,
+    "CVM-Grasp-v1": 100,
+    "CVM-Handover-v1": 150,
+    "CVM-TargetedHandover-v1": 200,
+}
+
+
+def default_episodes(task: str) -> int:
+    """The paper's count for ``task`` (Tables 6/7), 100 for a task the paper does not list."""
+    return DEFAULT_EPISODES.get(task, 100)
+
+
+def datasets_root() -> Path:
+    """``$CVM_BENCH_CACHE/datasets`` (``~/.cache/cvm_bench/datasets`` when unset)."""
+    from cvm_bench.tasks.objects import cache_dir
+
+    return cache_dir() / "datasets"
+
+
+def default_dataset_dir(task: str, obs_mode: str = "state", action_noise: float = 0.0, seed: int = 0,
+                        env_kwargs: dict | None = None) -> Path:
+    """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs)."""
+    name = f"{task}__{obs_mode}__noise{action_noise:g}__seed{seed}"
+    if env_kwargs:
+        import hashlib
+
+        name += "__" + hashlib.sha256(json.dumps(env_kwargs, sort_keys=True).encode()).hexdigest()[:8]
+    return datasets_root() / name
+
+
+def _check_inputs(task: str, episodes: Any, obs_mode: str, action_noise: Any, seed: Any) -> None:
+    import gymnasium as gym
+
+    import cvm_bench  # noqa: F401  (registers the task ids)
+    from cvm_bench.tasks import TASK_IDS
+
+    if task not in gym.registry:
+        raise ValueError(f"unknown task {task!r}; cvm-bench tasks: {', '.join(TASK_IDS)}")
+    from cvm_bench.tasks.solutions import get_solver
+
+    get_solver(task)  # ValueError "no solver for task ..." listing the tasks that have one
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    if obs_mode not in OBS_MODES:
+        raise ValueError(f"obs_mode={obs_mode!r}; valid values: {', '.join(OBS_MODES)}")
+    if isinstance(action_noise, bool) or not isinstance(action_noise, (int, float)) or not 0.0 <= action_noise <= 1.0:
+        raise ValueError(f"action_noise must be a number in [0, 1], got {action_noise!r}")
+    if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
+        raise ValueError(f"seed must be an int >= 0, got {seed!r}")
+
+
+def _check_writable(out: Path) -> None:
+    try:
+        out.mkdir(parents=True, exist_ok=True)
+    except OSError as e:
+        raise ValueError(f"dataset directory {str(out)!r} cannot be created: {e.strerror or e}") from None
+    if not out.is_dir() or not os.access(out, os.W_OK | os.X_OK):
+        raise ValueError(f"dataset directory {str(out)!r} is not a writable directory")
+
+
+def _np(x) -> np.ndarray:
+    """A (1, ...) batched env value (torch or numpy) -> the env-0 row as numpy."""
+    if hasattr(x, "detach"):
+        x = x.detach().cpu().numpy()
+    x = np.asarray(x)
+    return x[0] if x.ndim > 0 else x
+
+
+class _Recorder:
+    """gym.Wrapper-like proxy that records what the solver does; optionally perturbs its actions.
+
+    Noise (``level`` in [0, 1]): continuous actions get Gaussian noise of std ``level`` x half
+    the Box range, clipped to the Box; a discrete action is replaced by a uniform one with
+    probability ``level``. The executed (noisy) action is what is recorded.
+    """
+
+    def __init__(self, env, level: float, rng: np.random.Generator):
+        import gymnasium as gym
+
+        self.env, self.level, self.rng = env, float(level), rng
+        space = env.unwrapped.single_action_space if not hasattr(env, "single_action_space") else env.single_action_space
+        space = getattr(env, "single_action_space", None) or space
+        self.discrete = isinstance(space, gym.spaces.Discrete)
+        self.space = space
+        self.obs: list[dict] = []
+        self.actions, self.rewards, self.term, self.trunc, self.success, self.coverage = [], [], [], [], [], []
+
+    def __getattr__(self, name):  # everything else (unwrapped, action_space, ...) is the env's
+        return getattr(self.env, name)
+
+    def _record_obs(self, obs) -> None:
+        obs = obs if isinstance(obs, dict) else {"state": obs}
+        self.obs.append({k: _np(v) for k, v in obs.items()})
+
+    def reset(self, *args, **kwargs):
+        obs, info = self.env.reset(*args, **kwargs)
+        self.obs.clear()
+        for lst in (self.actions, self.rewards, self.term, self.trunc, self.success, self.coverage):
+            lst.clear()
+        self._record_obs(obs)
+        return obs, info
+
+    def step(self, action):
+        a = np.asarray(action.detach().cpu().numpy() if hasattr(action, "detach") else action)
+        if self.discrete:
+            a = a.reshape(-1)[:1].astype(np.int64)
+            if self.level > 0 and self.rng.random() < self.level:
+                a = np.array([self.rng.integers(self.space.n)], dtype=np.int64)
+            recorded = a.copy()
+        else:
+            shape = a.shape
+            flat = a.reshape(-1).astype(np.float32)
+            if self.level > 0:
+                low, high = self.space.low.reshape(-1), self.space.high.reshape(-1)
+                half = np.where(np.isfinite(high - low), (high - low) / 2, 1.0)
+                flat = np.clip(flat + self.rng.normal(0.0, 1.0, flat.shape) * self.level * half, low, high)
+                flat = flat.astype(np.float32)
+            recorded, a = flat.copy(), flat.reshape(shape)
+        obs, reward, terminated, truncated, info = self.env.step(a)
+        self.actions.append(recorded)
+        self.rewards.append(np.float32(_np(reward)))
+        self.term.append(bool(_np(terminated)))
+        self.trunc.append(bool(_np(truncated)))
+        self.success.append(bool(_np(info["success"])) if "success" in info else False)
+        if "coverage" in info:
+            self.coverage.append(float(_np(info["coverage"])))
+        self._record_obs(obs)
+        return obs, reward, terminated, truncated, info
+
+    def episode(self) -> dict[str, np.ndarray]:
+        """The recorded episode as arrays: obs/<key> (T+1, ...), actions (T, A), rewards, flags (T,)."""
+        out = {f"obs/{k}": np.stack([o[k] for o in self.obs]) for k in self.obs[0]}
+        out["actions"] = np.stack(self.actions)
+        out["rewards"] = np.asarray(self.rewards, dtype=np.float32)
+        out["terminated"] = np.asarray(self.term, dtype=bool)
+        out["truncated"] = np.asarray(self.trunc, dtype=bool)
+        out["success"] = np.asarray(self.success, dtype=bool)
+        if self.coverage:
+            out["coverage"] = np.asarray(self.coverage, dtype=np.float32)
+        if "obs/state" in out:
+            out["obs/state"] = out["obs/state"].astype(np.float32)
+        return out
+
+
+def _write_npz(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
+    buf = io.BytesIO()
+    np.savez_compressed(buf, __meta__=np.frombuffer(json.dumps(meta).encode(), dtype=np.uint8), **arrays)
+    atomic_write_bytes(path, buf.getvalue())
+
+
+def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
+    with np.load(path) as z:
+        arrays = {k: z[k] for k in z.files if k != "__meta__"}
+        meta = json.loads(bytes(z["__meta__"]).decode())
+    return arrays, meta
+
+
+def _finished_shards(shards: Path) -> int:
+    """Number of consecutive episode shards 0..k-1 present (the resume point)."""
+    k = 0
+    while (shards / f"ep_{k:06d}.npz").exists():
+        k += 1
+    return k
+
+
+def collect(
+    task: str,
+    episodes: int | None = None,
+    out_dir: str | Path | None = None,
+    seed: int = 0,
+    action_noise: float = 0.0,
+    obs_mode: str = "state",
+    env_kwargs: dict | None = None,
+    progress: bool = True,
+) -> dict:
+    """Roll out the solver of ``task`` for ``episodes`` episodes into ``out_dir``; returns the card.
+
+    episodes: default the paper's count (:data:`DEFAULT_EPISODES`). out_dir: default
+    :func:`default_dataset_dir`. Episode i uses seed ``seed + i``. ``env_kwargs`` are added to
+    the solver's own ``gym.make`` kwargs (e.g. ``max_episode_steps``, ``camera_size``).
+    Re-running with the same arguments continues after the episodes already written (and
+    returns at once when the dataset is complete); other arguments over an existing dataset
+    raise ValueError. Bad input raises ValueError naming the bad value: unknown task, a task
+    without a solver, episodes < 1, an unwritable directory.
+    """
+    episodes = default_episodes(task) if episodes is None else episodes
+    _check_inputs(task, episodes, obs_mode, action_noise, seed)
+    extra = dict(env_kwargs or {})
+    out = Path(out_dir) if out_dir is not None else default_dataset_dir(task, obs_mode, action_noise, seed, extra)
+    _check_writable(out)
+    from cvm_bench.tasks.solutions import get_solver
+
+    solve_episode, solver_kwargs = get_solver(task)
+    make_kwargs = {**solver_kwargs, **extra, "obs_mode": obs_mode, "sim_backend": "cpu"}
+    params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
+              "obs_mode": obs_mode, "env_kwargs": make_kwargs, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
+    manifest = out / "collect.json"
+    if manifest.exists():
+        old = json.loads(manifest.read_text())
+        diff = sorted(k for k in params if old.get(k) != params[k])
+        if diff:
+            raise ValueError(f"{out} holds a dataset collected with other settings ({', '.join(diff)} differ); "
+                             f"choose another --out or the same settings")
+    else:
+        atomic_write_json(manifest, params)
+    shards = out / "shards"
+    shards.mkdir(exist_ok=True)
+    done = min(_finished_shards(shards), episodes)
+    if done < episodes:
+        _roll_out(task, solve_episode, make_kwargs, shards, range(done, episodes), seed, action_noise, obs_mode, progress)
+    card_path = out / CARD_NAME
+    if card_path.exists():
+        card = json.loads(card_path.read_text())
+        if card.get("episodes") == episodes and (out / H5_NAME).exists():
+            return card
+    return _assemble(out, params, episodes)
+
+
+def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seed: int, noise: float,
+              obs_mode: str, progress: bool) -> None:
+    os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+    import gymnasium as gym
+    from tqdm import tqdm
+
+    from cvm_bench.agents.envs import _wrap_maniskill
+
+    env = _wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
+    try:
+        bar = tqdm(ids, total=ids.stop, initial=ids.start, desc=f"collect {task}", unit="ep", file=sys.stderr,
+                   disable=not progress, dynamic_ncols=True)
+        for i in bar:
+            rng = np.random.default_rng([seed, i, 7919])
+            rec = _Recorder(env, noise, rng)
+            result = solve_episode(rec, seed + i)
+            arrays = rec.episode()
+            meta = {"episode_id": i, "episode_seed": seed + i,
+                    "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()}}
+            _write_npz(shards / f"ep_{i:06d}.npz", arrays, meta)
+    finally:
+        env.close()
+
+
+def _assemble(out: Path, params: dict, episodes: int) -> dict:
+    """Merge shards 0..episodes-1 into trajectories.h5/.json and write the card."""
+    import h5py
+
+    entries, successes, steps, coverages = [], [], 0, []
+    buf = io.BytesIO()
+    with h5py.File(buf, "w") as f:
+        for i in range(episodes):
+            arrays, meta = _read_npz(out / "shards" / f"ep_{i:06d}.npz")
+            g = f.create_group(f"traj_{i}")
+            for k, v in arrays.items():
+                if k == "actions" and v.ndim == 1:
+                    v = v[:, None]
+                g.create_dataset(k, data=v, compression="gzip" if v.dtype == np.uint8 else None)
+            T = int(arrays["actions"].shape[0])
+            steps += T
+            ok = bool(arrays["success"].any())
+            successes.append(ok)
+            entry = {"episode_id": i, "episode_seed": meta["episode_seed"],
+                     "reset_kwargs": {"seed": meta["episode_seed"]},
+                     "control_mode": params["env_kwargs"].get("control_mode"), "elapsed_steps": T,
+                     "success": ok, "info": {"solver": meta["solver_result"]}}
+            if "coverage" in arrays:
+                entry["coverage"] = float(arrays["coverage"][-1])
+                coverages.append(entry["coverage"])
+            entries.append(entry)
+    from cvm_bench.agents.envs import max_episode_steps_of
+
+    env_info = {"env_id": params["task"], "env_kwargs": params["env_kwargs"],
+                "max_episode_steps": max_episode_steps_of(params["task"], params["env_kwargs"])}
+    atomic_write_bytes(out / H5_NAME, buf.getvalue())
+    atomic_write_json(out / JSON_NAME, {"env_info": env_info, "episodes": entries,
+                                        "source": {k: params[k] for k in ("format", "version", "solver")}})
+    size = sum((out / n).stat().st_size for n in (H5_NAME, JSON_NAME)) / 2**20
+    card = {
+        "format": FORMAT, "version": VERSION, "task": params["task"], "solver": params["solver"],
+        "episodes": episodes, "seeds": [params["seed"], params["seed"] + episodes - 1],
+        "action_noise": params["action_noise"], "obs_mode": params["obs_mode"], "env_kwargs": params["env_kwargs"],
+        "transitions": steps, "success_rate": sum(successes) / episodes,
+        "coverage": (sum(coverages) / len(coverages)) if coverages else None, "size_mb": round(size, 3),
+    }
+    atomic_write_json(out / CARD_NAME, card)
+    return card

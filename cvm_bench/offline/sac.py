@@ -1,0 +1,268 @@
+"""Offline learners: discrete SAC+BC (navigation, paper Table 6) and tanh-Gaussian SAC+BC (Table 7).
+
+Both learn from a fixed dataset (no env interaction) with two Q-functions and Polyak target
+copies; the temperature alpha is tuned automatically towards the tables' target entropy::
+
+    critic:  y = r + gamma (1 - terminated) V'(s'),  loss = sum_i (Q_i(s, a) - y)^2
+             V'(s') = E_{a'~pi}[min_i Q'_i(s', a') - alpha log pi(a'|s')]
+    actor:   E_{a~pi}[alpha log pi(a|s) - min_i Q_i(s, a)] / q_scale  +  lambda_BC * BC(s, a_data)
+    alpha:   -log_alpha * (log pi + target_entropy)
+
+Discrete: expectations are exact sums over the categorical's actions; BC is the
+cross-entropy of the dataset action. Continuous: one reparameterised tanh-Gaussian sample;
+BC is the squared error of the squashed mean action against the dataset action (both in the
+[-1, 1] normalised Box). ``q_scale`` = mean |min Q| of the batch (detached) when
+``q_normalize`` (TD3+BC's normalisation, which makes lambda_BC = 1 meaningful whatever the
+reward scale; the paper states lambda_BC but not the Q scale), else 1.
+``algo="bc"`` trains the same actor on the BC term only: the behaviour-cloning baseline.
+
+Image observations go through ``networks.ObsEncoder`` (the online conv encoder); it is trained
+by the critic loss and the actor reads its detached features (DrQ's convention). State
+vectors are standardised with the dataset's mean and std. All tensors live on one device;
+an update makes no host sync except the optional ``metrics`` read-out.
+"""
+
+from __future__ import annotations
+
+import math
+from dataclasses import asdict, dataclass, fields
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from cvm_bench.agents.networks import ObsEncoder
+from cvm_bench.agents.types import EnvSpec, Obs
+
+ALGOS = ("sac_bc", "bc")
+
+
+@dataclass(frozen=True)
+class SACConfig:
+    """Hyperparameters of the offline learner (defaults: Tables 6/7, which agree except ``hidden``)."""
+
+    algo: str = "sac_bc"
+    """``sac_bc`` (the paper's learner) or ``bc`` (behaviour cloning baseline: the BC term only)."""
+    hidden: tuple[int, ...] = (256, 256, 256)
+    """Hidden layers of the policy and Q MLPs: [256, 256] navigation, [256, 256, 256] manipulation."""
+    batch_size: int = 256
+    actor_lr: float = 3e-4
+    critic_lr: float = 3e-4
+    alpha_lr: float = 3e-4
+    gamma: float = 0.99
+    tau: float = 0.005
+    """Target smoothing coefficient (target update interval 1)."""
+    num_q: int = 2
+    init_alpha: float = 0.2
+    target_entropy: float | None = None
+    """None: the tables' value, 0.98 log|A| (discrete) or -|A| (continuous)."""
+    bc_weight: float = 1.0
+    """lambda_BC."""
+    q_normalize: bool = True
+    """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
+
+    def __post_init__(self) -> None:
+        if self.algo not in ALGOS:
+            raise ValueError(f"SACConfig.algo={self.algo!r}; valid values: {', '.join(ALGOS)}")
+        for name in ("batch_size", "num_q"):
+            if getattr(self, name) < 1:
+                raise ValueError(f"SACConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0 or self.init_alpha <= 0:
+            raise ValueError(f"SACConfig: tau in (0, 1], gamma in [0, 1], init_alpha > 0; got {self}")
+
+    @classmethod
+    def preset(cls, domain: str, **overrides) -> SACConfig:
+        """The table of ``domain`` (``navigation``: Table 6, ``manipulation``: Table 7) + overrides.
+
+        Raises ValueError naming unknown override keys and listing the valid ones.
+        """
+        if domain not in PRESETS:
+            raise ValueError(f"unknown domain {domain!r}; valid values: {', '.join(PRESETS)}")
+        valid = [f.name for f in fields(cls)]
+        unknown = sorted(set(overrides) - set(valid))
+        if unknown:
+            raise ValueError(f"unknown offline setting(s) {unknown}; valid keys: {', '.join(valid)}")
+        if "hidden" in overrides:
+            overrides["hidden"] = tuple(int(h) for h in overrides["hidden"])
+        return cls(**{**PRESETS[domain], **overrides})
+
+    def to_dict(self) -> dict:
+        return asdict(self)
+
+
+PRESETS = {"navigation": dict(hidden=(256, 256)), "manipulation": dict(hidden=(256, 256, 256))}
+
+
+def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
+    layers: list[nn.Module] = []
+    for h in hidden:
+        layers += [nn.Linear(in_dim, h), nn.ReLU()]
+        in_dim = h
+    layers.append(nn.Linear(in_dim, out_dim))
+    return nn.Sequential(*layers)
+
+
+class SACBC(nn.Module):
+    """Actor, twin critics (+ targets), encoder and temperature of one offline learner.
+
+    spec: the dataset's EnvSpec (obs shapes, action shape / num_actions). action_low/high:
+    (A,) Box bounds (continuous). state_mean/std: (D,) dataset statistics of ``state``.
+    """
+
+    def __init__(self, spec: EnvSpec, cfg: SACConfig, action_low=None, action_high=None,
+                 state_mean: torch.Tensor | None = None, state_std: torch.Tensor | None = None):
+        super().__init__()
+        self.spec, self.cfg = spec, cfg
+        self.discrete = spec.num_actions is not None
+        A = spec.num_actions if self.discrete else spec.action_dim
+        self.encoder = ObsEncoder(spec)
+        F_in = self.encoder.out_dim
+        self.actor = _mlp(F_in, cfg.hidden, A if self.discrete else 2 * A)
+        q_in = F_in if self.discrete else F_in + A
+        q_out = A if self.discrete else 1
+        self.critics = nn.ModuleList(_mlp(q_in, cfg.hidden, q_out) for _ in range(cfg.num_q))
+        self.target_critics = nn.ModuleList(_mlp(q_in, cfg.hidden, q_out) for _ in range(cfg.num_q))
+        self.target_critics.load_state_dict(self.critics.state_dict())
+        self.target_encoder = ObsEncoder(spec)
+        self.target_encoder.load_state_dict(self.encoder.state_dict())
+        for p in (*self.target_critics.parameters(), *self.target_encoder.parameters()):
+            p.requires_grad_(False)
+        self.log_alpha = nn.Parameter(torch.tensor(math.log(cfg.init_alpha)))
+        self.target_entropy = cfg.target_entropy if cfg.target_entropy is not None else (
+            0.98 * math.log(A) if self.discrete else -float(A))
+        D = spec.obs_shapes["state"][0] if "state" in spec.obs_shapes else 0
+        self.register_buffer("state_mean", torch.zeros(D) if state_mean is None else state_mean.float().clone())
+        self.register_buffer("state_std", torch.ones(D) if state_std is None else state_std.float().clamp_min(1e-3).clone())
+        if not self.discrete:
+            low = torch.as_tensor(action_low, dtype=torch.float32).reshape(-1)
+            high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
+            self.register_buffer("act_center", (high + low) / 2)
+            self.register_buffer("act_half", ((high - low) / 2).clamp_min(1e-6))
+        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)
+        self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
+
+    # ------------------------------------------------------------------ networks
+    def _norm(self, obs: Obs) -> Obs:
+        if "state" not in obs:
+            return obs
+        return {**obs, "state": (obs["state"].float() - self.state_mean) / self.state_std}
+
+    def features(self, obs: Obs, target: bool = False) -> torch.Tensor:
+        """(B, F) encoder features of a (B, ...) observation dict."""
+        return (self.target_encoder if target else self.encoder)(self._norm(obs))
+
+    def _q(self, critics, feat: torch.Tensor, a_norm: torch.Tensor | None) -> torch.Tensor:
+        """(num_q, B, A) for discrete, (num_q, B) for continuous (a_norm in [-1, 1])."""
+        x = feat if self.discrete else torch.cat([feat, a_norm], dim=-1)
+        q = torch.stack([c(x) for c in critics])
+        return q if self.discrete else q.squeeze(-1)
+
+    def _policy(self, feat: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False):
+        """Discrete: (probs, log_probs) (B, A). Continuous: (a_norm (B, A) in (-1, 1), log_prob (B,), mean_norm)."""
+        out = self.actor(feat)
+        if self.discrete:
+            logp = F.log_softmax(out, dim=-1)
+            return logp.exp(), logp
+        mean, log_std = out.chunk(2, dim=-1)
+        log_std = log_std.clamp(-5.0, 2.0)
+        std = log_std.exp()
+        eps = torch.zeros_like(mean) if deterministic else torch.randn(mean.shape, device=mean.device, generator=generator)
+        u = mean + std * eps
+        a = torch.tanh(u)
+        # log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter in a numerically stable form
+        logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
+        logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
+        return a, logp, torch.tanh(mean)
+
+    def to_norm(self, action: torch.Tensor) -> torch.Tensor:
+        return ((action.float() - self.act_center) / self.act_half).clamp(-1.0, 1.0)
+
+    @torch.no_grad()
+    def act(self, obs: Obs, deterministic: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
+        """Env actions for a (B, ...) obs dict: (B,) int64 (discrete) or (B, A) in the Box bounds."""
+        feat = self.features(obs)
+        if self.discrete:
+            probs, _ = self._policy(feat)
+            if deterministic:
+                return probs.argmax(-1)
+            return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+        a, _, mean = self._policy(feat, generator, deterministic)
+        return self.act_center + self.act_half * (mean if deterministic else a)
+
+    # ------------------------------------------------------------------ update
+    def update(self, batch: dict[str, torch.Tensor | Obs], generator: torch.Generator) -> dict[str, torch.Tensor]:
+        """One gradient update on a minibatch: obs, next_obs (dicts of (B, ...)), actions, rewards (B,),
+        terminated (B,) bool. Returns detached 0-d loss tensors (no host sync)."""
+        cfg = self.cfg
+        obs, next_obs, act = batch["obs"], batch["next_obs"], batch["actions"]
+        alpha = self.log_alpha.exp().detach()
+        out: dict[str, torch.Tensor] = {}
+        feat = self.features(obs)
+        if cfg.algo == "sac_bc":
+            with torch.no_grad():
+                nfeat_pi = self.features(next_obs)
+                nfeat_t = self.features(next_obs, target=True)
+                if self.discrete:
+                    nprobs, nlogp = self._policy(nfeat_pi)
+                    qn = self._q(self.target_critics, nfeat_t, None).min(0).values
+                    vn = (nprobs * (qn - alpha * nlogp)).sum(-1)
+                else:
+                    na, nlogp, _ = self._policy(nfeat_pi, generator)
+                    vn = self._q(self.target_critics, nfeat_t, na).min(0).values - alpha * nlogp
+                y = batch["rewards"] + cfg.gamma * (~batch["terminated"]).float() * vn
+            if self.discrete:
+                q = self._q(self.critics, feat, None).gather(-1, act.long().reshape(1, -1, 1).expand(cfg.num_q, -1, 1)).squeeze(-1)
+            else:
+                q = self._q(self.critics, feat, self.to_norm(act))
+            critic_loss = (q - y.unsqueeze(0)).pow(2).mean(1).sum()
+            self.critic_opt.zero_grad(set_to_none=True)
+            critic_loss.backward()
+            self.critic_opt.step()
+            out["offline/critic_loss"] = critic_loss.detach()
+            out["offline/q_mean"] = q.detach().mean()
+        afeat = feat.detach()
+        if self.discrete:
+            probs, logp = self._policy(afeat)
+            bc = F.nll_loss(logp, act.long().reshape(-1))
+            entropy = -(probs * logp).sum(-1)
+        else:
+            a, logp, mean = self._policy(afeat, generator)
+            bc = (mean - self.to_norm(act)).pow(2).sum(-1).mean()
+            entropy = -logp
+        actor_loss = cfg.bc_weight * bc
+        if cfg.algo == "sac_bc":
+            if self.discrete:
+                qpi = self._q(self.critics, afeat, None).min(0).values
+                pi_term = (probs * (alpha * logp - qpi)).sum(-1)
+                qmag = (probs * qpi).sum(-1).abs().mean().detach()
+            else:
+                qpi = self._q(self.critics, afeat, a).min(0).values
+                pi_term = alpha * logp - qpi
+                qmag = qpi.abs().mean().detach()
+            scale = qmag.clamp_min(1e-3) if cfg.q_normalize else torch.ones((), device=afeat.device)
+            actor_loss = actor_loss + pi_term.mean() / scale
+        self.actor_opt.zero_grad(set_to_none=True)
+        actor_loss.backward()
+        self.actor_opt.step()
+        if cfg.algo == "sac_bc":
+            alpha_loss = -(self.log_alpha * (self.target_entropy - entropy.detach())).mean()
+            self.alpha_opt.zero_grad(set_to_none=True)
+            alpha_loss.backward()
+            self.alpha_opt.step()
+            with torch.no_grad():  # target update interval 1
+                for src, dst in ((self.critics, self.target_critics), (self.encoder, self.target_encoder)):
+                    for p, tp in zip(src.parameters(), dst.parameters()):
+                        tp.lerp_(p, cfg.tau)
+            out["offline/alpha"] = alpha
+        out["offline/actor_loss"] = actor_loss.detach()
+        out["offline/bc_loss"] = bc.detach()
+        out["offline/entropy"] = entropy.detach().mean()
+        return out
+
+    def optim_state(self) -> dict:
+        return {k: getattr(self, k).state_dict() for k in ("actor_opt", "critic_opt", "alpha_opt")}
+
+    def load_optim_state(self, state: dict) -> None:
+        for k, v in state.items():
+            getattr(self, k).load_state_dict(v)
