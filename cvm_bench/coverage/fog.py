@@ -30,9 +30,10 @@ from functools import lru_cache
 import numpy as np
 
 from cvm_bench.coverage.floorplan import CellClass, FloorPlan
-from cvm_bench.coverage.raycast import PlanRaycaster, _like, to_numpy
+from cvm_bench.coverage.arrays import like_input, to_numpy
+from cvm_bench.coverage.raycast import PlanRaycaster, scan_offsets
 
-__all__ = ["BatchedCoverage", "CoverageMap", "grid_frame"]
+__all__ = ["BatchedCoverage", "CoverageMap", "grid_frame", "record_trajectory"]
 
 
 def grid_frame(plan: FloorPlan, cell_size: float) -> tuple[tuple[float, float], tuple[int, int]]:
@@ -157,8 +158,8 @@ class BatchedCoverage:
             h, w = frames[i][1]
             self.classes[i, : p.num_floors, :h, :w] = p.cell_classes(self.cell_size, frames[i][0], (h, w))
         self.floor_mask = self.classes == CellClass.FLOOR
-        # cells a sensor can reveal: floor (counted by coverage) and stairwells (drawn only)
-        self._seeable = self.floor_mask | (self.classes == CellClass.RAMP)
+        # (N, F, H, W) bool cells a sensor can reveal: floor (counted by coverage) and stairwells (drawn only)
+        self.seeable = self.floor_mask | (self.classes == CellClass.RAMP)
         # (N, F, H, W) uint8 what revealing a cell would add: 2 unseen floor, 1 unseen stairwell, 0 nothing
         self._fresh = self._fresh_state()
         self._fresh_flat = self._fresh.reshape(-1)
@@ -172,7 +173,7 @@ class BatchedCoverage:
         self._env_base = np.arange(n, dtype=np.int64) * self._strides[0]  # (N,) flat index of each env's map
 
     def _fresh_state(self, env_idx=slice(None)) -> np.ndarray:
-        return np.where(self.floor_mask[env_idx], np.uint8(2), self._seeable[env_idx].astype(np.uint8))
+        return np.where(self.floor_mask[env_idx], np.uint8(2), self.seeable[env_idx].astype(np.uint8))
 
     @property
     def unseen(self) -> np.ndarray:
@@ -182,17 +183,34 @@ class BatchedCoverage:
     @property
     def revealed(self) -> np.ndarray:
         """(N, F, H, W) bool, True where a floor or stairwell cell has been seen (a new array)."""
-        return self._seeable & (self._fresh == 0)
+        return self.seeable & (self._fresh == 0)
 
     def revealed_env(self, i: int) -> np.ndarray:
         """(F_i, H_i, W_i) bool revealed floor/stairwell cells of env i (cheaper than ``revealed[i]``)."""
         f, (h, w) = int(self.num_floors[i]), self.shapes[i]
-        return self._seeable[i, :f, :h, :w] & (self._fresh[i, :f, :h, :w] == 0)
+        return self.seeable[i, :f, :h, :w] & (self._fresh[i, :f, :h, :w] == 0)
 
     def unseen_floor_env(self, i: int) -> np.ndarray:
         """(F_i, H_i, W_i) bool floor cells of env i not revealed yet (the frontier targets of an explorer)."""
         f, (h, w) = int(self.num_floors[i]), self.shapes[i]
         return self._fresh[i, :f, :h, :w] == 2
+
+    def fog_state(self, i: int) -> np.ndarray:
+        """(F_i, H_i, W_i) uint8 copy of env i's fog: 2 unseen floor, 1 unseen stairwell, 0 seen or
+        not seeable (walls, outside)."""
+        f, (h, w) = int(self.num_floors[i]), self.shapes[i]
+        return self._fresh[i, :f, :h, :w].copy()
+
+    def load_fog_state(self, i: int, state: np.ndarray) -> None:
+        """Set env i's fog to ``state`` (from :meth:`fog_state` of a map on the same plan and cell size)."""
+        f, (h, w) = int(self.num_floors[i]), self.shapes[i]
+        state = np.asarray(state, dtype=np.uint8)
+        if state.shape != (f, h, w):
+            raise ValueError(f"fog state of env {i} must have shape {(f, h, w)}, got {state.shape}")
+        if np.any(state > self._fresh_state(i)[:f, :h, :w]):
+            raise ValueError(f"fog state of env {i} marks cells unseen that its plan cannot show")
+        self._fresh[i, :f, :h, :w] = state
+        self.revealed_cells[i] = (self.floor_mask[i] & (self._fresh[i] == 0)).sum(axis=(1, 2))
 
     def set_plans(self, plans: Sequence[FloorPlan], env_idx=None) -> None:
         """Give envs ``env_idx`` (default: all; then len(plans) == N) new plans; their maps are cleared,
@@ -242,7 +260,7 @@ class BatchedCoverage:
         n = self.num_envs
         fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
         env, flat = self._visible(None, x, y, yaw, fl, fov_deg, max_range)
-        return _like(self._mark(env, flat, fl), x)  # a pose sees each cell at most once
+        return like_input(self._mark(env, flat, fl), x)  # a pose sees each cell at most once
 
     def reveal_and_scan(self, x, y, yaw, floor=None, num_rays: int = 32, scan_fov_deg: float = 360.0,
                         scan_max_range: float | None = None):
@@ -251,8 +269,6 @@ class BatchedCoverage:
         Returns (new_area (N,) float32 m^2, scan (N, num_rays) float32 metres clipped to
         scan_max_range, default the coverage max_range); torch tensors on x's device if x is one.
         """
-        from cvm_bench.coverage.raycast import scan_offsets
-
         rng = self.max_range if scan_max_range is None else float(scan_max_range)
         if num_rays < 1 or not 0 < scan_fov_deg <= 360 or rng <= 0:
             raise ValueError(f"scan needs num_rays >= 1, 0 < scan_fov_deg <= 360, scan_max_range > 0; got "
@@ -262,7 +278,7 @@ class BatchedCoverage:
         env, flat, scan = self._visible(None, x, y, yaw, fl, None, None,
                                         scan_offsets=scan_offsets(num_rays, scan_fov_deg))
         new_area = self._mark(env, flat, fl)
-        return _like(new_area, x), _like(np.minimum(scan, rng).astype(np.float32), x)
+        return like_input(new_area, x), like_input(np.minimum(scan, rng).astype(np.float32), x)
 
     def _mark(self, env: np.ndarray, flat: np.ndarray, fl: np.ndarray) -> np.ndarray:
         """Reveal cells ``flat`` seen by env ``env`` (distinct per env) -> (N,) float32 new floor m^2."""
@@ -435,9 +451,7 @@ class BatchedCoverage:
         """A :class:`CoverageMap` view of env i (copies its current map)."""
         m = CoverageMap(self.plans[i], cell_size=self.cell_size, fov_deg=self.fov_deg, max_range=self.max_range,
                         sensor_height=self.raycaster.sensor_height)
-        f, (h, w) = self.num_floors[i], self.shapes[i]
-        m.batch._fresh[0, :f, :h, :w] = self._fresh[i, :f, :h, :w]
-        m.batch.revealed_cells[0] = self.revealed_cells[i]
+        m.batch.load_fog_state(0, self.fog_state(i))
         return m
 
 
@@ -479,8 +493,7 @@ class CoverageMap:
     @property
     def revealed(self) -> np.ndarray:
         """(F, H, W) bool, True where a cell has been seen (any class)."""
-        f, (h, w) = self.plan.num_floors, self.shape
-        return self.batch._seeable[0, :f, :h, :w] & (self.batch._fresh[0, :f, :h, :w] == 0)
+        return self.batch.revealed_env(0)
 
     @property
     def fraction(self) -> float:
@@ -512,16 +525,44 @@ class CoverageMap:
         return (np.floor((np.asarray(y) - self.origin[1]) / cs).astype(np.int64),
                 np.floor((np.asarray(x) - self.origin[0]) / cs).astype(np.int64))
 
-    def image(self, **kwargs) -> np.ndarray:
-        """uint8 (H', W', 3) RGB image of the map, floors side by side (see render.map_image)."""
-        from cvm_bench.coverage import render
+    def reveal_path(self, trajectory) -> float:
+        """Reveal from every pose of ``trajectory`` ((T, 4) rows [x, y, yaw, floor]) with the map's
+        sensor defaults; returns the newly revealed floor area in m^2."""
+        t = np.asarray(trajectory, dtype=np.float64).reshape(-1, 4)
+        if not len(t):
+            return 0.0
+        area = self.batch.reveal_poses(np.zeros(len(t), np.int64), t[:, 0], t[:, 1], t[:, 2], t[:, 3].astype(np.int64))
+        return float(area[0])
 
-        return render.map_image(self, **kwargs)
+    @classmethod
+    def from_record(cls, record: dict, steps: int | None = None) -> CoverageMap:
+        """The map of an episode record (the room-coverage env's: plan, trajectory, cell_size, fov_deg,
+        max_range), rebuilt by revealing the first ``steps`` poses (None: all) of its trajectory."""
+        plan = FloorPlan.from_dict(_record_field(record, "plan"))
+        cov = cls(plan, cell_size=float(record.get("cell_size", 0.05)), fov_deg=float(record.get("fov_deg", 90.0)),
+                  max_range=float(record.get("max_range", 5.0)))
+        traj = record_trajectory(record)
+        cov.reveal_path(traj if steps is None else traj[:steps])
+        return cov
 
-    def save_png(self, path, **kwargs) -> None:
-        from cvm_bench.coverage import render
 
-        render.save_png(self.image(**kwargs), path)
+def record_trajectory(record: dict) -> np.ndarray:
+    """(T, 4) float64 [x, y, yaw, floor] poses of an episode record's trajectory (T may be 0)."""
+    traj = _record_field(record, "trajectory")
+    try:
+        t = np.asarray(traj if len(traj) else np.zeros((0, 4)), dtype=np.float64).reshape(-1, 4)
+    except (TypeError, ValueError):
+        raise ValueError("episode record's trajectory must be a list of [x, y, yaw, floor] rows") from None
+    if not np.isfinite(t).all():
+        raise ValueError("episode record's trajectory holds a non-finite pose")
+    return t
+
+
+def _record_field(record, key: str):
+    if not isinstance(record, dict) or key not in record:
+        have = sorted(record) if isinstance(record, dict) else type(record).__name__
+        raise ValueError(f"episode record lacks {key!r}; it has {have}")
+    return record[key]
 
 
 def _check_sensor(fov_deg: float, max_range: float) -> None:

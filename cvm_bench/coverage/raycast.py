@@ -22,27 +22,12 @@ from collections.abc import Sequence
 
 import numpy as np
 
+from cvm_bench.coverage.arrays import like_input, to_numpy
 from cvm_bench.coverage.floorplan import FloorPlan
 
-__all__ = ["ENV_Z_SPACING", "PlanRaycaster", "box_triangles", "plan_triangles", "scan_offsets", "to_numpy"]
+__all__ = ["ENV_Z_SPACING", "PlanRaycaster", "box_triangles", "plan_triangles", "scan_offsets"]
 
 ENV_Z_SPACING = 100.0  # metres between the copies of env i and i + 1 in the shared scene
-
-
-def to_numpy(a, dtype=None) -> np.ndarray:
-    """numpy view/copy of an array-like or torch tensor (a host copy for GPU tensors)."""
-    if hasattr(a, "detach"):
-        a = a.detach().cpu().numpy()
-    return np.asarray(a, dtype=dtype)
-
-
-def _like(out: np.ndarray, ref):
-    """``out`` as a torch tensor on ref's device when ref is a torch tensor, else numpy."""
-    if hasattr(ref, "detach"):
-        import torch
-
-        return torch.from_numpy(np.ascontiguousarray(out)).to(ref.device)
-    return out
 
 
 def box_triangles(boxes: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
@@ -235,7 +220,7 @@ class PlanRaycaster:
         offsets = scan_offsets(num_rays, fov_deg)
         ang = to_numpy(yaw, np.float64).reshape(-1, 1) + offsets[None]
         d = self.horizontal(x, y, floor, ang)
-        return _like(np.minimum(d, max_range).astype(np.float32), x)
+        return like_input(np.minimum(d, max_range).astype(np.float32), x)
 
     # ------------------------------------------------------------------ depth images
     def depth_image(self, x, y, z, yaw, width: int = 64, height: int = 64, hfov_deg: float = 90.0,
@@ -273,7 +258,7 @@ class PlanRaycaster:
         rays[..., 3], rays[..., 4], rays[..., 5] = dx, dy, dz
         t = self.cast(rays, full=True)  # t in units of the unnormalised direction = z-depth
         depth = np.where(t <= max_range, t, 0.0).astype(np.float32)
-        return _like(depth, x)
+        return like_input(depth, x)
 
 
 def scan_offsets(num_rays: int, fov_deg: float) -> np.ndarray:

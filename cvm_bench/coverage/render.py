@@ -1,13 +1,13 @@
-"""Coverage maps as images: integer display classes plus one colour table.
+"""Pictures of coverage maps from arrays: integer display classes plus one colour table.
+
+Everything here takes arrays (cell classes, revealed masks, poses in metres) and returns
+pictures (uint8 RGB images, PNG bytes); it knows nothing of coverage maps, raycasting or
+episode records (rebuilding a map from a record is :meth:`CoverageMap.from_record`; the
+two meet in :mod:`cvm_bench.coverage.pictures`).
 
 Drawing is one indexing operation, ``COLORS[classes]``; each floor is drawn
 top-down with +y up and +x right, floors side by side from floor 0 on the left,
 separated by a thin bar. A map cell becomes ``scale`` x ``scale`` pixels.
-
-Episode records (the room-coverage env's, see the cross-team contracts) are
-replayed: the plan is rebuilt from ``record["plan"]``, every trajectory pose is
-revealed with the record's ``fov_deg``/``max_range``/``cell_size``, and the path,
-start and goal are drawn on top.
 """
 
 from __future__ import annotations
@@ -17,10 +17,11 @@ from pathlib import Path
 
 import numpy as np
 
-from cvm_bench.coverage.floorplan import CellClass, FloorPlan
+from cvm_bench.coverage.floorplan import CellClass
+from cvm_bench.io import atomic_write_bytes
 
-__all__ = ["COLORS", "Display", "display_classes", "episode_frames", "episode_gif", "episode_image",
-           "map_image", "save_png"]
+__all__ = ["COLORS", "Display", "compose", "display_classes", "draw_overlay", "gif_bytes", "map_image", "png_bytes",
+           "save_png"]
 
 
 class Display(IntEnum):
@@ -78,7 +79,7 @@ def _disc_cells(row: float, col: float, radius_cells: float, shape) -> tuple[np.
     return ii[ok], jj[ok]
 
 
-def _draw_overlay(disp: np.ndarray, origin, cell_size: float, trajectory=None, start=None, goal=None,
+def draw_overlay(disp: np.ndarray, origin, cell_size: float, trajectory=None, start=None, goal=None,
                   robot=None, marker_m: float = 0.25) -> np.ndarray:
     """Draw the path (polyline per floor), start, goal and robot markers into display classes (in place).
 
@@ -130,85 +131,51 @@ def compose(disp: np.ndarray, scale: int | None = None) -> np.ndarray:
     return np.ascontiguousarray(img)
 
 
-def map_image(cov, trajectory=None, start=None, goal=None, robot=None, scale: int | None = None) -> np.ndarray:
-    """uint8 (H', W', 3) RGB image of a :class:`~cvm_bench.coverage.fog.CoverageMap`.
+def map_image(classes: np.ndarray, revealed: np.ndarray, origin, cell_size: float, trajectory=None, start=None,
+              goal=None, robot=None, scale: int | None = None) -> np.ndarray:
+    """uint8 (H', W', 3) RGB image of a map.
 
-    trajectory: optional (T, 4) [x, y, yaw, floor] path; start, goal, robot: optional [x, y, floor].
-    scale: pixels per cell (None: enough for a 320 px long side).
+    classes: (F, H, W) :class:`CellClass`; revealed: (F, H, W) bool; origin: (x, y) metres of
+    cell (0, 0)'s corner; cell_size: metres per cell. trajectory: optional (T, 4) [x, y, yaw,
+    floor] path; start, goal, robot: optional [x, y, floor]. scale: pixels per cell (None:
+    enough for a 320 px long side).
     """
-    disp = display_classes(cov.classes, cov.revealed)
-    _draw_overlay(disp, cov.origin, cov.cell_size, trajectory, start, goal, robot)
+    disp = display_classes(classes, revealed)
+    draw_overlay(disp, origin, cell_size, trajectory, start, goal, robot)
     return compose(disp, scale)
+
+
+def _check_rgb(image) -> np.ndarray:
+    img = np.asarray(image)
+    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
+        raise ValueError(f"expected a uint8 (H, W, 3) image, got {img.dtype} {img.shape}")
+    return img
+
+
+def png_bytes(image: np.ndarray) -> bytes:
+    """PNG encoding of a uint8 (H, W, 3) image."""
+    import imageio.v3 as iio
+
+    return iio.imwrite("<bytes>", _check_rgb(image), extension=".png")
+
+
+def gif_bytes(frames: list[np.ndarray], fps: float = 10.0) -> bytes:
+    """Animated GIF of uint8 (H, W, 3) frames (the last one held for at least one second)."""
+    import imageio.v3 as iio
+
+    frames = [_check_rgb(f) for f in frames]
+    if not frames:
+        raise ValueError("gif_bytes needs at least one frame")
+    durations = [1000.0 / fps] * (len(frames) - 1) + [max(1000.0, 1000.0 / fps)]
+    return iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=durations, loop=0)
 
 
 def save_png(image: np.ndarray, path: str | Path) -> Path:
     """Write a uint8 (H, W, 3) image as PNG (atomically: temp file, then rename)."""
-    import imageio.v3 as iio
-
-    img = np.asarray(image)
-    if img.dtype != np.uint8 or img.ndim != 3 or img.shape[2] != 3:
-        raise ValueError(f"save_png expects a uint8 (H, W, 3) image, got {img.dtype} {img.shape}")
+    try:
+        data = png_bytes(image)
+    except ValueError as e:
+        raise ValueError(f"save_png: {e}") from None
     path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.png")
-    iio.imwrite(tmp, img)
-    tmp.replace(path)
-    return path
-
-
-# ---------------------------------------------------------------------- episode records
-def _record_map(record: dict):
-    from cvm_bench.coverage.fog import CoverageMap
-
-    for k in ("plan", "trajectory"):
-        if k not in record:
-            raise ValueError(f"episode record lacks {k!r}; it has {sorted(record)}")
-    plan = FloorPlan.from_dict(record["plan"])
-    cov = CoverageMap(plan, cell_size=float(record.get("cell_size", 0.05)),
-                      fov_deg=float(record.get("fov_deg", 90.0)), max_range=float(record.get("max_range", 5.0)))
-    traj = np.asarray(record["trajectory"], dtype=np.float64).reshape(-1, 4) if record["trajectory"] else \
-        np.zeros((0, 4))
-    return cov, traj
-
-
-def _reveal_traj(cov, traj: np.ndarray) -> None:
-    if len(traj):
-        cov.batch.reveal_poses(np.zeros(len(traj), np.int64), traj[:, 0], traj[:, 1], traj[:, 2],
-                               traj[:, 3].astype(np.int64))
-
-
-def episode_image(record: dict, scale: int | None = None) -> np.ndarray:
-    """uint8 (H, W, 3) RGB final map of an episode record: the reveal replayed along the
-    trajectory, all floors side by side, path, start, goal and final robot position drawn."""
-    cov, traj = _record_map(record)
-    _reveal_traj(cov, traj)
-    robot = [traj[-1, 0], traj[-1, 1], traj[-1, 3]] if len(traj) else None
-    return map_image(cov, traj, record.get("start"), record.get("goal"), robot, scale)
-
-
-def episode_frames(record: dict, num_frames: int = 60, scale: int | None = None) -> list[np.ndarray]:
-    """``num_frames`` uint8 RGB images of the episode at evenly spaced steps (the last one is final)."""
-    cov, traj = _record_map(record)
-    t = len(traj)
-    ends = np.unique(np.linspace(1, max(t, 1), max(1, num_frames)).round().astype(np.int64))
-    frames, done = [], 0
-    for e in ends:
-        e = min(int(e), t)
-        _reveal_traj(cov, traj[done:e])
-        done = e
-        robot = [traj[e - 1, 0], traj[e - 1, 1], traj[e - 1, 3]] if e else None
-        frames.append(map_image(cov, traj[:e], record.get("start"), record.get("goal"), robot, scale))
-    return frames
-
-
-def episode_gif(record: dict, path: str | Path, num_frames: int = 60, fps: float = 10.0,
-                scale: int | None = None) -> Path:
-    """Write the episode's reveal as an animated GIF at ``path`` (last frame held for one second)."""
-    import imageio.v3 as iio
-
-    frames = episode_frames(record, num_frames, scale)
-    durations = [1000.0 / fps] * (len(frames) - 1) + [max(1000.0, 1000.0 / fps)]
-    path = Path(path)
-    tmp = path.with_name(path.name + ".tmp.gif")
-    iio.imwrite(tmp, np.stack(frames), duration=durations, loop=0)
-    tmp.replace(path)
+    atomic_write_bytes(path, data)
     return path

@@ -2,7 +2,7 @@
 
 The records are the room-coverage env's episode records (see the contracts:
 plan, trajectory, start, goal, coverage, ...); drawing is
-``cvm_bench.coverage.render.episode_image`` / ``episode_gif``, which replay the
+``cvm_bench.coverage.pictures.episode_image`` / ``episode_gif``, which replay the
 reveal along the trajectory and draw every floor side by side.
 """
 
@@ -56,7 +56,7 @@ def write_map(record: dict[str, Any], out: str | Path) -> Path:
     """Draw ``record``'s coverage map (uint8 RGB from ``episode_image``) to the PNG ``out``."""
     import imageio.v3 as iio
 
-    from cvm_bench.coverage.render import episode_image
+    from cvm_bench.coverage.pictures import episode_image
 
     img = episode_image(record)
     out = Path(out)
@@ -67,7 +67,7 @@ def write_map(record: dict[str, Any], out: str | Path) -> Path:
 
 def write_gif(record: dict[str, Any], out: str | Path) -> Path:
     """The reveal along the trajectory as an animated GIF at ``out`` (``episode_gif``)."""
-    from cvm_bench.coverage.render import episode_gif
+    from cvm_bench.coverage.pictures import episode_gif
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)

@@ -8,7 +8,8 @@ import numpy as np
 import pytest
 
 from cvm_bench.coverage import CoverageMap, FloorPlan
-from cvm_bench.coverage.render import COLORS, Display, episode_gif, episode_image, save_png
+from cvm_bench.coverage.pictures import coverage_image, episode_gif, episode_image
+from cvm_bench.coverage.render import COLORS, Display, map_image, save_png
 
 
 def colour_count(img, cls):
@@ -17,16 +18,16 @@ def colour_count(img, cls):
 
 def test_image_colours_follow_the_map():
     m = CoverageMap(FloorPlan.single_room(4.0, 4.0))
-    img0 = m.image(scale=1)
+    img0 = map_image(m.classes, m.revealed, m.origin, m.cell_size, scale=1)
     assert img0.dtype == np.uint8 and img0.shape == (*m.shape, 3)
     assert colour_count(img0, Display.FLOOR_SEEN) == 0
     assert colour_count(img0, Display.FLOOR_UNSEEN) == 80 * 80
     m.reveal(2.0, 2.0, 0.0, fov_deg=360.0, max_range=10.0)
-    img1 = m.image(scale=2)
+    img1 = coverage_image(m, scale=2)
     assert img1.shape == (2 * m.shape[0], 2 * m.shape[1], 3)
     assert colour_count(img1, Display.FLOOR_SEEN) == 4 * 80 * 80
     # +y is up: a path along the bottom wall (small y) is drawn in the lower half of the image
-    img2 = m.image(scale=1, trajectory=[[0.5, 0.3, 0.0, 0], [3.5, 0.3, 0.0, 0]])
+    img2 = coverage_image(m, scale=1, trajectory=[[0.5, 0.3, 0.0, 0], [3.5, 0.3, 0.0, 0]])
     rows = np.nonzero(np.all(img2 == COLORS[Display.PATH], axis=-1))[0]
     assert rows.size >= 55 and rows.min() > img2.shape[0] * 0.8
 
@@ -78,3 +79,22 @@ def test_episode_gif_has_growing_coverage(tmp_path):
     assert seen == sorted(seen) and seen[-1] > seen[0]
     with pytest.raises(ValueError, match="lacks 'plan'"):
         episode_image({"trajectory": []})
+
+
+def test_from_record_rebuilds_the_map_of_the_replayed_trajectory():
+    plan = FloorPlan.generate("1F6R-easy", 2)
+    rec = record_for(plan)
+    m = CoverageMap(plan)
+    for x, y, yaw, f in rec["trajectory"][:10]:
+        m.reveal(x, y, yaw, floor=int(f))
+    part = CoverageMap.from_record(rec, steps=10)
+    assert np.array_equal(part.revealed, m.revealed) and part.fraction == pytest.approx(m.fraction)
+    full = CoverageMap.from_record(rec)
+    assert full.fraction > part.fraction
+    # a map copied out of a batch through the public fog state equals the original
+    from cvm_bench.coverage import BatchedCoverage
+    b = BatchedCoverage([FloorPlan.single_room(3.0, 3.0), plan])
+    b.load_fog_state(1, full.batch.fog_state(0))
+    assert np.array_equal(b.env_map(1).revealed, full.revealed) and b.fraction[1] == pytest.approx(full.fraction)
+    with pytest.raises(ValueError, match="non-finite"):
+        CoverageMap.from_record({**rec, "trajectory": [[float("nan"), 0.0, 0.0, 0]]})
