@@ -1,5 +1,5 @@
 import sys
 
-from cvm_bench.cli import main
+from cvm_bench.commands import main
 
 sys.exit(main())

@@ -67,7 +67,7 @@ def test_doctor_without_vulkan_says_what_is_missing_and_how_to_fix():
 
 
 def test_parse_vulkaninfo_names_the_missing_feature():
-    from cvm_bench.doctor import parse_vulkaninfo
+    from cvm_bench.commands.doctor import parse_vulkaninfo
 
     text = """Devices:
 GPU0:
@@ -89,3 +89,50 @@ GPU1:
     assert devs[0]["missing_for_sapien"] == ["descriptorBindingPartiallyBound"]
     assert devs[0]["driver"] == "Mesa 22.3.6"
     assert devs[1]["missing_for_sapien"] == ["VK_EXT_extended_dynamic_state"]
+
+
+HEAVY = ("torch", "sapien", "mani_skill")
+
+
+def _imports_after(code: str) -> list[str]:
+    """Heavy modules a fresh interpreter has imported after running ``code``."""
+    probe = f"{code}\nimport sys, json\nprint(json.dumps([m for m in {HEAVY!r} if m in sys.modules]))"
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=120)
+    assert out.returncode == 0, out.stderr
+    return json.loads(out.stdout.strip().splitlines()[-1])
+
+
+def test_coverage_and_package_import_no_simulator():
+    assert _imports_after("import cvm_bench.coverage") == []
+    assert _imports_after("import cvm_bench, gymnasium as gym; assert 'CVM-Grasp-v1' in gym.registry") == []
+
+
+def test_lazy_task_table_equals_maniskill_registry():
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from cvm_bench.tasks import LAZY_TASKS, task_ids
+
+    ids = task_ids()
+    assert sorted(ids) == sorted(LAZY_TASKS)
+    for uid, (module, steps) in LAZY_TASKS.items():
+        spec = REGISTERED_ENVS[uid]
+        assert spec.cls.__module__ == module, uid
+        assert spec.max_episode_steps == steps, uid
+        # after the hand-over gymnasium holds ManiSkill's own spec, with the same horizon
+        assert gym.registry[uid].max_episode_steps == steps
+
+
+def test_lazy_make_equals_registered_make():
+    """The first gym.make (lazy entry point) builds the same wrapper stack and horizon as a later one."""
+    probe = """
+import gymnasium as gym, cvm_bench, json
+a = gym.make("CVM-Grasp-v1", obs_mode="state")
+b = gym.make("CVM-Grasp-v1", obs_mode="state")
+c = gym.make("CVM-Grasp-v1", obs_mode="state", max_episode_steps=7)
+print(json.dumps([str(a), str(b), a._max_episode_steps, b._max_episode_steps, c._max_episode_steps]))
+"""
+    out = subprocess.run([sys.executable, "-c", probe], capture_output=True, text=True, timeout=300)
+    assert out.returncode == 0, out.stderr
+    a, b, na, nb, nc = json.loads(out.stdout.strip().splitlines()[-1])
+    assert a == b == "<TimeLimitWrapper<OrderEnforcing<GraspEnv<CVM-Grasp-v1>>>>"
+    assert na == nb == 100 and nc == 7

@@ -15,7 +15,7 @@ import subprocess
 import sys
 import textwrap
 
-# SAPIEN accepts a Vulkan device only with these (see shared/notes/cpu-sim.md).
+# SAPIEN 3.0 accepts a Vulkan device only with these features and extensions.
 SAPIEN_VK_FEATURES = ("independentBlend", "descriptorBindingPartiallyBound", "timelineSemaphore")
 SAPIEN_VK_EXTENSIONS = ("VK_EXT_extended_dynamic_state",)
 

@@ -64,14 +64,14 @@ def solve(
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import gymnasium as gym
 
-    import cvm_bench  # noqa: F401  (registers the task ids)
-    from cvm_bench.tasks import TASK_IDS
+    from cvm_bench.tasks import load_task_modules, task_ids
     from cvm_bench.tasks.solutions import get_solver
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"--episodes must be an int >= 1, got {episodes!r}")
+    load_task_modules()
     if task not in gym.registry:
-        raise ValueError(f"unknown task {task!r}; cvm-bench tasks: {', '.join(TASK_IDS)}")
+        raise ValueError(f"unknown task {task!r}; cvm-bench tasks: {', '.join(task_ids())}")
     solve_episode, env_kwargs = get_solver(task)
     kwargs = dict(env_kwargs)
     kwargs.setdefault("obs_mode", "state")

@@ -77,7 +77,7 @@ def build_config(args: argparse.Namespace):
 
 def run(args: argparse.Namespace) -> int:
     from cvm_bench.agents.config import TrainConfig
-    from cvm_bench.agents.ppo import train
+    from cvm_bench.agents.rundir import train
 
     out = args.out
     if out is None:

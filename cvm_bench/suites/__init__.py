@@ -3,5 +3,5 @@
 Modules: ``suite`` (TOML suites), ``runner`` (local process pool or Ray),
 ``results`` (run records, pooling over seeds), ``leaderboard`` (paper-style
 tables), ``plots`` (learning curves, log-det growth, drift), ``report`` (one
-static HTML page), ``throughput`` (steps/s vs plain PPO), ``commands`` (CLI).
+static HTML page), ``throughput`` (steps/s vs plain PPO). The CLI verbs are in ``cvm_bench.commands``.
 """

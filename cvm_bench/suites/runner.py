@@ -1,7 +1,7 @@
 """Run a suite: every (task, method, seed) as its own training process; locally or on Ray; resumable.
 
 Each run is a child process ``python -m cvm_bench.suites.runner --worker RUN_DIR``
-that trains ``bench.json``'s config with ``cvm_bench.agents.ppo.train(...,
+that trains ``bench.json``'s config with ``cvm_bench.agents.rundir.train(...,
 resume=True)``. That gives
 
 - isolation: a crashing run (or a simulator segfault) fails only itself;
@@ -449,7 +449,7 @@ def worker_main(run_dir: str, request: str, threads: int) -> int:
 
     torch.set_num_threads(threads)
     from cvm_bench.agents.config import TrainConfig
-    from cvm_bench.agents.ppo import checkpoint_paths, train
+    from cvm_bench.agents.rundir import checkpoint_paths, train
 
     cfg = TrainConfig.from_dict(bench["config"])
     ckpts = checkpoint_paths(d)

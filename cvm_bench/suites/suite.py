@@ -156,8 +156,10 @@ class Suite:
         """Raise SuiteError when a task id or base method is not registered (imports ``cvm_bench``)."""
         import gymnasium as gym
 
-        import cvm_bench  # noqa: F401  (registers the task ids)
         from cvm_bench.agents.intrinsic import registry
+        from cvm_bench.tasks import load_task_modules
+
+        load_task_modules()  # ManiSkill's built-in ids and ours, with their real entry points
 
         known_tasks = set(gym.registry)
         for t in self.tasks:

@@ -21,7 +21,7 @@ import tempfile
 from pathlib import Path
 from typing import Any
 
-from cvm_bench.suites.results import atomic_write_json, load_run
+from cvm_bench.suites.results import load_run
 from cvm_bench.suites.runner import USAGE_NAME, execute_run
 from cvm_bench.suites.suite import config_hash
 
@@ -39,6 +39,8 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
     (the run's process tree), which other jobs on a shared machine barely change. ``ppo`` (plain PPO) is added first
     when missing. Raises ValueError for an unknown method or a failed run (naming its log).
     """
+    if num_envs is not None and (isinstance(num_envs, bool) or not isinstance(num_envs, int) or num_envs < 1):
+        raise ValueError(f"num_envs must be an integer >= 1 (or None for the trainer's default), got {num_envs!r}")
     if steps < 1 or repeats < 1 or not seeds:
         raise ValueError(f"need steps >= 1, repeats >= 1 and at least one seed (got {steps}, {repeats}, {seeds})")
     methods = [m for m in dict.fromkeys(methods) if m]
@@ -62,7 +64,7 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
     try:
         for i, (r, seed, m) in enumerate(order):
             cfg = {"task": task, "method": m, "seed": seed, "total_steps": steps, "eval_episodes": 0,
-                   **({"num_envs": num_envs} if num_envs else {}), **(overrides or {})}
+                   **({"num_envs": num_envs} if num_envs is not None else {}), **(overrides or {})}
             run_id = f"{task}__{m}__s{seed}__r{r}"
             bench = {"suite": "throughput", "entry": m, "label": m, "run_id": run_id, "config": cfg,
                      "config_hash": config_hash(cfg)}
@@ -96,35 +98,3 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
     out["methods"][base]["overhead_pct"] = out["methods"][base]["overhead_cpu_pct"] = 0.0
     return out
 
-
-def add_parser(sub) -> None:
-    p = sub.add_parser("throughput", help="env steps/s of several methods side by side, overhead vs plain PPO")
-    p.add_argument("--task", required=True)
-    p.add_argument("--methods", required=True, help="comma-separated, e.g. ppo,cvm,rnd (ppo is added if missing)")
-    p.add_argument("--steps", type=int, default=20_000, help="env steps per run (default 20000)")
-    p.add_argument("--seeds", default="0", help="comma-separated seeds (default 0)")
-    p.add_argument("--num-envs", type=int, default=None, help="parallel envs (default: the trainer's)")
-    p.add_argument("--repeats", type=int, default=1, help="round-robin repeats; the median is kept")
-    p.add_argument("--threads", type=int, default=1, help="torch CPU threads per run")
-    p.add_argument("--out", default=None, help="also write DIR/throughput_TASK.json (read by leaderboard/report)")
-    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
-    p.set_defaults(func=run)
-
-
-def run(args) -> int:
-    from cvm_bench.suites import leaderboard
-
-    try:
-        seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
-    except ValueError:
-        raise ValueError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
-    res = measure(args.task, [m.strip() for m in args.methods.split(",")], args.steps, seeds, args.num_envs,
-                  args.repeats, args.threads)
-    print(leaderboard.render_md([leaderboard.throughput_table_from_json(res)]))
-    if args.out:
-        path = Path(args.out) / f"throughput_{args.task}.json"
-        atomic_write_json(path, res)
-        print(f"wrote {path}")
-    if args.json:
-        print(json.dumps(res))
-    return 0

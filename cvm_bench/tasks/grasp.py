@@ -7,7 +7,6 @@ from typing import Any
 import torch
 from mani_skill.utils.registration import register_env
 
-from cvm_bench.tasks import TASK_IDS
 from cvm_bench.tasks.bimanual import BimanualPepperEnv
 
 
@@ -47,6 +46,3 @@ class GraspEnv(BimanualPepperEnv):
         lift = (info["pepper_height"] / self.LIFT_HEIGHT).clamp(0, 1)
         reward = self._reach(self.left_agent.tcp.pose.p) + grasped * (1 + 2 * lift)
         return torch.where(info["success"], torch.full_like(reward, self.MAX_DENSE_REWARD), reward)
-
-
-TASK_IDS.append("CVM-Grasp-v1")

@@ -7,7 +7,6 @@ from typing import Any
 import torch
 from mani_skill.utils.registration import register_env
 
-from cvm_bench.tasks import TASK_IDS
 from cvm_bench.tasks.bimanual import BimanualPepperEnv
 
 
@@ -63,6 +62,3 @@ class HandoverEnv(BimanualPepperEnv):
             + held_r * (2 + info["left_released"].float() + info["lifted"].float())
         )
         return torch.where(info["success"], torch.full_like(reward, self.MAX_DENSE_REWARD), reward)
-
-
-TASK_IDS.append("CVM-Handover-v1")

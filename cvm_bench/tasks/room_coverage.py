@@ -55,7 +55,7 @@ from mani_skill.utils.structs.types import SimConfig
 
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.fog import BatchedCoverage
-from cvm_bench.tasks import TASK_IDS
+from cvm_bench.tasks import task_id_of
 from cvm_bench.tasks.rover import CAMERA_HEIGHT, DISCRETE_ACTION_NAMES, ROVER_RADIUS, Rover
 
 __all__ = ["RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv", "RoomCoverageHardEnv"]
@@ -101,7 +101,6 @@ class RoomCoverageEnv(BaseEnv):
     agent: Rover
 
     TIER: str = ""
-    TASK_ID: str = ""
     TRAJECTORY_CAPACITY = 3001
     """Initial rows of the per-env trajectory buffers (the registered horizon + the start row); doubled as needed."""
     GOAL_MIN_HOP_FRAC = 0.0
@@ -525,7 +524,7 @@ class RoomCoverageEnv(BaseEnv):
         A running episode is recorded when the env is next reset.
         """
         last = {k: v.cpu() for k, v in self._last.items()}  # converting for logging, not a hot path
-        task = self.TASK_ID
+        task = task_id_of(type(self))  # the id ManiSkill's registry holds for this class
         out: list[dict | None] = []
         for i in range(self.num_envs):
             if not bool(last["valid"][i]):
@@ -563,26 +562,19 @@ class RoomCoverageEnv(BaseEnv):
 
 @register_env("CVM-RoomCoverage-Easy-v1", max_episode_steps=3000)
 class RoomCoverageEasyEnv(RoomCoverageEnv):
-    TASK_ID = "CVM-RoomCoverage-Easy-v1"
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Easy: 1 floor, 6 rooms (tier 1F6R-easy).\n"
     TIER = "1F6R-easy"
 
 
 @register_env("CVM-RoomCoverage-Medium-v1", max_episode_steps=3000)
 class RoomCoverageMediumEnv(RoomCoverageEnv):
-    TASK_ID = "CVM-RoomCoverage-Medium-v1"
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Medium: 1 floor, 9 rooms (tier 1F9R-medium).\n"
     TIER = "1F9R-medium"
 
 
 @register_env("CVM-RoomCoverage-Hard-v1", max_episode_steps=3000)
 class RoomCoverageHardEnv(RoomCoverageEnv):
-    TASK_ID = "CVM-RoomCoverage-Hard-v1"
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Hard: 2 floors, 18 rooms, narrow corridors, a ramp (tier 2F18R-hard).\n"
     TIER = "2F18R-hard"
     GOAL_MIN_HOP_FRAC = 0.5
 
-
-for _id in ("CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"):
-    if _id not in TASK_IDS:
-        TASK_IDS.append(_id)

@@ -4,7 +4,6 @@ from __future__ import annotations
 
 from mani_skill.utils.registration import register_env
 
-from cvm_bench.tasks import TASK_IDS
 from cvm_bench.tasks.handover import HandoverEnv
 
 
@@ -31,6 +30,3 @@ class TargetedHandoverEnv(HandoverEnv):
     """
 
     DEFAULT_NUM_DISTRACTORS = (4, 8)
-
-
-TASK_IDS.append("CVM-TargetedHandover-v1")

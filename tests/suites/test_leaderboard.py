@@ -10,7 +10,7 @@ import re
 import pytest
 
 from cvm_bench.suites import leaderboard, results
-from cvm_bench.cli import main
+from cvm_bench.commands import main
 
 EASY, GRASP = "CVM-RoomCoverage-Easy-v1", "CVM-Grasp-v1"
 

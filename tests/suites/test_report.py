@@ -7,7 +7,7 @@ import pytest
 from browser import browser_dom, check_report_in_browser
 
 from cvm_bench.suites.plots import aggregate_curves
-from cvm_bench.cli import main
+from cvm_bench.commands import main
 
 EASY = "CVM-RoomCoverage-Easy-v1"
 

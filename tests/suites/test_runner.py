@@ -22,7 +22,7 @@ import pytest
 from cvm_bench.suites import results
 from cvm_bench.suites.runner import LOCK_NAME
 from cvm_bench.suites.suite import load_suite
-from cvm_bench.cli import main
+from cvm_bench.commands import main
 
 TASK = "CVM-RoomCoverage-Easy-v1"
 METHODS = ("ppo", "rnd")
@@ -45,7 +45,7 @@ TIMING_KEYS = {"time_s", "charts/SPS", "sps", "wall_time_s"}
 
 
 def _cli(*args: str) -> list[str]:
-    return [sys.executable, "-m", "cvm_bench.cli", *args]
+    return [sys.executable, "-m", "cvm_bench", *args]
 
 
 def _lock_is_free(run_dir: Path) -> bool:
@@ -138,7 +138,7 @@ def test_kill_and_rerun_loses_nothing_and_redoes_nothing(suite_run, capsys):
 def test_resumed_run_equals_an_uninterrupted_one(suite_run, tmp_path):
     """The run killed mid-way and resumed by the runner matches the same config trained in one go."""
     from cvm_bench.agents.config import TrainConfig
-    from cvm_bench.agents.ppo import train
+    from cvm_bench.agents.rundir import train
 
     d = suite_run["out"] / suite_run["killed_in"]
     bench = json.loads((d / "bench.json").read_text())

@@ -7,7 +7,7 @@ import json
 import pytest
 
 from cvm_bench.suites.suite import SuiteError, builtin_suites, load_suite, parse_suite
-from cvm_bench.cli import main
+from cvm_bench.commands import main
 
 GOOD = """
 name = "t"

@@ -1,0 +1,70 @@
+"""The ``cvm-bench`` command line: one module per verb, listed here by name.
+
+Each module exposes ``add_parser(subparsers)`` (registering its verb with ``func=run``)
+and ``run(args) -> int``. A new verb is one module plus its import and its entry in
+``COMMANDS``. Modules import only the standard library at import time: the heavy
+imports (torch, ManiSkill, SAPIEN) happen inside ``run``, so ``cvm-bench --help``
+answers at once.
+
+Errors: a ``ValueError`` (bad input) prints ``cvm-bench VERB: error: ...`` and exits 2;
+any ``OSError`` (unwritable or missing path, read-only filesystem, full disk) prints one
+line naming the path and exits 1. ``CVM_BENCH_DEBUG=1`` shows the traceback instead.
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import sys
+
+from cvm_bench.commands import coverage_map, doctor, leaderboard, report, run, solve, throughput, train
+
+COMMANDS = (doctor, solve, train, run, leaderboard, report, coverage_map, throughput)
+
+
+def build_parser() -> argparse.ArgumentParser:
+    from cvm_bench import __version__
+
+    parser = argparse.ArgumentParser(
+        prog="cvm-bench",
+        description="ManiSkill 3 benchmark suite for embodied exploration (CVM and baselines).",
+    )
+    parser.add_argument("--version", action="version", version=f"cvm-bench {__version__}")
+    sub = parser.add_subparsers(dest="command", metavar="COMMAND")
+    sub.required = True
+    for module in COMMANDS:
+        module.add_parser(sub)
+    return parser
+
+
+def os_error_message(e: OSError) -> str:
+    """One line for an OSError: what failed and on which path (``[Errno 28] ...: 'runs/x'``)."""
+    what = e.strerror or type(e).__name__
+    paths = [p for p in (e.filename, e.filename2) if p is not None]
+    where = " -> ".join(repr(os.fsdecode(p)) for p in paths)
+    return f"{what}: {where}" if where else (str(e) or what)
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)  # unknown command/option: usage + exit 2 (argparse)
+    debug = bool(os.environ.get("CVM_BENCH_DEBUG"))
+    try:
+        return int(args.func(args) or 0)
+    except KeyboardInterrupt:
+        print("interrupted", file=sys.stderr)
+        return 130
+    except ValueError as e:  # bad input: a clear message
+        if debug:
+            raise
+        print(f"cvm-bench {args.command}: error: {e}", file=sys.stderr)
+        return 2
+    except OSError as e:  # the filesystem said no: one line, no traceback
+        if debug:
+            raise
+        print(f"cvm-bench {args.command}: error: {os_error_message(e)}", file=sys.stderr)
+        return 1
+
+
+if __name__ == "__main__":
+    sys.exit(main())
