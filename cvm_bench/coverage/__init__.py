@@ -9,8 +9,8 @@
 
 from cvm_bench.coverage.floorplan import TIERS, CellClass, Door, FloorPlan, Ramp, Room, TierSpec
 from cvm_bench.coverage.fog import BatchedCoverage, CoverageMap, grid_frame
-from cvm_bench.coverage.raycast import PlanRaycaster
 from cvm_bench.coverage.pictures import coverage_image, episode_gif, episode_image
+from cvm_bench.coverage.raycast import PlanRaycaster
 from cvm_bench.coverage.render import save_png
 
 __all__ = ["TIERS", "BatchedCoverage", "CellClass", "CoverageMap", "Door", "FloorPlan", "PlanRaycaster", "Ramp",

@@ -29,8 +29,8 @@ from functools import lru_cache
 
 import numpy as np
 
-from cvm_bench.coverage.floorplan import CellClass, FloorPlan
 from cvm_bench.coverage.arrays import like_input, to_numpy
+from cvm_bench.coverage.floorplan import CellClass, FloorPlan
 from cvm_bench.coverage.raycast import PlanRaycaster, scan_offsets
 
 __all__ = ["BatchedCoverage", "CoverageMap", "grid_frame", "record_trajectory"]
