@@ -1,6 +1,6 @@
 """Run records (one training-run directory each) and their aggregation over seeds.
 
-A run directory is what ``cvm_bench.agents.ppo.train`` writes (``config.json``,
+A run directory is what ``cvm_bench.agents.rundir.train`` writes (``config.json``,
 ``metrics.jsonl``, ``final.json`` last, ...), plus ``bench.json`` when the
 benchmark runner made it: ``{"suite", "entry", "label", "run_id", "config",
 "config_hash"}``. A run is *finished* when ``final.json`` exists.
@@ -25,8 +25,11 @@ from cvm_bench import io
 
 FINAL_REQUIRED = {"task": str, "method": str, "seed": int, "total_steps": int}
 FINAL_NUMBERS = ("success_rate", "sps")  # required keys, a number or null (no evaluation / no timing)
-FINAL_OPTIONAL_NUMBERS = ("env_steps", "success_at_end", "coverage", "return", "wall_time_s", "logdet_growth",
-                          "drift")
+FINAL_OPTIONAL_NUMBERS = ("env_steps", "success_at_end", "coverage", "return", "wall_time_s",
+                          "intrinsic/logdet_growth", "intrinsic/drift")
+# final.json keys renamed when the trainer started copying every ``intrinsic/*`` metric as-is:
+# old records' top-level names are read as the new ones.
+FINAL_RENAMED = {"logdet_growth": "intrinsic/logdet_growth", "drift": "intrinsic/drift"}
 # Fields that do not change what a run learns; they may differ between pooled runs.
 BOOKKEEPING_FIELDS = frozenset({
     "seed", "checkpoint_every", "versions", "git_commit", "hardware", "out_dir", "progress", "log_every",
@@ -34,7 +37,7 @@ BOOKKEEPING_FIELDS = frozenset({
     "vector",
 })
 # Fields every method of one task column must share: the budget and the task configuration.
-TASK_FIELDS = ("total_steps", "env_kwargs", "num_envs", "eval_episodes", "reward_free")
+TASK_FIELDS = ("total_steps", "env_kwargs", "eval_env_kwargs", "num_envs", "eval_episodes", "reward_free")
 ADHOC_SUITE = "(runs)"
 
 
@@ -183,6 +186,9 @@ def load_run(path: str | Path) -> RunRecord:
         final = _read_json(fin_path)
         if not isinstance(final, dict):
             raise RecordError(fin_path, f"must hold a JSON object, got {type(final).__name__}")
+        for old, new in FINAL_RENAMED.items():
+            if old in final and new not in final:
+                final[new] = final.pop(old)
         for k, typ in FINAL_REQUIRED.items():
             if k not in final:
                 raise RecordError(fin_path, f"missing key {k!r}")

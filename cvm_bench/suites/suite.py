@@ -48,10 +48,10 @@ TOP_KEYS = ("name", "description", "tasks", "methods", "seeds", "steps", "defaul
 REQUIRED_KEYS = ("name", "tasks", "methods", "seeds", "steps")
 VARIANT_KEYS = ("method", "label")  # suite-only keys of a method_overrides table
 SUITE_SET_FIELDS = ("task", "method", "seed", "total_steps")
-MERGED_FIELDS = ("method_kwargs", "env_kwargs")
+MERGED_FIELDS = ("method_kwargs", "env_kwargs", "eval_env_kwargs")
 # The TrainConfig fields the cross-team contract promises; the real dataclass is used when importable.
 CONTRACT_FIELDS = ("task", "method", "seed", "total_steps", "num_envs", "reward_free", "ext_coef",
-                   "int_coef", "method_kwargs", "env_kwargs", "checkpoint_every", "eval_episodes")
+                   "int_coef", "method_kwargs", "env_kwargs", "eval_env_kwargs", "checkpoint_every", "eval_episodes")
 _ID_RE = re.compile(r"^[A-Za-z0-9][A-Za-z0-9._+=-]*$")
 
 

@@ -1,4 +1,4 @@
-"""Fixture run directories in the layout ``cvm_bench.agents.ppo.train`` writes (see the contracts)."""
+"""Fixture run directories in the layout ``cvm_bench.agents.rundir.train`` writes (see the contracts)."""
 
 from __future__ import annotations
 
@@ -10,8 +10,11 @@ import pytest
 
 def write_run(root: Path, task: str, method: str, seed: int, success: float, *, coverage: float | None = None,
               sps: float = 1000.0, label: str | None = None, suite: str | None = None, curve_len: int = 5,
-              cpu_s: float | None = None, **config) -> Path:
-    """A finished run folder: config.json, metrics.jsonl (``curve_len`` rows), final.json [, bench.json]."""
+              cpu_s: float | None = None, old_final_keys: bool = False, **config) -> Path:
+    """A finished run folder: config.json, metrics.jsonl (``curve_len`` rows), final.json [, bench.json].
+
+    ``old_final_keys``: final.json as older trainers wrote it (top-level ``logdet_growth``/``drift``).
+    """
     d = Path(root) / f"{task}__{label or method}__s{seed}"
     d.mkdir(parents=True)
     cfg = {"task": task, "method": method, "seed": seed, "total_steps": 1000, "num_envs": 2,
@@ -31,8 +34,10 @@ def write_run(root: Path, task: str, method: str, seed: int, success: float, *, 
             f.write(json.dumps(row) + "\n")
     final = {"task": task, "method": method, "seed": seed, "total_steps": cfg["total_steps"],
              "env_steps": cfg["total_steps"], "success_rate": success, "success_at_end": success,
-             "coverage": coverage, "return": 1.0, "sps": sps, "wall_time_s": 1.0, "logdet_growth": 3.0,
-             "drift": 0.0, "config_hash": "0" * 16}
+             "coverage": coverage, "return": 1.0, "sps": sps, "wall_time_s": 1.0,
+             "intrinsic/logdet_growth": 3.0, "intrinsic/drift": 0.0, "config_hash": "0" * 16}
+    if old_final_keys:
+        final["logdet_growth"], final["drift"] = final.pop("intrinsic/logdet_growth"), final.pop("intrinsic/drift")
     (d / "final.json").write_text(json.dumps(final))
     if cpu_s is not None:  # the runner's usage.json
         (d / "usage.json").write_text(json.dumps({"segments": [], "wall_s": 1.0, "cpu_s": cpu_s,

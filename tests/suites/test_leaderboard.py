@@ -180,3 +180,19 @@ def test_a_field_missing_from_older_runs_is_named(tmp_path, make_run):
     make_run(tmp_path, EASY, "cvm", 1, 0.5, new_field=32)
     with pytest.raises(results.PoolingError, match="'new_field' differs: .* has no such field .* has 32"):
         results.pool(results.load_runs(tmp_path).finished)
+
+
+def test_intrinsic_diagnostics_read_from_new_and_old_final_keys(tmp_path, make_run):
+    new = results.load_run(make_run(tmp_path, EASY, "cvm", 0, 0.5))
+    old = results.load_run(make_run(tmp_path, EASY, "cvm", 1, 0.5, old_final_keys=True))
+    for r in (new, old):
+        assert r.final["intrinsic/logdet_growth"] == 3.0 and r.final["intrinsic/drift"] == 0.0
+        assert "logdet_growth" not in r.final and "drift" not in r.final
+    group = results.pool([new, old])[0]
+    assert group.stat("intrinsic/logdet_growth").mean == 3.0 and group.stat("intrinsic/logdet_growth").n == 2
+    bad = make_run(tmp_path, EASY, "cvm", 2, 0.5)
+    fin = json.loads((bad / "final.json").read_text())
+    fin["intrinsic/drift"] = "high"
+    (bad / "final.json").write_text(json.dumps(fin))
+    with pytest.raises(results.RecordError, match="'intrinsic/drift' must be a number"):
+        results.load_run(bad)

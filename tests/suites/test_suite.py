@@ -139,3 +139,23 @@ def test_gpu_sized_suite_is_refused_on_a_cpu_machine(tmp_path, capsys):
     err = capsys.readouterr().err
     assert "512 envs per run" in err and "no CUDA GPU" in err and "--force" in err
     assert not (tmp_path / "p").exists()
+
+
+def test_paper_suites_fix_one_layout_per_tier_and_joint_position_control():
+    for name in ("paper", "ablations", "unsupervised"):
+        for run in load_suite(name).runs():
+            kw = run.config.get("env_kwargs", {})
+            if "RoomCoverage" in run.task:
+                assert isinstance(kw.get("layout_seed"), int) and "layout_pool" not in kw, (name, run.run_id)
+            else:
+                assert kw.get("control_mode") == "pd_joint_pos", (name, run.run_id)
+
+
+def test_generalization_suite_evaluates_on_held_out_layouts():
+    s = load_suite("generalization")
+    assert set(s.tasks) == {"CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"}
+    assert set(s.methods) == set(load_suite("paper").methods)
+    for run in s.runs():
+        train_pool = run.config["env_kwargs"]["layout_pool"]
+        eval_pool = run.config["eval_env_kwargs"]["layout_pool"]
+        assert len(train_pool) > 1 and eval_pool and not set(train_pool) & set(eval_pool)
