@@ -45,6 +45,10 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
+# fields that never change a number of the run (so a resume may change them)
+NOT_HASHED = ("checkpoint_every", "keep_checkpoints")
+
+
 def preset_for_task(task: str) -> str:
     """The preset a task uses with ``preset="auto"``: room coverage -> habitat, else maniskill."""
     return "habitat" if "RoomCoverage" in task else "maniskill"
@@ -83,14 +87,14 @@ class TrainConfig:
     """Separate value heads for extrinsic and intrinsic returns; advantages are mixed with the coefs."""
     int_gamma: float = 0.99
     """Discount of the intrinsic return when ``separate_int_value`` is set."""
-    int_episodic: bool = True
-    """With ``separate_int_value``: whether episode ends cut the intrinsic return (False = RND's non-episodic)."""
     method_kwargs: dict = field(default_factory=dict)
     """Keyword arguments for ``intrinsic.make(method, spec, **method_kwargs)``."""
 
     # --- environment -----------------------------------------------------------------
     env_kwargs: dict = field(default_factory=dict)
     """Extra keyword arguments for ``gym.make(task, ...)`` (e.g. reward_mode, control_mode)."""
+    eval_env_kwargs: dict = field(default_factory=dict)
+    """Keys of ``env_kwargs`` that differ for the evaluation envs (``env_kwargs`` updated with these)."""
     obs_mode: str = "state"
     """ManiSkill obs_mode: ``state``, ``rgb``, ``depth``, ``rgbd`` (images are flattened to rgb/depth keys)."""
     sim_backend: str = "auto"
@@ -151,12 +155,19 @@ class TrainConfig:
     """Initial log std of the Gaussian policy (continuous actions)."""
 
     # --- evaluation, checkpoints, logging --------------------------------------------
-    eval_episodes: int = 10
-    """Episodes per evaluation (run at every checkpoint boundary and at the end); 0 disables."""
+    eval_episodes: int | None = None
+    """Episodes per evaluation; 0 disables. None (automatic): proportionate to the run, evaluating
+    costs at most as many env steps as training: n = min(10, total_steps // (E * horizon)) episodes
+    at each of the E evaluations; when that is 0, one evaluation at the end with
+    max(1, min(10, total_steps // horizon)) episodes. The cost is printed when training starts."""
+    eval_every: int = 0
+    """Iterations between evaluations; 0 = about 4 per run. The last iteration is always evaluated.
+    Evaluation runs on its own envs and never changes what is trained."""
     eval_deterministic: bool = True
     """Evaluate the mean (continuous) / argmax (discrete) action instead of sampling."""
     checkpoint_every: int = 0
-    """Iterations between checkpoints (and evaluations); 0 = about 4 per run. One is always written at the end."""
+    """Iterations between checkpoints; 0 = about 4 per run. One is always written at the end.
+    Not part of ``config_hash``: the cadence never changes what is trained, so resuming with another is fine."""
     keep_checkpoints: int = 2
     """How many newest checkpoint files to keep."""
     tensorboard: bool = True
@@ -167,7 +178,8 @@ class TrainConfig:
             "total_steps": self.total_steps > 0, "num_envs": self.num_envs > 0, "num_steps": self.num_steps > 0,
             "update_epochs": self.update_epochs > 0, "num_minibatches": self.num_minibatches > 0,
             "min_minibatch_size": self.min_minibatch_size > 0,
-            "eval_episodes": self.eval_episodes >= 0, "checkpoint_every": self.checkpoint_every >= 0,
+            "eval_episodes": self.eval_episodes is None or self.eval_episodes >= 0,
+            "eval_every": self.eval_every >= 0, "checkpoint_every": self.checkpoint_every >= 0,
             "keep_checkpoints": self.keep_checkpoints >= 1, "torch_threads": self.torch_threads >= 0, "hidden_layers": self.hidden_layers >= 1,
             "gamma": 0.0 <= self.gamma <= 1.0, "gae_lambda": 0.0 <= self.gae_lambda <= 1.0,
             "int_gamma": 0.0 <= self.int_gamma <= 1.0,
@@ -209,12 +221,23 @@ class TrainConfig:
             return self.checkpoint_every
         return max(1, -(-self.num_iterations // 4))
 
+    @property
+    def eval_interval(self) -> int:
+        """Iterations between evaluations (``eval_every`` or about 4 per run)."""
+        if self.eval_every > 0:
+            return self.eval_every
+        return max(1, -(-self.num_iterations // 4))
+
     def to_dict(self) -> dict[str, Any]:
         return asdict(self)
 
     def config_hash(self) -> str:
-        """sha256 (first 16 hex digits) of the canonical JSON of all fields."""
-        blob = json.dumps(self.to_dict(), sort_keys=True, default=str).encode()
+        """sha256 (first 16 hex digits) of the canonical JSON of the fields that decide the run's numbers.
+
+        Leaves out ``NOT_HASHED`` (the checkpoint cadence and retention, which change no number).
+        """
+        d = {k: v for k, v in self.to_dict().items() if k not in NOT_HASHED}
+        blob = json.dumps(d, sort_keys=True, default=str).encode()
         return hashlib.sha256(blob).hexdigest()[:16]
 
     # --- construction ------------------------------------------------------------------

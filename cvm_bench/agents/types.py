@@ -69,7 +69,9 @@ class RolloutBatch:
     terminated: (T, N) bool, the episode ended in a terminal state at step t.
     truncated: (T, N) bool, the episode was cut by the time limit at step t.
     latents: z the policy was conditioned on, (T, N, latent_dim), or None.
-    logprobs, values: filled by PPO, (T, N) float32, or None.
+    logprobs: log pi(a_t | s_t, z_t) of the acting policy, (T, N) float32, or None.
+    values: V(s_t) of the acting critic, (T, N, num_values) float32 (one column per value
+        head: extrinsic, then intrinsic with two heads), or None.
     policy_version: index of the policy update that produced the acting policy
         (0 before the first update); the policy-mixture buffer tags data with it.
     """
@@ -84,6 +86,31 @@ class RolloutBatch:
     logprobs: torch.Tensor | None = None
     values: torch.Tensor | None = None
     policy_version: int = 0
+
+    @classmethod
+    def allocate(cls, num_steps: int, spec: EnvSpec, obs_dtypes: dict[str, torch.dtype],
+                 latent_dim: int | None = None, num_values: int = 1) -> RolloutBatch:
+        """Zero-filled storage of T = ``num_steps`` steps for ``spec``'s batch, on ``spec.device``.
+
+        A trainer allocates one batch per run and writes every step into it in place
+        (``batch.obs[k][t] = ...``), so a rollout allocates nothing.
+        ``obs_dtypes``: dtype per observation key (e.g. uint8 for ``rgb``).
+        """
+        T, N, dev = num_steps, spec.num_envs, spec.device
+        obs = {k: torch.zeros((T, N, *shape), dtype=obs_dtypes[k], device=dev) for k, shape in spec.obs_shapes.items()}
+        if spec.num_actions is not None:
+            actions = torch.zeros((T, N), dtype=torch.int64, device=dev)
+        else:
+            actions = torch.zeros((T, N, spec.action_dim), dtype=torch.float32, device=dev)  # policy output width
+        return cls(
+            obs=obs, next_obs={k: torch.zeros_like(v) for k, v in obs.items()}, actions=actions,
+            rewards=torch.zeros((T, N), device=dev),
+            terminated=torch.zeros((T, N), dtype=torch.bool, device=dev),
+            truncated=torch.zeros((T, N), dtype=torch.bool, device=dev),
+            latents=torch.zeros((T, N, latent_dim), device=dev) if latent_dim else None,
+            logprobs=torch.zeros((T, N), device=dev),
+            values=torch.zeros((T, N, num_values), device=dev),
+        )
 
     @property
     def dones(self) -> torch.Tensor:

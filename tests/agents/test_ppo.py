@@ -1,4 +1,4 @@
-"""PPO: learning on tiny hand-built bandits, the intrinsic seam, latents, reward mixing, checkpoints."""
+"""PPO: learning on tiny hand-built bandits, the intrinsic seam, latents, reward mixing, checkpoints, evaluation."""
 
 from __future__ import annotations
 
@@ -10,7 +10,9 @@ from cvm_bench.agents.envs import StepResult
 from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.ppo import PPOTrainer, check_method, load_checkpoint
+from cvm_bench.agents.evaluation import Evaluator
+from cvm_bench.agents.ppo import PPOTrainer, check_method
+from cvm_bench.agents.rundir import final_record, load_checkpoint, save_checkpoint
 
 
 class BanditVecEnv:
@@ -28,6 +30,7 @@ class BanditVecEnv:
         self.target = torch.tensor([0.5, -0.5])
         self.max_episode_steps = 1
         self.has_episode_records = False
+        self.action_low, self.action_high = -torch.ones(2), torch.ones(2)
         self.spec = EnvSpec(obs_shapes={"state": (3,)}, action_shape=() if discrete else (2,),
                             num_actions=num_actions if discrete else None, num_envs=num_envs)
         self.steps = 0
@@ -35,7 +38,17 @@ class BanditVecEnv:
     def _obs(self):
         return {"state": torch.ones(self.num_envs, 3)}
 
-    def reset(self, seed: int):
+    def reset(self, seed: int | None = None):
+        return self._obs()
+
+    def reset_episode_counters(self):
+        pass
+
+    def state_dict(self):
+        return {"steps": self.steps}
+
+    def load_state_dict(self, state):
+        self.steps = state["steps"]
         return self._obs()
 
     def step(self, action):
@@ -93,7 +106,7 @@ def test_ppo_raises_probability_of_rewarded_action():
     p1 = good_action_prob(trainer)
     assert p1 > 0.9, (p0, p1)
     assert row["train/success_once"] > 0.8
-    ev, _ = trainer.evaluate(4)
+    ev, _ = Evaluator(trainer.cfg, env=BanditVecEnv()).evaluate(trainer.agent, trainer.intrinsic, 4)
     assert ev["eval/success_once"] == 1.0 and ev["eval/success_at_end"] == 1.0
 
 
@@ -135,10 +148,9 @@ class ProbeBonus(IntrinsicReward):
 
     def update(self, batch):
         self.calls.append(("update", batch.policy_version))
-        return {"drift": 0.25, "logdet_growth": 1.5}
 
     def metrics(self):
-        return {"logdet": torch.tensor(3.0)}
+        return {"logdet": torch.tensor(3.0), "drift": torch.tensor(0.25), "logdet_growth": torch.tensor(1.5)}
 
 
 def test_intrinsic_seam_shapes_order_and_reward_free_learning():
@@ -160,6 +172,10 @@ def test_intrinsic_seam_shapes_order_and_reward_free_learning():
     assert trainer.agent.latent_dim == 2
     assert rows[-1]["intrinsic/drift"] == 0.25 and rows[-1]["intrinsic/logdet"] == 3.0
     assert rows[-1]["intrinsic/logdet_growth"] == 1.5
+    # final.json takes every intrinsic/* and eval/* key of the last row as logged
+    final = final_record(cfg, trainer, {**rows[-1], "eval/success_once": 0.5, "eval/whatever": 2.0})
+    assert final["intrinsic/drift"] == 0.25 and final["intrinsic/logdet"] == 3.0 and final["eval/whatever"] == 2.0
+    assert final["success_rate"] == 0.5 and "logdet_growth" not in final and "losses/policy_loss" not in final
 
 
 def test_reward_free_follows_bonus_and_ignores_extrinsic_reward():
@@ -201,7 +217,7 @@ def test_trainer_state_roundtrip_continues_identically(tmp_path):
     a = PPOTrainer(cfg, env=BanditVecEnv())
     for _ in range(3):
         a.iterate()
-    torch.save(a.state_dict(), tmp_path / "ckpt.pt")
+    save_checkpoint(a, tmp_path / "ckpt.pt")
     rest_a = [a.iterate() for _ in range(3)]
     b = PPOTrainer(cfg, env=BanditVecEnv())
     b.load_state_dict(load_checkpoint(tmp_path / "ckpt.pt"))
@@ -218,7 +234,7 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
     cfg = bandit_cfg()
     a = PPOTrainer(cfg, env=BanditVecEnv())
     good = tmp_path / "ckpt.pt"
-    torch.save(a.state_dict(), good)
+    save_checkpoint(a, good)
     truncated = tmp_path / "truncated.pt"
     truncated.write_bytes(good.read_bytes()[: good.stat().st_size // 2])
     with pytest.raises(ValueError, match="truncated or not a checkpoint"):
@@ -247,7 +263,8 @@ def test_config_from_dict_presets_and_unknown_keys():
 
 def test_uniform_random_evaluation_baseline():
     trainer = PPOTrainer(bandit_cfg(eval_episodes=8), env=BanditVecEnv(num_envs=4))
-    ev, _ = trainer.evaluate(400, uniform_random=True)
+    ev, _ = Evaluator(trainer.cfg, env=BanditVecEnv(num_envs=4)).evaluate(
+        trainer.agent, trainer.intrinsic, 400, uniform_random=True)
     assert abs(ev["eval/success_once"] - 1 / 3) < 0.08  # 1 good action of 3
     assert ev["eval/episodes"] == 400
 
@@ -262,7 +279,7 @@ def test_bootstrap_at_done_modes(mode):
     batch, _ = trainer.collect(cut_at_end=False)
     assert batch.terminated.all() and not batch.truncated.any()
     adv, ret = trainer.advantages(batch, torch.zeros_like(batch.rewards))
-    v = trainer.buf_values[..., 0]
+    v = batch.values[..., 0]
     next_v = trainer.next_values(batch)[..., 0]
     no = torch.zeros_like(batch.terminated)
     if mode == "truncated":

@@ -35,7 +35,7 @@ def test_train_subprocess_smoke(tmp_path):
     final = json.loads((out / "final.json").read_text())
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == final
     for key in ("task", "method", "seed", "total_steps", "env_steps", "success_rate", "success_at_end", "coverage",
-                "return", "sps", "wall_time_s", "logdet_growth", "drift", "config_hash"):
+                "return", "sps", "wall_time_s", "intrinsic/bonus_mean", "eval/success_once", "config_hash"):
         assert key in final, key
     assert final["env_steps"] == 32 and final["task"] == "PushCube-v1" and final["coverage"] is None
     assert final["success_rate"] in (0.0, 1.0) and final["sps"] > 0

@@ -1,0 +1,221 @@
+"""Evaluation of a policy on its OWN envs, so that evaluating never changes what is trained.
+
+The evaluation envs (``make_vec_env(cfg, purpose="eval")``) are built lazily, once, and
+never share state with the training envs: a training episode is never cut or reset by an
+evaluation, and an evaluation draws only from its own seeded generator (policy sampling,
+uniform-random actions) with the process-wide RNGs saved and restored around it (building
+or resetting an in-process ManiSkill env reseeds torch's global RNG). Before every
+evaluation the episode counters are reset, so every evaluation plays the same episodes
+(env i's k-th episode is seeded by (run seed, "eval", i, k), see ``agents/envs.py``).
+
+What it costs: ``eval_plan`` decides how many episodes and when (see
+``TrainConfig.eval_episodes``); the cost is at most ``episodes x horizon`` env steps per
+evaluation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import random
+import sys
+from collections.abc import Callable, Iterator
+from typing import Any
+
+import numpy as np
+import torch
+
+from cvm_bench.agents.config import TrainConfig
+from cvm_bench.agents.envs import VecEnv, make_vec_env
+from cvm_bench.agents.ppo import derive_seed
+
+AUTO_MAX_EPISODES = 10  # the automatic rule's ceiling on episodes per evaluation
+DEFAULT_HORIZON = 1000  # assumed episode length of a task without a time limit
+
+
+def eval_plan(cfg: TrainConfig, horizon: int | None) -> tuple[int, list[int]]:
+    """(episodes per evaluation, the 1-based iterations after which to evaluate); (0, []) when off.
+
+    Evaluations happen every ``cfg.eval_interval`` iterations and after the last one.
+    ``cfg.eval_episodes=None`` (automatic): evaluating may cost at most as many env steps as
+    training, so n = min(10, total_steps // (evaluations x horizon)) episodes per evaluation;
+    when that is 0, only the last iteration is evaluated, with
+    n = max(1, min(10, total_steps // horizon)) episodes.
+    """
+    its = sorted({*range(cfg.eval_interval, cfg.num_iterations + 1, cfg.eval_interval), cfg.num_iterations})
+    if cfg.eval_episodes is not None:
+        return (cfg.eval_episodes, its) if cfg.eval_episodes > 0 else (0, [])
+    h = horizon or DEFAULT_HORIZON
+    n = min(AUTO_MAX_EPISODES, cfg.total_steps // (len(its) * h))
+    if n >= 1:
+        return n, its
+    return max(1, min(AUTO_MAX_EPISODES, cfg.total_steps // h)), [cfg.num_iterations]
+
+
+def describe_plan(cfg: TrainConfig, horizon: int | None) -> str:
+    """One line stating the evaluation cost of a run, printed when training starts."""
+    n, its = eval_plan(cfg, horizon)
+    if not n:
+        return "evaluation: off (eval_episodes=0)"
+    h = horizon or DEFAULT_HORIZON
+    where = "at the end" if its == [cfg.num_iterations] else f"at {len(its)} points of the run"
+    rule = " (automatic: at most the training budget; set eval_episodes to choose)" if cfg.eval_episodes is None else ""
+    return (f"evaluation: {n} episodes x up to {h} steps = up to {n * h} env steps, {where}{rule}; "
+            f"training: {cfg.num_iterations * cfg.batch_size} env steps")
+
+
+@contextlib.contextmanager
+def isolated_global_rngs() -> Iterator[None]:
+    """Save torch's (CPU and CUDA), numpy's and Python's global RNG states and restore them on exit."""
+    np_state, py_state = np.random.get_state(), random.getstate()
+    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
+    with torch.random.fork_rng(devices=devices):
+        try:
+            yield
+        finally:
+            np.random.set_state(np_state)
+            random.setstate(py_state)
+
+
+class Evaluator:
+    """Plays evaluation episodes of a policy on separate envs.
+
+    env: a ready eval ``VecEnv`` (tests); otherwise ``make_env(num_envs)`` builds one on the
+    first ``evaluate`` (default ``make_vec_env(cfg, purpose="eval", num_envs=...)``), with
+    min(cfg.num_envs, episodes) envs.
+    """
+
+    def __init__(self, cfg: TrainConfig, env: VecEnv | None = None,
+                 make_env: Callable[[int], VecEnv] | None = None):
+        self.cfg = cfg
+        self.env = env
+        self.make_env = make_env or (lambda n: _make_eval_env(cfg, n))
+
+    @torch.no_grad()
+    def evaluate(self, agent, intrinsic, episodes: int, iteration: int = 0, uniform_random: bool = False,
+                 progress: bool = False) -> tuple[dict[str, Any], list[dict]]:
+        """Play ``episodes`` episodes with ``agent`` (an ``ActorCritic``); no state of the caller changes.
+
+        Episode j is env (j mod Ne)'s (j div Ne)-th episode since the counters were reset.
+        The latent z of latent-conditioned methods is the intrinsic module's current z
+        (read, not resampled), row i mod N for eval env i, held for the evaluation.
+        ``uniform_random``: act uniformly at random instead (the random-policy baseline).
+        Returns (eval/episodes, eval/return, eval/episode_len, eval/success_once,
+        eval/success_at_end, eval/coverage as host floats or None; the room-coverage
+        episode records in episode order).
+        """
+        with isolated_global_rngs():
+            if self.env is None:
+                self.env = self.make_env(max(1, min(self.cfg.num_envs, episodes)))
+            return self._play(agent, intrinsic, episodes, iteration, uniform_random, progress)
+
+    def _play(self, agent, intrinsic, episodes, iteration, uniform_random, progress):
+        env, dev = self.env, self.env.device
+        ne = env.num_envs
+        gen = torch.Generator(device=dev)
+        gen.manual_seed(derive_seed(self.cfg.seed, 2, iteration))
+        if hasattr(env, "reset_episode_counters"):
+            env.reset_episode_counters()
+            obs = env.reset()
+        else:  # TEMPORARY until the C3 VecEnv lands
+            obs = env.reset(seed=derive_seed(self.cfg.seed, 3))
+        z = intrinsic.latent()
+        if z is not None:
+            z = z[torch.arange(ne, device=z.device) % z.shape[0]].clone().to(dev)
+        ar = torch.arange(ne, device=dev)
+        quota = ((episodes - ar + ne - 1) // ne).clamp(min=0)  # episodes env i plays
+        rounds = int(quota.max())
+        results = {k: torch.zeros((rounds, ne), device=dev) for k in ("return", "length", "success_once",
+                                                                       "success_at_end", "coverage")}
+        finished = torch.zeros(ne, dtype=torch.long, device=dev)
+        ret = torch.zeros(ne, device=dev)
+        length = torch.zeros(ne, device=dev)
+        s_once = torch.zeros(ne, dtype=torch.bool, device=dev)
+        has = {"success": False, "coverage": False}
+        records: dict[tuple[int, int], dict] = {}
+        horizon = env.max_episode_steps or DEFAULT_HORIZON
+        check_every = max(1, min(horizon, 64))  # one host sync per chunk of steps, not per step
+        bar = None
+        if progress:
+            from tqdm import tqdm
+
+            bar = tqdm(total=episodes, unit="ep", desc=f"eval @ it {iteration}", file=sys.stderr,
+                       dynamic_ncols=True, leave=False)
+        try:
+            for step in range(rounds * horizon + 1):
+                if step % check_every == 0:
+                    done_total = int(finished.clamp(max=quota).sum())
+                    if bar is not None:
+                        bar.update(done_total - bar.n)
+                    if done_total >= episodes:
+                        break
+                if uniform_random:
+                    action = self._uniform_action(gen)
+                else:
+                    action, _, _ = agent.act(obs, z, deterministic=self.cfg.eval_deterministic, generator=gen)
+                res = env.step(action)
+                ret += res.reward
+                length += 1
+                done = res.terminated | res.truncated
+                newly = done & (finished < quota)
+                slot = finished.clamp(max=rounds - 1)
+                if res.success is not None:
+                    has["success"] = True
+                    s_once |= res.success
+                    _put(results["success_at_end"], slot, ar, newly, res.success.float())
+                if res.coverage is not None:
+                    has["coverage"] = True
+                    _put(results["coverage"], slot, ar, newly, res.coverage.float())
+                _put(results["return"], slot, ar, newly, ret)
+                _put(results["length"], slot, ar, newly, length)
+                _put(results["success_once"], slot, ar, newly, s_once.float())
+                if env.has_episode_records and bool(newly.any()):  # room coverage only (CPU, small N)
+                    recs = env.episode_records()
+                    for i in torch.nonzero(newly).flatten().tolist():
+                        records[(int(finished[i]), i)] = recs[i]
+                finished += newly.long()
+                ret *= ~done
+                length *= ~done
+                s_once &= ~done
+                obs = res.obs
+        finally:
+            if bar is not None:
+                bar.close()
+        take = (torch.arange(rounds, device=dev).unsqueeze(1) * ne + ar).flatten() < episodes  # episode order
+        flat = {k: v.flatten()[take] for k, v in results.items()}
+        out: dict[str, Any] = {"eval/episodes": episodes}
+        host = {k: float(v.mean()) for k, v in flat.items()}
+        out["eval/return"] = host["return"]
+        out["eval/episode_len"] = host["length"]
+        out["eval/success_once"] = host["success_once"] if has["success"] else None
+        out["eval/success_at_end"] = host["success_at_end"] if has["success"] else None
+        out["eval/coverage"] = host["coverage"] if has["coverage"] else None
+        return out, [records[k] for k in sorted(records)]
+
+    def _uniform_action(self, gen: torch.Generator) -> torch.Tensor:
+        """(Ne,) int64 uniform over the discrete actions, or (Ne, A) uniform in the Box bounds."""
+        env = self.env
+        if env.spec.num_actions is not None:
+            return torch.randint(0, env.spec.num_actions, (env.num_envs,), device=env.device, generator=gen)
+        u = torch.rand((env.num_envs, env.spec.action_dim), device=env.device, generator=gen)
+        low, high = env.action_low.reshape(-1), env.action_high.reshape(-1)
+        return low + u * (high - low)
+
+    def close(self) -> None:
+        if self.env is not None:
+            self.env.close()
+            self.env = None
+
+
+def _make_eval_env(cfg: TrainConfig, num_envs: int) -> VecEnv:
+    import inspect
+
+    if "purpose" in inspect.signature(make_vec_env).parameters:
+        return make_vec_env(cfg, purpose="eval", num_envs=num_envs)
+    import dataclasses  # TEMPORARY until the C3 VecEnv lands
+
+    return make_vec_env(dataclasses.replace(cfg, num_envs=num_envs))
+
+
+def _put(table: torch.Tensor, row: torch.Tensor, col: torch.Tensor, mask: torch.Tensor, value: torch.Tensor) -> None:
+    """``table[row[i], col[i]] = value[i]`` where ``mask[i]`` (batched, no host sync)."""
+    table[row, col] = torch.where(mask, value, table[row, col])
