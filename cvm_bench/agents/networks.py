@@ -1,12 +1,16 @@
-"""Actor-critic networks for ManiSkill observation dicts.
+"""Networks shared by the policy and the intrinsic rewards: one MLP builder, one image encoder.
 
 Observations are dicts of (B, *shape) tensors with keys ``state`` (float32, (B, D)),
-``rgb`` (uint8, (B, H, W, 3*cams)) and ``depth`` ((B, H, W, cams)), as
-``FlattenRGBDObservationWrapper`` gives them. ``ObsEncoder`` turns one into a
-(B, F) float feature: the state vector as is (state-only) or a CNN over the
-channel-concatenated rgb/depth images fused with a state MLP. The actor and critic
-MLPs sit on top of that feature, optionally concatenated with a latent z
-(B, latent_dim) when the intrinsic reward conditions the policy (RLE, METRA, HILP).
+``rgb`` (uint8, (B, H, W, 3*cams)) and ``depth`` ((B, H, W, cams); ManiSkill gives int16
+millimetres, float depth is taken as metres), as ``FlattenRGBDObservationWrapper`` gives
+them. Images stay in their integer dtype until :class:`ImageEncoder` (the only place that
+turns pixels into floats), so rollouts and replay buffers hold uint8/int16.
+
+- :func:`mlp`: the one MLP builder (policy heads, latent encoders, dynamics heads).
+- :class:`ImageEncoder`: the one conv encoder (NatureCNN, as ManiSkill's PPO rgb baseline)
+  over all cameras' rgb and depth channels.
+- :class:`ObsEncoder`: the policy's trunk; :class:`ActorCritic`: the PPO policy and value.
+- :class:`PhiNet` / :func:`make_phi`: the latent encoder phi(s) of the intrinsic rewards.
 """
 
 from __future__ import annotations
@@ -17,9 +21,10 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
-from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.types import EnvSpec, Obs
 
-Obs = dict[str, torch.Tensor]
+IMAGE_KEYS = ("rgb", "depth")
+OBS_KEYS = ("state", *IMAGE_KEYS)
 
 
 def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias: float = 0.0) -> nn.Module:
@@ -29,50 +34,111 @@ def layer_init(layer: nn.Module, std: float = math.sqrt(2), bias: float = 0.0) -
     return layer
 
 
-def mlp(in_dim: int, hidden_dim: int, hidden_layers: int, out_dim: int, out_std: float) -> nn.Sequential:
-    """``hidden_layers`` tanh layers of ``hidden_dim``, then a linear output with init gain ``out_std``."""
+def mlp(in_dim: int, hidden_dim: int, out_dim: int, hidden_layers: int = 2,
+        activation: type[nn.Module] = nn.ReLU, out_gain: float | None = None) -> nn.Sequential:
+    """``hidden_layers`` x (Linear(hidden_dim) + activation), then Linear(out_dim).
+
+    ``out_gain=None``: PyTorch's default initialisation. A number: the PPO initialisation,
+    orthogonal weights with gain sqrt(2) on hidden layers and ``out_gain`` on the output.
+    """
     layers: list[nn.Module] = []
     d = in_dim
     for _ in range(hidden_layers):
-        layers += [layer_init(nn.Linear(d, hidden_dim)), nn.Tanh()]
+        linear = nn.Linear(d, hidden_dim)
+        layers += [linear if out_gain is None else layer_init(linear), activation()]
         d = hidden_dim
-    layers.append(layer_init(nn.Linear(d, out_dim), std=out_std))
+    linear = nn.Linear(d, out_dim)
+    layers.append(linear if out_gain is None else layer_init(linear, std=out_gain))
     return nn.Sequential(*layers)
 
 
+def check_obs_shapes(spec: EnvSpec, who: str) -> None:
+    """ValueError naming the bad key/shape unless ``spec.obs_shapes`` is state (D,) and/or images (H, W, C)."""
+    shapes = spec.obs_shapes
+    if not shapes:
+        raise ValueError(f"{who}: spec.obs_shapes is empty; need at least one of {list(OBS_KEYS)}")
+    unknown = sorted(set(shapes) - set(OBS_KEYS))
+    if unknown:
+        raise ValueError(f"{who}: unsupported observation keys {unknown}; supported: {list(OBS_KEYS)}")
+    if "state" in shapes and len(shapes["state"]) != 1:
+        raise ValueError(f"{who}: 'state' must be 1-D per env, got shape {tuple(shapes['state'])}")
+    hw = None
+    for k in IMAGE_KEYS:
+        if k in shapes:
+            if len(shapes[k]) != 3:
+                raise ValueError(f"{who}: {k!r} must be (H, W, C) per env, got {tuple(shapes[k])}")
+            if hw is not None and tuple(shapes[k][:2]) != hw:
+                raise ValueError(f"{who}: rgb and depth must share H, W; got {hw} and {tuple(shapes[k][:2])}")
+            hw = tuple(shapes[k][:2])
+
+
+def image_planes(obs: Obs, keys: list[str]) -> torch.Tensor:
+    """(B, H, W, C) images of ``keys`` -> one float (B, C_total, H, W) in [0, 1].
+
+    rgb uint8 -> x / 255; depth: integer millimetres -> metres d -> d / (1 + d) (float depth
+    is taken as metres), so near obstacles keep resolution and far ones saturate below 1.
+    """
+    planes = []
+    for k in keys:
+        x = obs[k]
+        if k == "rgb":
+            planes.append(x.float() / 255.0)
+        else:
+            d = (x.float() / 1000.0 if not x.is_floating_point() else x.float()).clamp_min(0.0)
+            planes.append(d / (1.0 + d))
+    return torch.cat(planes, dim=-1).permute(0, 3, 1, 2)
+
+
+class ImageEncoder(nn.Module):
+    """The conv encoder: all cameras' rgb + depth (B, H, W, C) -> (B, out_dim) float32, ReLU features.
+
+    NatureCNN (Mnih et al., 2015; ManiSkill's PPO rgb baseline): conv 32 8x8/4, 64 4x4/2,
+    64 3x3/1, then Linear + ReLU. Images smaller than 36 px (down to 12 px) use the same three
+    layers with 4x4/2, 3x3/1, 3x3/1 kernels so tiny cameras still work. Orthogonal init.
+    """
+
+    def __init__(self, spec: EnvSpec, out_dim: int = 256):
+        super().__init__()
+        check_obs_shapes(spec, "ImageEncoder")
+        self.keys = [k for k in IMAGE_KEYS if k in spec.obs_shapes]
+        if not self.keys:
+            raise ValueError(f"ImageEncoder: spec has no image key {list(IMAGE_KEYS)}: {spec.obs_shapes}")
+        h, w = spec.obs_shapes[self.keys[0]][:2]
+        channels = sum(spec.obs_shapes[k][2] for k in self.keys)
+        if min(h, w) < 12:
+            raise ValueError(f"ImageEncoder: images must be at least 12x12, got {h}x{w}")
+        kernels = ((8, 4), (4, 2), (3, 1)) if min(h, w) >= 36 else ((4, 2), (3, 1), (3, 1))
+        layers: list[nn.Module] = []
+        c = channels
+        for out_c, (k, s) in zip((32, 64, 64), kernels):
+            layers += [layer_init(nn.Conv2d(c, out_c, k, stride=s)), nn.ReLU()]
+            c = out_c
+        self.cnn = nn.Sequential(*layers, nn.Flatten())
+        with torch.no_grad():
+            n_flat = self.cnn(torch.zeros(1, channels, h, w)).shape[1]
+        self.proj = nn.Sequential(layer_init(nn.Linear(n_flat, out_dim)), nn.ReLU())
+        self.out_dim = out_dim
+
+    def forward(self, obs: Obs) -> torch.Tensor:
+        return self.proj(self.cnn(image_planes(obs, self.keys)))
+
+
 class ObsEncoder(nn.Module):
-    """Observation dict -> feature (B, out_dim) float32.
+    """The policy's trunk: observation dict -> feature (B, out_dim) float32.
 
     State-only: identity on ``state`` (out_dim = D), the MLP heads do the work.
-    Images: a NatureCNN-style conv stack over rgb (/255) and depth channels
-    concatenated (all cameras), projected to ``image_dim``; with ``state`` present
-    it is fused with a one-layer state MLP (``state_dim``).
+    Images: :class:`ImageEncoder` to ``image_dim``; with ``state`` present it is fused with a
+    one-layer state MLP (``state_dim``).
     """
 
     def __init__(self, spec: EnvSpec, image_dim: int = 256, state_dim: int = 256):
         super().__init__()
-        self.keys = sorted(spec.obs_shapes)
-        unknown = set(self.keys) - {"state", "rgb", "depth"}
-        if unknown:
-            raise ValueError(f"ObsEncoder: unknown observation keys {sorted(unknown)}; valid: state, rgb, depth")
+        check_obs_shapes(spec, "ObsEncoder")
         self.has_state = "state" in spec.obs_shapes
-        self.image_keys = [k for k in ("rgb", "depth") if k in spec.obs_shapes]
-        if not self.image_keys:
-            (d,) = spec.obs_shapes["state"]
-            self.cnn = None
-            self.out_dim = d
+        self.image = ImageEncoder(spec, image_dim) if any(k in spec.obs_shapes for k in IMAGE_KEYS) else None
+        if self.image is None:
+            (self.out_dim,) = spec.obs_shapes["state"]
             return
-        h, w = spec.obs_shapes[self.image_keys[0]][:2]
-        channels = sum(spec.obs_shapes[k][2] for k in self.image_keys)
-        self.cnn = nn.Sequential(
-            layer_init(nn.Conv2d(channels, 32, 8, stride=4)), nn.ReLU(),
-            layer_init(nn.Conv2d(32, 64, 4, stride=2)), nn.ReLU(),
-            layer_init(nn.Conv2d(64, 64, 3, stride=1)), nn.ReLU(),
-            nn.Flatten(),
-        )
-        with torch.no_grad():
-            n_flat = self.cnn(torch.zeros(1, channels, h, w)).shape[1]
-        self.image_proj = nn.Sequential(layer_init(nn.Linear(n_flat, image_dim)), nn.ReLU())
         self.out_dim = image_dim
         if self.has_state:
             (d,) = spec.obs_shapes["state"]
@@ -80,17 +146,77 @@ class ObsEncoder(nn.Module):
             self.out_dim += state_dim
 
     def forward(self, obs: Obs) -> torch.Tensor:
-        if self.cnn is None:
+        if self.image is None:
             return obs["state"].float()
-        images = []
-        for k in self.image_keys:
-            x = obs[k].float()
-            images.append(x / 255.0 if k == "rgb" else x)
-        x = torch.cat(images, dim=-1).permute(0, 3, 1, 2)  # (B, H, W, C) -> (B, C, H, W)
-        feat = self.image_proj(self.cnn(x))
+        feat = self.image(obs)
         if self.has_state:
             feat = torch.cat([feat, self.state_mlp(obs["state"].float())], dim=-1)
         return feat
+
+
+class PhiNet(nn.Module):
+    """``phi``: obs dict -> latent (*lead, latent_dim) float32 on the parameters' device.
+
+    Inputs may carry any leading batch shape: ``obs[k]`` of shape (*lead, *obs_shapes[k]).
+    State-only: a 2-hidden-layer ELU :func:`mlp`. Images: :class:`ImageEncoder` to ``hidden``,
+    fused with a Linear + ELU state branch when ``state`` exists, then a 1-hidden-layer ELU
+    MLP to ``latent_dim``. Keys of the observation not in the spec are ignored.
+    """
+
+    def __init__(self, spec: EnvSpec, latent_dim: int = 32, hidden: int = 256):
+        super().__init__()
+        if latent_dim < 1 or hidden < 1:
+            raise ValueError(f"latent_dim and hidden must be >= 1, got latent_dim={latent_dim}, hidden={hidden}")
+        check_obs_shapes(spec, "make_phi")
+        self.obs_shapes = {k: tuple(v) for k, v in spec.obs_shapes.items()}
+        self.latent_dim = latent_dim
+        self.has_state = "state" in self.obs_shapes
+        if not any(k in self.obs_shapes for k in IMAGE_KEYS):
+            self.image = None
+            self.state_net = mlp(self.obs_shapes["state"][0], hidden, latent_dim, 2, nn.ELU)
+            return
+        self.image = ImageEncoder(spec, hidden)
+        fused = hidden
+        if self.has_state:
+            self.state_proj = nn.Sequential(nn.Linear(self.obs_shapes["state"][0], hidden), nn.ELU())
+            fused += hidden
+        self.head = mlp(fused, hidden, latent_dim, 1, nn.ELU)
+
+    def _lead(self, obs: Obs) -> tuple[int, ...]:
+        for k, shape in self.obs_shapes.items():
+            if k not in obs:
+                raise ValueError(f"phi: observation key {k!r} missing; got keys {sorted(obs)}")
+            x = obs[k]
+            if tuple(x.shape[x.dim() - len(shape):]) != shape:
+                raise ValueError(f"phi: obs[{k!r}] has shape {tuple(x.shape)}, expected (*batch, {shape})")
+        k, shape = next(iter(self.obs_shapes.items()))
+        return tuple(obs[k].shape[: obs[k].dim() - len(shape)])
+
+    def forward(self, obs: Obs) -> torch.Tensor:
+        lead = self._lead(obs)
+        flat = {k: obs[k].reshape(-1, *self.obs_shapes[k]) for k in self.obs_shapes}
+        if self.image is None:
+            return self.state_net(flat["state"].float()).reshape(*lead, self.latent_dim)
+        feats = [self.image(flat)]
+        if self.has_state:
+            feats.append(self.state_proj(flat["state"].float()))
+        return self.head(torch.cat(feats, dim=-1)).reshape(*lead, self.latent_dim)
+
+
+def make_phi(spec: EnvSpec, latent_dim: int = 32, hidden: int = 256) -> PhiNet:
+    """Encoder phi for ``spec`` on ``spec.device``: obs dict of (B, *shape) -> (B, latent_dim)."""
+    return PhiNet(spec, latent_dim=latent_dim, hidden=hidden).to(spec.device)
+
+
+def encode_chunked(net: nn.Module, obs: Obs, chunk: int = 8192) -> torch.Tensor:
+    """``net(obs)`` for obs of shape (M, *shape) in chunks of ``chunk`` rows -> (M, out).
+
+    Bounds the activation memory of image encoders on large rollouts (T * N rows).
+    """
+    m = next(iter(obs.values())).shape[0]
+    if m <= chunk:
+        return net(obs)
+    return torch.cat([net({k: v[i:i + chunk] for k, v in obs.items()}) for i in range(0, m, chunk)], dim=0)
 
 
 class ActorCritic(nn.Module):
@@ -119,8 +245,8 @@ class ActorCritic(nn.Module):
         self.encoder = ObsEncoder(spec)
         in_dim = self.encoder.out_dim + self.latent_dim
         out = spec.num_actions if self.discrete else spec.action_dim
-        self.actor = mlp(in_dim, hidden_dim, hidden_layers, out, out_std=0.01 * math.sqrt(2))
-        self.critic = mlp(in_dim, hidden_dim, hidden_layers, num_values, out_std=1.0)
+        self.actor = mlp(in_dim, hidden_dim, out, hidden_layers, nn.Tanh, out_gain=0.01 * math.sqrt(2))
+        self.critic = mlp(in_dim, hidden_dim, num_values, hidden_layers, nn.Tanh, out_gain=1.0)
         if not self.discrete:
             self.actor_logstd = nn.Parameter(torch.full((1, spec.action_dim), float(init_logstd)))
 

@@ -27,21 +27,13 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    ForwardDynamics,
-    InverseDynamics,
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    seeded,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
+from cvm_bench.agents.intrinsic.encoders import ForwardDynamics, InverseDynamics
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.normalize import RunningMeanStd
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 def knn_mean_distance(y: torch.Tensor, k: int, max_particles: int, generator: torch.Generator,
@@ -93,8 +85,8 @@ class APT(TrainedReward):
                        num_updates=num_updates, batch_size=batch_size)
         self.knn_k, self.max_particles = int(knn_k), int(max_particles)
         self.num_updates, self.batch_size = num_updates, batch_size
-        with seeded(self.seed):
-            self.rep = make_encoder(spec, rep_dim, hidden)
+        with self.init_rng():
+            self.rep = make_phi(spec, rep_dim, hidden)
             self.forward_model = ForwardDynamics(rep_dim, spec, hidden, squared=False)
             self.backward_model = InverseDynamics(rep_dim, spec, hidden)
         self.distance_rms = RunningMeanStd((), device=self.device)
@@ -104,20 +96,32 @@ class APT(TrainedReward):
 
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
-        y = encode(self.rep, flat_obs(batch.next_obs))
+        y = encode_chunked(self.rep, flatten_time(batch.next_obs))
         dist = knn_mean_distance(y, self.knn_k, self.max_particles, self.generator)
         self.distance_rms.update(dist)
         return torch.log1p(dist / (self.distance_rms.mean + 1e-8)).reshape(batch.rewards.shape)
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        table = self.training_table(batch)
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M): the particles are the trajectories' own next states, distances divided by their
+        mean (not the running one); particle subsampling from a generator seeded with ``seed``.
+        No state changes."""
+        y = encode_chunked(self.rep, flatten_time(batch.next_obs))
+        g = torch.Generator(device=self.device)
+        g.manual_seed(self.seed)
+        dist = knn_mean_distance(y, self.knn_k, self.max_particles, g)
+        bonus = torch.log1p(dist / (dist.mean() + 1e-8)).reshape(batch.rewards.shape)
+        return mask_after_end(bonus, batch.dones)
+
+    def update(self, batch: RolloutBatch) -> None:
+        data = self.training_data(batch)
         fwd_sum = torch.zeros((), device=self.device)
         bwd_sum = torch.zeros((), device=self.device)
         for _ in range(self.num_updates):
-            mb = self.minibatch(table, self.batch_size)
+            mb = data.sample(self.batch_size, self.generator)
             y, y_next = self.rep(mb["obs"]), self.rep(mb["next_obs"])
             fwd = self.forward_model.loss(y, y_next, mb["actions"])
             bwd = self.backward_model.loss(y, y_next, mb["actions"])
             self.step(fwd + bwd)
             fwd_sum, bwd_sum = fwd_sum + fwd.detach(), bwd_sum + bwd.detach()
-        return to_floats({"apt_forward_loss": fwd_sum, "apt_backward_loss": bwd_sum}, self.num_updates)
+        self.record(apt_forward_loss=fwd_sum / self.num_updates, apt_backward_loss=bwd_sum / self.num_updates)

@@ -13,7 +13,7 @@ lambda = 0.1 (official ``--ridge 0.1``), embedding width 32 (the paper's encoder
 the CVM paper, so all latent methods compare at one width), Adam lr 3e-4.
 
 ``e3b-pm`` ("E3B with PM", CVM paper Table 3) is the same bonus with phi trained on minibatches of
-the policy-mixture buffer (``encoders.PolicyMixtureBuffer``: the rollouts of the last K = 4 policy
+the policy-mixture buffer (``mixture.PolicyMixtureBuffer``: the rollouts of the last K = 4 policy
 snapshots) instead of the current rollout alone.
 
 Shapes: inverse covariances (N, d, d) float32; ``compute(batch)`` -> (T, N) float32, batch device.
@@ -23,19 +23,12 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    InverseDynamics,
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    seeded,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
+from cvm_bench.agents.intrinsic.encoders import InverseDynamics
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 @register("e3b-pm", description="E3B with its embedding trained on the policy-mixture buffer (CVM Table 3)",
@@ -55,21 +48,19 @@ class E3B(TrainedReward):
         check_positive(embed_dim=embed_dim, hidden=hidden, ridge=ridge, lr=lr, num_updates=num_updates,
                        batch_size=batch_size)
         self.ridge, self.num_updates, self.batch_size = float(ridge), num_updates, batch_size
-        with seeded(self.seed):
-            self.phi = make_encoder(spec, embed_dim, hidden)
+        with self.init_rng():
+            self.phi = make_phi(spec, embed_dim, hidden)
             self.inverse_model = InverseDynamics(embed_dim, spec, hidden)
         eye = torch.eye(embed_dim) / self.ridge
         self.register_buffer("cov_inverse", eye.expand(spec.num_envs, embed_dim, embed_dim).clone())
         self.to(self.device)
         self.optimizer = torch.optim.Adam([*self.phi.parameters(), *self.inverse_model.parameters()], lr=lr)
 
-    @torch.no_grad()
-    def compute(self, batch: RolloutBatch) -> torch.Tensor:
+    def _scan(self, batch: RolloutBatch, cinv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """Bonuses (T, N) and the final C^-1 (N, d, d), starting from C^-1 = ``cinv`` (N, d, d)."""
         T, N = batch.rewards.shape
-        u = encode(self.phi, flat_obs(batch.next_obs)).reshape(T, N, -1)
-        d = u.shape[-1]
-        reset = torch.eye(d, device=self.device) / self.ridge
-        cinv = self.cov_inverse
+        u = encode_chunked(self.phi, flatten_time(batch.next_obs)).reshape(T, N, -1)
+        reset = torch.eye(u.shape[-1], device=self.device) / self.ridge
         bonus = torch.empty(T, N, device=self.device)
         for t in range(T):  # time loop, batched over envs
             v = torch.bmm(cinv, u[t].unsqueeze(-1)).squeeze(-1)  # C^-1 u, (N, d)
@@ -77,15 +68,27 @@ class E3B(TrainedReward):
             bonus[t] = b
             cinv = cinv - v.unsqueeze(-1) * v.unsqueeze(-2) / (1.0 + b)[:, None, None]
             cinv = torch.where(batch.dones[t][:, None, None], reset, cinv)
+        return bonus, cinv
+
+    @torch.no_grad()
+    def compute(self, batch: RolloutBatch) -> torch.Tensor:
+        bonus, cinv = self._scan(batch, self.cov_inverse)
         self.cov_inverse.copy_(cinv)
         return bonus
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        table = self.training_table(batch)
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M): each trajectory from its own C^-1 = I / lambda; the rollout's C^-1 is untouched."""
+        m, d = batch.rewards.shape[1], self.cov_inverse.shape[-1]
+        start = (torch.eye(d, device=self.device) / self.ridge).expand(m, d, d)
+        return mask_after_end(self._scan(batch, start)[0], batch.dones)
+
+    def update(self, batch: RolloutBatch) -> None:
+        data = self.training_data(batch)
         total = torch.zeros((), device=self.device)
         for _ in range(self.num_updates):
-            mb = self.minibatch(table, self.batch_size)
+            mb = data.sample(self.batch_size, self.generator)
             loss = self.inverse_model.loss(self.phi(mb["obs"]), self.phi(mb["next_obs"]), mb["actions"])
             self.step(loss)
             total = total + loss.detach()
-        return to_floats({"e3b_inverse_loss": total}, self.num_updates)
+        self.record(e3b_inverse_loss=total / self.num_updates)

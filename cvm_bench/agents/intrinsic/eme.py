@@ -33,19 +33,12 @@ import copy
 import torch
 from torch import nn
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    TrainedReward,
-    action_input,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    seeded,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive
+from cvm_bench.agents.intrinsic.encoders import action_input
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 class RewardEnsemble(nn.Module):
@@ -84,8 +77,8 @@ class EME(TrainedReward):
             raise ValueError(f"gamma must be in [0, 1), got {gamma!r}")
         self.gamma, self.policy_coef, self.max_scale, self.target_tau = gamma, policy_coef, max_scale, target_tau
         self.num_updates, self.batch_size = num_updates, batch_size
-        with seeded(self.seed):
-            self.phi = make_encoder(spec, embed_dim, hidden)
+        with self.init_rng():
+            self.phi = make_phi(spec, embed_dim, hidden)
             self.ensemble = RewardEnsemble(ensemble_size, embed_dim + spec.action_dim, hidden)
         self.phi_target = copy.deepcopy(self.phi).requires_grad_(False)
         self.to(self.device)
@@ -102,8 +95,8 @@ class EME(TrainedReward):
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         T, N = batch.rewards.shape
-        z = encode(self.phi, flat_obs(batch.obs))
-        z_next = encode(self.phi, flat_obs(batch.next_obs))
+        z = encode_chunked(self.phi, flatten_time(batch.obs))
+        z_next = encode_chunked(self.phi, flatten_time(batch.next_obs))
         actions = batch.actions.reshape(T * N, *batch.actions.shape[2:])
         return (self.scale(z, actions) * (z_next - z).norm(dim=-1)).reshape(T, N)
 
@@ -127,15 +120,15 @@ class EME(TrainedReward):
         reward = (preds - mb["rewards"].float()[None]).square().mean()
         return {"metric": metric, "reward": reward}
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        table = self.training_table(batch)
+    def update(self, batch: RolloutBatch) -> None:
+        data = self.training_data(batch)
         sums = {"metric": torch.zeros((), device=self.device), "reward": torch.zeros((), device=self.device)}
         for _ in range(self.num_updates):
-            mb = self.minibatch(table, self.batch_size)  # i.i.d. rows: consecutive pairs are random pairs
+            mb = data.sample(self.batch_size, self.generator)  # i.i.d. rows: consecutive pairs are random pairs
             out = self.losses(mb)
             self.step(out["metric"] + out["reward"])
             with torch.no_grad():
                 for p, tp in zip(self.phi.parameters(), self.phi_target.parameters()):
                     tp.lerp_(p, self.target_tau)
             sums = {k: sums[k] + out[k].detach() for k in sums}
-        return to_floats({f"eme_{k}_loss": v for k, v in sums.items()}, self.num_updates)
+        self.record(**{f"eme_{k}_loss": v / self.num_updates for k, v in sums.items()})

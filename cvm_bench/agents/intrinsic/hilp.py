@@ -32,21 +32,16 @@ import math
 
 import torch
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    LatentSchedule,
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    require_latents,
-    seeded,
-    take_rows,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import LatentSchedule, TrainedReward, check_positive, mask_after_end, require_latents
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
+
+
+def _rows(obs: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torch.Tensor]:
+    """Rows ``idx`` (M,) of every key of a flat observation dict."""
+    return {k: v[idx] for k, v in obs.items()}
 
 
 def episode_ends(dones: torch.Tensor) -> torch.Tensor:
@@ -83,9 +78,9 @@ class HILP(TrainedReward):
         self.latent_dim = int(latent_dim)
         self.gamma, self.expectile, self.target_tau, self.p_trajgoal = gamma, expectile, target_tau, p_trajgoal
         self.num_updates, self.batch_size = num_updates, batch_size
-        with seeded(self.seed):
-            self.phi1 = make_encoder(spec, latent_dim, hidden)
-            self.phi2 = make_encoder(spec, latent_dim, hidden)
+        with self.init_rng():
+            self.phi1 = make_phi(spec, latent_dim, hidden)
+            self.phi2 = make_phi(spec, latent_dim, hidden)
         self.phi1_target = copy.deepcopy(self.phi1).requires_grad_(False)
         self.phi2_target = copy.deepcopy(self.phi2).requires_grad_(False)
         self.schedule = LatentSchedule(spec.num_envs, latent_dim, self.generator, self.device, dist="sphere",
@@ -108,8 +103,13 @@ class HILP(TrainedReward):
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         z = require_latents(batch, self.latent_dim, "hilp")
         T, N = batch.rewards.shape
-        delta = encode(self.phi1, flat_obs(batch.next_obs)) - encode(self.phi1, flat_obs(batch.obs))
+        delta = encode_chunked(self.phi1, flatten_time(batch.next_obs)) - encode_chunked(self.phi1, flatten_time(batch.obs))
         return (delta.reshape(T, N, -1) * z).sum(-1)
+
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M); z from ``batch.latents``, else one fresh schedule per trajectory (seeded, see base)."""
+        return mask_after_end(self.compute(self.schedule.with_latents(batch, self.seed)), batch.dones)
 
     def sample_goals(self, ends: torch.Tensor, n: int):
         """n (s, s', g) triples for a rollout whose ``episode_ends`` are ``ends`` (T, N).
@@ -141,20 +141,20 @@ class HILP(TrainedReward):
         l2 = weight * (-1.0 + self.gamma * nv2 - self.value(self.phi2, obs, goals)).square()
         return (l1 + l2).mean()
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        obs, nxt = flat_obs(batch.obs), flat_obs(batch.next_obs)
+    def update(self, batch: RolloutBatch) -> None:
+        obs, nxt = flatten_time(batch.obs), flatten_time(batch.next_obs)
         ends = episode_ends(batch.dones)
         total = torch.zeros((), device=self.device)
         for _ in range(self.num_updates):
             rows, traj_rows, random_rows, use_traj = self.sample_goals(ends, self.batch_size)
-            traj_goals, random_goals = take_rows(nxt, traj_rows), take_rows(obs, random_rows)
+            traj_goals, random_goals = _rows(nxt, traj_rows), _rows(obs, random_rows)
             goals = {k: torch.where(use_traj.reshape(-1, *[1] * (v.dim() - 1)), v, random_goals[k])
                      for k, v in traj_goals.items()}
-            loss = self.loss(take_rows(obs, rows), take_rows(nxt, rows), goals)
+            loss = self.loss(_rows(obs, rows), _rows(nxt, rows), goals)
             self.step(loss)
             total = total + loss.detach()
             with torch.no_grad():
                 for online, target in ((self.phi1, self.phi1_target), (self.phi2, self.phi2_target)):
                     for p, tp in zip(online.parameters(), target.parameters()):
                         tp.lerp_(p, self.target_tau)
-        return to_floats({"hilp_value_loss": total}, self.num_updates)
+        self.record(hilp_value_loss=total / self.num_updates)

@@ -28,20 +28,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    LatentSchedule,
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    require_latents,
-    seeded,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import LatentSchedule, TrainedReward, check_positive, mask_after_end, require_latents
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 @register("metra", description="METRA: temporal-distance-constrained skills (Park et al., 2024)")
@@ -59,8 +50,8 @@ class METRA(TrainedReward):
                        num_updates=num_updates, batch_size=batch_size)
         self.latent_dim = int(latent_dim)
         self.dual_slack, self.num_updates, self.batch_size = dual_slack, num_updates, batch_size
-        with seeded(self.seed):
-            self.phi = make_encoder(spec, latent_dim, hidden)
+        with self.init_rng():
+            self.phi = make_phi(spec, latent_dim, hidden)
         # official code parametrises lambda = exp(log_lambda) so that it stays positive
         self.log_dual_lam = nn.Parameter(torch.tensor(float(dual_lam)).log())
         self.schedule = LatentSchedule(spec.num_envs, latent_dim, self.generator, self.device, dist="sphere",
@@ -85,8 +76,13 @@ class METRA(TrainedReward):
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         z = require_latents(batch, self.latent_dim, "metra")
         T, N = batch.rewards.shape
-        delta = encode(self.phi, flat_obs(batch.next_obs)) - encode(self.phi, flat_obs(batch.obs))
+        delta = encode_chunked(self.phi, flatten_time(batch.next_obs)) - encode_chunked(self.phi, flatten_time(batch.obs))
         return (delta.reshape(T, N, -1) * z).sum(-1)
+
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M); z from ``batch.latents``, else one fresh schedule per trajectory (seeded, see base)."""
+        return mask_after_end(self.compute(self.schedule.with_latents(batch, self.seed)), batch.dones)
 
     def losses(self, obs, next_obs, z: torch.Tensor) -> dict[str, torch.Tensor]:
         """METRA's phi and dual losses on transitions (obs, next_obs) with skills z (B, d)."""
@@ -98,9 +94,9 @@ class METRA(TrainedReward):
         return {"phi": phi_loss, "dual": dual_loss, "progress": progress.mean().detach(),
                 "violation": (-cst).clamp_min(0).mean().detach()}
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
+    def update(self, batch: RolloutBatch) -> None:
         z_all = require_latents(batch, self.latent_dim, "metra").reshape(-1, self.latent_dim)
-        obs, nxt = flat_obs(batch.obs), flat_obs(batch.next_obs)
+        obs, nxt = flatten_time(batch.obs), flatten_time(batch.next_obs)
         m = z_all.shape[0]
         sums = {"phi": 0.0, "dual": 0.0, "progress": 0.0, "violation": 0.0}
         for _ in range(self.num_updates):
@@ -110,4 +106,4 @@ class METRA(TrainedReward):
             sums = {k: sums[k] + out[k].detach() for k in sums}
         stats = {f"metra_{k}": v / self.num_updates for k, v in sums.items()}
         stats["metra_dual_lam"] = self.dual_lam.detach()
-        return to_floats(stats)
+        self.record(**stats)

@@ -19,6 +19,3 @@ class NoBonus(IntrinsicReward):
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         return torch.zeros_like(batch.rewards, dtype=torch.float32)
-
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        return {}

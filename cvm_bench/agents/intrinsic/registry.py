@@ -41,7 +41,7 @@ def _load_all() -> None:
     import cvm_bench.agents.intrinsic as pkg
 
     for info in pkgutil.iter_modules(pkg.__path__):
-        if info.name not in {"base", "registry", "normalize"}:
+        if info.name not in {"base", "registry", "normalize", "mixture", "covariance", "encoders"}:
             importlib.import_module(f"{pkg.__name__}.{info.name}")
     _LOADED = True
 

@@ -23,20 +23,12 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    ForwardDynamics,
-    InverseDynamics,
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    seeded,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
+from cvm_bench.agents.intrinsic.encoders import ForwardDynamics, InverseDynamics
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 def hash_features(obs: dict[str, torch.Tensor], pool: int = 8) -> torch.Tensor:
@@ -87,8 +79,8 @@ class RIDE(TrainedReward):
             raise ValueError(f"hash_bits must be in [1, 20], got {hash_bits!r}")
         self.forward_coef, self.inverse_coef = forward_coef, inverse_coef
         self.num_updates, self.batch_size = num_updates, batch_size
-        with seeded(self.seed):
-            self.phi = make_encoder(spec, embed_dim, hidden)
+        with self.init_rng():
+            self.phi = make_phi(spec, embed_dim, hidden)
             self.forward_model = ForwardDynamics(embed_dim, spec, hidden, squared=False)
             self.inverse_model = InverseDynamics(embed_dim, spec, hidden)
             self.register_buffer("hash_proj", torch.randn(hash_width(spec), hash_bits))
@@ -103,15 +95,14 @@ class RIDE(TrainedReward):
         bits = (hash_features(obs) @ self.hash_proj) > 0
         return (bits.long() * self.bit_weights).sum(-1)
 
-    @torch.no_grad()
-    def compute(self, batch: RolloutBatch) -> torch.Tensor:
+    def _scan(self, batch: RolloutBatch, counts: torch.Tensor) -> torch.Tensor:
+        """Bonuses (T, N); advances the visit ``counts`` (N, 2^bits) in place."""
         T, N = batch.rewards.shape
-        obs, nxt = flat_obs(batch.obs), flat_obs(batch.next_obs)
-        impact = (encode(self.phi, nxt) - encode(self.phi, obs)).norm(dim=-1).reshape(T, N)
+        obs, nxt = flatten_time(batch.obs), flatten_time(batch.next_obs)
+        impact = (encode_chunked(self.phi, nxt) - encode_chunked(self.phi, obs)).norm(dim=-1).reshape(T, N)
         codes = self.codes(nxt).reshape(T, N)
         dones = batch.dones
         rows = torch.arange(N, device=self.device)
-        counts = self.episodic_counts
         visits = torch.empty(T, N, device=self.device)
         for t in range(T):  # time loop, batched over envs
             counts[rows, codes[t]] += 1
@@ -119,15 +110,26 @@ class RIDE(TrainedReward):
             counts.masked_fill_(dones[t][:, None], 0)
         return impact / visits.sqrt()
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        table = self.training_table(batch)
+    @torch.no_grad()
+    def compute(self, batch: RolloutBatch) -> torch.Tensor:
+        return self._scan(batch, self.episodic_counts)
+
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M): each trajectory counts its own visits from zero; the rollout's counts are untouched."""
+        counts = torch.zeros(batch.rewards.shape[1], self.episodic_counts.shape[1], dtype=self.episodic_counts.dtype,
+                             device=self.device)
+        return mask_after_end(self._scan(batch, counts), batch.dones)
+
+    def update(self, batch: RolloutBatch) -> None:
+        data = self.training_data(batch)
         fwd_sum = torch.zeros((), device=self.device)
         inv_sum = torch.zeros((), device=self.device)
         for _ in range(self.num_updates):
-            mb = self.minibatch(table, self.batch_size)
+            mb = data.sample(self.batch_size, self.generator)
             z, z_next = self.phi(mb["obs"]), self.phi(mb["next_obs"])
             fwd = self.forward_model.loss(z, z_next, mb["actions"])
             inv = self.inverse_model.loss(z, z_next, mb["actions"])
             self.step(self.forward_coef * fwd + self.inverse_coef * inv)
             fwd_sum, inv_sum = fwd_sum + fwd.detach(), inv_sum + inv.detach()
-        return to_floats({"ride_forward_loss": fwd_sum, "ride_inverse_loss": inv_sum}, self.num_updates)
+        self.record(ride_forward_loss=fwd_sum / self.num_updates, ride_inverse_loss=inv_sum / self.num_updates)

@@ -23,20 +23,12 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    LatentSchedule,
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    require_latents,
-    seeded,
-)
+from cvm_bench.agents.intrinsic.base import LatentSchedule, TrainedReward, check_positive, mask_after_end, require_latents
+from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.normalize import RunningMeanStd
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 @register("rle", description="Random Latent Exploration (Mahankali et al., 2024)")
@@ -51,8 +43,8 @@ class RLE(TrainedReward):
         check_positive(latent_dim=latent_dim, switch_steps=switch_steps, hidden=hidden)
         self.latent_dim = int(latent_dim)
         self.norm_features = bool(norm_features)
-        with seeded(self.seed):
-            self.features = make_encoder(spec, latent_dim, hidden).requires_grad_(False)
+        with self.init_rng():
+            self.features = make_phi(spec, latent_dim, hidden).requires_grad_(False)
         self.feature_rms = RunningMeanStd((latent_dim,), device=self.device)
         self.schedule = LatentSchedule(spec.num_envs, latent_dim, self.generator, self.device, dist="gaussian",
                                        switch_steps=switch_steps)
@@ -67,7 +59,7 @@ class RLE(TrainedReward):
         self.schedule.observe_step(dones)
 
     def _features(self, batch: RolloutBatch) -> torch.Tensor:
-        return encode(self.features, flat_obs(batch.next_obs)).reshape(*batch.rewards.shape, self.latent_dim)
+        return encode_chunked(self.features, flatten_time(batch.next_obs)).reshape(*batch.rewards.shape, self.latent_dim)
 
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
@@ -82,15 +74,30 @@ class RLE(TrainedReward):
         return (feat * z).sum(-1)
 
     @torch.no_grad()
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M); z from ``batch.latents``, else a fresh seeded schedule per trajectory; state untouched.
+
+        Before any statistics exist, the features are normalised with this batch's own.
+        """
+        batch = self.schedule.with_latents(batch, self.seed)
+        feat = self._features(batch)
+        if self.norm_features:
+            rms = self.feature_rms
+            if not self.stats_ready:
+                rms = RunningMeanStd((self.latent_dim,), device=self.device)
+                rms.update(feat)
+            feat = (feat - rms.mean) / (rms.std + 1e-5)
+        return mask_after_end((feat * batch.latents).sum(-1), batch.dones)
+
+    @torch.no_grad()
+    def update(self, batch: RolloutBatch) -> None:
         if self.norm_features and self.stats_pending:
             self.feature_rms.update(self._features(batch))
         self.stats_pending = True
-        return {}
 
-    def _extra(self):
+    def extra_state(self):
         return {"stats_ready": self.stats_ready, "stats_pending": self.stats_pending}
 
-    def _load_extra(self, state):
+    def load_extra_state(self, state):
         self.stats_ready = bool(state["stats_ready"])
         self.stats_pending = bool(state["stats_pending"])

@@ -28,27 +28,19 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cvm_bench.agents.types import EnvSpec
-from cvm_bench.agents.intrinsic.baseline_utils import (
-    TrainedReward,
-    check_positive,
-    encode,
-    flat_obs,
-    make_encoder,
-    mlp,
-    seeded,
-    to_floats,
-)
+from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
+from cvm_bench.agents.networks import encode_chunked, make_phi, mlp
+from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.intrinsic.normalize import ObsNormalizer
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
 class _Predictor(nn.Module):
     def __init__(self, spec: EnvSpec, rep_dim: int, hidden: int):
         super().__init__()
-        self.trunk = make_encoder(spec, rep_dim, hidden)
-        self.head = mlp(rep_dim, rep_dim, rep_dim, layers=2)
+        self.trunk = make_phi(spec, rep_dim, hidden)
+        self.head = mlp(rep_dim, rep_dim, rep_dim, 2, nn.ReLU)
 
     def forward(self, obs):
         return self.head(torch.relu(self.trunk(obs)))
@@ -70,8 +62,8 @@ class RND(TrainedReward):
         if not 0.0 < update_proportion <= 1.0:
             raise ValueError(f"update_proportion must be in (0, 1], got {update_proportion!r}")
         self.num_updates, self.batch_size, self.update_proportion = num_updates, batch_size, update_proportion
-        with seeded(self.seed):
-            self.target = make_encoder(spec, rep_dim, hidden).requires_grad_(False)
+        with self.init_rng():
+            self.target = make_phi(spec, rep_dim, hidden).requires_grad_(False)
             self.predictor = _Predictor(spec, rep_dim, hidden)
         # whitened keys: state, and rgb per pixel (RND whitens its frames per pixel); depth goes as is
         self.obs_clip = float(obs_clip)
@@ -97,36 +89,42 @@ class RND(TrainedReward):
 
     def _error(self, obs) -> torch.Tensor:
         x = self._inputs(obs)
-        return (encode(self.predictor, x) - encode(self.target, x)).square().mean(-1)
+        return (encode_chunked(self.predictor, x) - encode_chunked(self.target, x)).square().mean(-1)
 
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
-        nxt = flat_obs(batch.next_obs)
+        nxt = flatten_time(batch.next_obs)
         if not self.stats_ready:  # first rollout: it initialises the statistics (counted once)
             self._update_stats(nxt)
             self.stats_pending = False
         self.stats_ready = True
         return self._error(nxt).reshape(batch.rewards.shape)
 
-    def update(self, batch: RolloutBatch) -> dict[str, float]:
-        table = self.training_table(batch)
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M) prediction error with the current observation statistics; no state changes."""
+        err = self._error(flatten_time(batch.next_obs)).reshape(batch.rewards.shape)
+        return mask_after_end(err, batch.dones)
+
+    def update(self, batch: RolloutBatch) -> None:
+        data = self.training_data(batch)
         if self.stats_pending:  # RND updates the observation statistics with every rollout
             self._update_stats(batch.next_obs)
         self.stats_pending = True
         total = torch.zeros((), device=self.device)
         for _ in range(self.num_updates):
-            mb = self.minibatch(table, self.batch_size)
+            mb = data.sample(self.batch_size, self.generator)
             err = self._error(mb["next_obs"])
             keep = (torch.rand(err.shape, generator=self.generator, device=self.device)
                     < self.update_proportion).float()
             loss = (err * keep).sum() / keep.sum().clamp_min(1.0)
             self.step(loss)
             total = total + loss.detach()
-        return to_floats({"rnd_predictor_loss": total}, self.num_updates)
+        self.record(rnd_predictor_loss=total / self.num_updates)
 
-    def _extra(self):
+    def extra_state(self):
         return {"stats_ready": self.stats_ready, "stats_pending": self.stats_pending}
 
-    def _load_extra(self, state):
+    def load_extra_state(self, state):
         self.stats_ready = bool(state["stats_ready"])
         self.stats_pending = bool(state["stats_pending"])

@@ -9,6 +9,7 @@ import torch
 
 from cvm_bench.agents.intrinsic import EnvSpec, make, names
 from cvm_bench.agents.intrinsic.apt import knn_mean_distance
+from cvm_bench.agents.intrinsic.base import TrainedReward
 from cvm_bench.agents.intrinsic.hilp import episode_ends
 from cvm_bench.agents.types import RolloutBatch
 
@@ -41,8 +42,10 @@ def state_spec(n=N, device="cpu", num_actions=None):
     return EnvSpec({"state": (D,)}, () if num_actions else (A,), num_actions, n, torch.device(device))
 
 
-def image_spec(n=2):
-    return EnvSpec({"state": (4,), "rgb": (36, 36, 3), "depth": (36, 36, 1)}, (A,), None, n)
+def image_spec(n=2, state=True):
+    """Tiny egocentric images: 16x16 rgb (uint8) + depth (int16 mm), with or without proprio state."""
+    shapes = {"rgb": (16, 16, 3), "depth": (16, 16, 1)}
+    return EnvSpec({"state": (4,), **shapes} if state else shapes, (A,), None, n)
 
 
 def random_batch(spec: EnvSpec, t=T, seed=0, done_p=0.2, version=0) -> RolloutBatch:
@@ -104,21 +107,35 @@ def test_compute_shape_device_and_no_grad(name):
     assert b.shape == (T, N) and b.dtype == torch.float32 and b.device == spec.device
     assert torch.isfinite(b).all()
     assert not b.requires_grad and b.grad_fn is None
-    stats = m.update(batch)
-    assert isinstance(stats, dict) and all(isinstance(v, float) for v in stats.values())
+    assert m.update(batch) is None  # C1: update returns nothing ...
+    stats = m.metrics()  # ... and every diagnostic is a 0-d tensor on the batch device
+    assert isinstance(stats, dict)
+    assert all(isinstance(v, torch.Tensor) and v.dim() == 0 and v.device == spec.device for v in stats.values())
+    assert all(torch.isfinite(v) for v in stats.values())
+    if isinstance(m, TrainedReward) and m.optimizer is not None:
+        assert stats, f"{name} trains networks but reports no loss"
     if m.latent_dim is not None:
         z = m.latent()
         assert z.shape == (N, m.latent_dim) and z.device == spec.device
 
 
 @pytest.mark.parametrize("name", names())
-def test_image_observations(name):
-    spec = image_spec()
+def test_image_observations_train_end_to_end(name):
+    # rgb+depth only (no state), as the egocentric modes give them: the conv encoder is phi's
+    # only input, so a trained method must move its image encoder's weights.
+    spec = image_spec(state=False)
     m = make(name, spec, **small_cfg(name))
-    batch = rollout_latents(m, random_batch(spec, t=3))
-    b = m.compute(batch)
-    assert b.shape == (3, 2) and torch.isfinite(b).all()
-    m.update(batch)
+    convs = {n: p.clone() for n, p in m.named_parameters() if ".image.cnn." in n and p.requires_grad}
+    for version in range(2):
+        batch = rollout_latents(m, random_batch(spec, t=3, seed=version, version=version))
+        assert batch.obs["rgb"].dtype == torch.uint8 and batch.obs["depth"].dtype == torch.int16
+        b = m.compute(batch)
+        assert b.shape == (3, 2) and torch.isfinite(b).all()
+        m.update(batch)
+    assert all(torch.isfinite(v) for v in m.metrics().values())
+    if isinstance(m, TrainedReward) and m.optimizer is not None:
+        moved = [n for n, p in m.named_parameters() if n in convs and not torch.equal(p, convs[n])]
+        assert moved, f"{name}: no conv weight of its image encoder was trained"
 
 
 @pytest.mark.parametrize("name", names())

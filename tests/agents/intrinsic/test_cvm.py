@@ -316,9 +316,10 @@ def test_update_trains_encoder_and_reports_metrics():
     batch = walk_batch()
     mod.compute(batch)
     before = [p.clone() for p in mod.phi.parameters()]
-    stats = mod.update(batch)
+    assert mod.update(batch) is None  # C1: diagnostics only through metrics()
+    stats = mod.metrics()
     for key in ("logdet", "logdet_growth", "drift", "encoder_loss", "metric_loss", "var_loss"):
-        assert isinstance(stats[key], float), key
+        assert isinstance(stats[key], torch.Tensor) and stats[key].dim() == 0, key
     assert stats["drift"] > 0.0  # the encoder moved; the probe was taken before the update
     assert stats["logdet_growth"] > 0.0
     assert any(not torch.equal(p, q) for p, q in zip(before, mod.phi.parameters(), strict=True))
@@ -327,8 +328,10 @@ def test_update_trains_encoder_and_reports_metrics():
     # Frozen encoder (lr = 0): drift is exactly zero.
     frozen = make("cvm", SPEC, lr=0.0, **SMALL)
     frozen.compute(batch)
-    assert frozen.update(batch)["drift"] == 0.0
-    assert frozen.update(walk_batch(version=1, seed=1))["drift"] == 0.0
+    frozen.update(batch)
+    assert frozen.metrics()["drift"] == 0.0
+    frozen.update(walk_batch(version=1, seed=1))
+    assert frozen.metrics()["drift"] == 0.0
 
 
 def test_mixture_buffer_keeps_last_k_snapshots_and_nopm_only_current():
@@ -360,8 +363,10 @@ def test_state_dict_roundtrip_resumes_identically():
     c.load_state_dict(torch.load(blob, weights_only=True))
     nxt = walk_batch(version=2, seed=9)
     torch.testing.assert_close(a.compute(nxt), c.compute(nxt), rtol=0, atol=0)
-    sa, sc = a.update(nxt), c.update(nxt)
-    assert sa == sc
+    a.update(nxt)
+    c.update(nxt)
+    ma, mc = a.metrics(), c.metrics()
+    assert set(ma) == set(mc) and all(torch.equal(ma[k], mc[k]) for k in ma)
 
 
 @pytest.mark.parametrize("name", ["cvm-exact", "cvm-dyn", "cvm-tem", "cvm-ld"])
@@ -371,7 +376,8 @@ def test_ablations_run(name):
     batch = walk_batch()
     b = mod.compute(batch)
     assert b.shape == (8, 3) and torch.isfinite(b).all()
-    stats = mod.update(batch)
+    mod.update(batch)
+    stats = mod.metrics()
     assert stats["drift"] > 0 and "logdet_growth" in stats
     if name == "cvm-ld":
         with torch.no_grad():
@@ -437,7 +443,8 @@ def test_reward_free_module_keeps_latent_spread():
     for v in range(40):
         b = walk_batch(t=16, version=v, seed=v, reward=0.0)
         mod.compute(b)
-        stats = mod.update(b)
+        mod.update(b)
+    stats = mod.metrics()
     with torch.no_grad():
         std = mod.phi({"state": states}).std(0)
     assert std.mean() > 2 * std0 and std.min() > 0.1, (std0, std)
@@ -464,6 +471,6 @@ def test_image_observations_end_to_end():
     )
     b = mod.compute(batch)
     assert b.shape == (4, 2) and torch.isfinite(b).all() and (b > 0).all()
-    stats = mod.update(batch)
-    assert stats["drift"] > 0
+    mod.update(batch)
+    assert mod.metrics()["drift"] > 0
     assert mod.buffer.sample(3)["obs"]["rgb"].dtype == torch.uint8
