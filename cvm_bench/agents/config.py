@@ -90,6 +90,17 @@ class TrainConfig:
     method_kwargs: dict = field(default_factory=dict)
     """Keyword arguments for ``intrinsic.make(method, spec, **method_kwargs)``."""
 
+    # --- regime ------------------------------------------------------------------------
+    regime: str = "online"
+    """``online`` (PPO, the agent collects its own data) or ``offline`` (SAC+BC on a fixed dataset,
+    ``cvm_bench.offline``): then ``total_steps`` counts gradient updates, ``num_steps`` is the
+    gradient updates per iteration (one metrics row each), and the env only evaluates."""
+    dataset: str | None = None
+    """Offline regime: the dataset directory written by ``cvm-bench collect`` (required there)."""
+    offline_kwargs: dict = field(default_factory=dict)
+    """Offline regime: overrides of the SAC+BC preset (``cvm_bench.offline.sac.SACConfig``, e.g.
+    ``algo="bc"``) and of the bonus fit (``bonus_updates``)."""
+
     # --- environment -----------------------------------------------------------------
     env_kwargs: dict = field(default_factory=dict)
     """Extra keyword arguments for ``gym.make(task, ...)`` (e.g. reward_mode, control_mode)."""
@@ -190,6 +201,7 @@ class TrainConfig:
         choices = {
             "preset": ("auto", *PRESETS), "obs_mode": ("state", "rgb", "depth", "rgbd"),
             "sim_backend": ("auto", "cpu", "physx_cpu", "gpu", "physx_cuda", "cuda"),
+            "regime": ("online", "offline"),
             "vector": ("auto", "async", "sync"), "bootstrap_at_done": ("truncated", "always"),
         }
         for name, valid in choices.items():
@@ -198,6 +210,8 @@ class TrainConfig:
         if not isinstance(self.method_kwargs, dict) or not isinstance(self.env_kwargs, dict):
             raise ValueError("TrainConfig.method_kwargs and env_kwargs must be dicts")
 
+        if self.regime == "offline" and not self.dataset:
+            raise ValueError("TrainConfig.regime='offline' needs dataset=DIR (a directory written by `cvm-bench collect`)")
     # --- derived -----------------------------------------------------------------------
     @property
     def effective_ext_coef(self) -> float:
@@ -206,8 +220,8 @@ class TrainConfig:
 
     @property
     def batch_size(self) -> int:
-        """Transitions per iteration, N * T."""
-        return self.num_envs * self.num_steps
+        """Transitions per iteration, N * T (offline regime: gradient updates per iteration, T)."""
+        return self.num_steps if self.regime == "offline" else self.num_envs * self.num_steps
 
     @property
     def num_iterations(self) -> int:

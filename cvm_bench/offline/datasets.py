@@ -125,8 +125,7 @@ class _Recorder:
         import gymnasium as gym
 
         self.env, self.level, self.rng = env, float(level), rng
-        space = env.unwrapped.single_action_space if not hasattr(env, "single_action_space") else env.single_action_space
-        space = getattr(env, "single_action_space", None) or space
+        space = getattr(env, "single_action_space", None) or env.unwrapped.single_action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         self.space = space
         self.obs: list[dict] = []
@@ -269,9 +268,12 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seed: 
     import gymnasium as gym
     from tqdm import tqdm
 
-    from cvm_bench.agents.envs import _wrap_maniskill
+    try:  # the trainers' wrapping, so observations have the keys and layout their VecEnv gives
+        from cvm_bench.agents.env_worker import wrap_maniskill
+    except ImportError:
+        from cvm_bench.agents.envs import _wrap_maniskill as wrap_maniskill
 
-    env = _wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
+    env = wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
     try:
         bar = tqdm(ids, total=ids.stop, initial=ids.start, desc=f"collect {task}", unit="ep", file=sys.stderr,
                    disable=not progress, dynamic_ncols=True)
@@ -280,11 +282,19 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seed: 
             rec = _Recorder(env, noise, rng)
             result = solve_episode(rec, seed + i)
             arrays = rec.episode()
-            meta = {"episode_id": i, "episode_seed": seed + i,
+            meta = {"episode_id": i, "episode_seed": seed + i, "action_space": _space_info(rec.space),
                     "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()}}
             _write_npz(shards / f"ep_{i:06d}.npz", arrays, meta)
     finally:
         env.close()
+
+
+def _space_info(space) -> dict:
+    """What a learner needs of the action space: ``num_actions`` (Discrete) or Box ``low``/``high``."""
+    if hasattr(space, "n"):
+        return {"num_actions": int(space.n)}
+    return {"low": np.asarray(space.low, dtype=np.float64).reshape(-1).tolist(),
+            "high": np.asarray(space.high, dtype=np.float64).reshape(-1).tolist()}
 
 
 def _assemble(out: Path, params: dict, episodes: int) -> dict:
@@ -296,6 +306,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
     with h5py.File(buf, "w") as f:
         for i in range(episodes):
             arrays, meta = _read_npz(out / "shards" / f"ep_{i:06d}.npz")
+            action_space = meta["action_space"]
             g = f.create_group(f"traj_{i}")
             for k, v in arrays.items():
                 if k == "actions" and v.ndim == 1:
@@ -325,7 +336,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
         "format": FORMAT, "version": VERSION, "task": params["task"], "solver": params["solver"],
         "episodes": episodes, "seeds": [params["seed"], params["seed"] + episodes - 1],
         "action_noise": params["action_noise"], "obs_mode": params["obs_mode"], "env_kwargs": params["env_kwargs"],
-        "transitions": steps, "success_rate": sum(successes) / episodes,
+        "action_space": action_space, "num_actions": action_space.get("num_actions"), "transitions": steps, "success_rate": sum(successes) / episodes,
         "coverage": (sum(coverages) / len(coverages)) if coverages else None, "size_mb": round(size, 3),
     }
     atomic_write_json(out / CARD_NAME, card)

@@ -1,0 +1,233 @@
+"""The offline regime's trainer: SAC+BC (or BC) on a fixed dataset plus an intrinsic bonus.
+
+``OfflineTrainer`` has the interface ``agents/rundir.py`` drives (``iterate``, ``state_dict``,
+``load_state_dict``, ``agent``, ``intrinsic``, ``env``, counters), so an offline run has the
+online run's directory layout, ``metrics.jsonl`` schema, checkpoints, exact ``--resume``,
+TensorBoard and evaluation; ``rundir.train`` builds it when ``cfg.regime == "offline"``.
+The step axis (``env_steps``, TensorBoard, the progress bar) counts gradient updates.
+
+The bonus (once, at the first iteration; kept in the checkpoint)::
+
+    module = intrinsic.make(cfg.method, spec)          # any registered method; ``ppo``: no bonus
+    repeat bonus_updates times: module.update(dataset) # encoder / predictor training; with a
+                                                       # policy mixture, the buffer = the dataset
+    b = module.score_trajectories(dataset as (T_max, M))   # Sigma etc. run along each trajectory
+    r = ext_coef * reward_scale * r_data + int_coef * b / std(b)
+
+``dataset`` above is the whole dataset as one time-major stream (L, 1), trajectory after
+trajectory, with ``truncated``/``terminated`` at each trajectory's end. Latent-conditioned
+methods (RLE, METRA, HILP) get one z per trajectory from ``LatentSchedule``-free Gaussian draws
+of a generator seeded by the run seed. The learner's minibatches come from a generator
+seeded by the run seed, so the same seed gives the same run on CPU.
+"""
+
+from __future__ import annotations
+
+import json
+import math
+import random
+import time
+from dataclasses import asdict
+from pathlib import Path
+from types import SimpleNamespace
+from typing import Any
+
+import numpy as np
+import torch
+
+from cvm_bench.agents import intrinsic as intrinsic_registry
+from cvm_bench.agents.config import TrainConfig
+from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.offline import data as offline_data
+from cvm_bench.offline.sac import SACBC, SACConfig
+
+BONUS_UPDATES = 500  # module.update calls on the dataset before scoring (offline_kwargs["bonus_updates"])
+OWN_KEYS = ("bonus_updates",)
+# env_kwargs of the dataset that the evaluation env must share (the action / observation spaces)
+_ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
+
+
+def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
+    """TrainConfig keys an offline run takes from its dataset: task, obs_mode, env_kwargs (control mode, ...)."""
+    card_path = Path(dataset_dir) / offline_data.CARD_NAME
+    if not card_path.is_file():
+        raise ValueError(f"{str(dataset_dir)!r} is not a dataset directory (no {offline_data.CARD_NAME}); "
+                         f"create one with `cvm-bench collect TASK --out DIR`")
+    card = json.loads(card_path.read_text())
+    env_kwargs = {k: v for k, v in card["env_kwargs"].items() if k not in _ENV_KEYS_IGNORED}
+    return {"task": card["task"], "obs_mode": card["obs_mode"], "env_kwargs": env_kwargs}
+
+
+def _check_matches(cfg: TrainConfig, card: dict) -> None:
+    want = offline_defaults(cfg.dataset)
+    bad = [k for k in ("task", "obs_mode") if getattr(cfg, k) != want[k]]
+    bad += [f"env_kwargs[{k!r}]" for k, v in want["env_kwargs"].items() if cfg.env_kwargs.get(k) != v]
+    if bad:
+        raise ValueError(f"the run's {', '.join(bad)} differ from dataset {cfg.dataset} ({want}); "
+                         f"evaluation must use the dataset's env")
+
+
+class _Policy:
+    """The learner's actor with the ``act(obs, z, deterministic, generator) -> (action, None, None)``
+    signature the Evaluator calls (z is ignored: the offline policy is not latent-conditioned)."""
+
+    def __init__(self, learner: SACBC):
+        self.learner = learner
+
+    def act(self, obs, z=None, deterministic: bool = True, generator: torch.Generator | None = None):
+        return self.learner.act(obs, deterministic=deterministic, generator=generator), None, None
+
+
+class OfflineTrainer:
+    """Learner, intrinsic module, dataset and counters of one offline run (see module docstring)."""
+
+    def __init__(self, cfg: TrainConfig):
+        if cfg.regime != "offline":
+            raise ValueError(f"OfflineTrainer needs cfg.regime='offline', got {cfg.regime!r}")
+        self.cfg = cfg
+        self.device = torch.device("cpu" if cfg.device == "auto" else cfg.device)
+        self.data = offline_data.load(cfg.dataset, self.device)
+        _check_matches(cfg, self.data.card)
+        kwargs = dict(cfg.offline_kwargs)
+        self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))
+        if self.bonus_updates < 0:
+            raise ValueError(f"offline_kwargs bonus_updates must be >= 0, got {self.bonus_updates}")
+        spec = self.data.spec(1, self.device)
+        self.sac_cfg = SACConfig.preset(spec.domain, **kwargs)
+        torch.manual_seed(cfg.seed)
+        np.random.seed(cfg.seed)
+        random.seed(cfg.seed)
+        low = high = None
+        if not self.data.discrete:
+            space = self.data.card["action_space"]
+            low, high = space["low"], space["high"]
+        state = self.data.frames.get("state")
+        mean = state.float().mean(0) if state is not None else None
+        std = state.float().std(0) if state is not None else None
+        self.learner = SACBC(spec, self.sac_cfg, low, high, mean, std).to(self.device)
+        self.agent = _Policy(self.learner)
+        self.intrinsic = intrinsic_registry.make(cfg.method, spec, **cfg.method_kwargs)
+        self.generator = torch.Generator(device=self.device)
+        self.generator.manual_seed(cfg.seed)
+        self.bonus: torch.Tensor | None = None  # (L,) raw bonus, computed at the first iteration
+        self.bonus_metrics: dict[str, float] = {}
+        # the Evaluator reads the time limit from here; nothing else of an env is needed to train
+        self.env = SimpleNamespace(max_episode_steps=self.data.env_info.get("max_episode_steps"), close=lambda: None)
+        self.iteration = 0
+        self.env_steps = 0  # gradient updates
+        self.time_s = 0.0
+        self.train_time_s = 0.0
+
+    # --- the bonus ---------------------------------------------------------------------------
+    def _stream(self) -> RolloutBatch:
+        """The whole dataset as one (L, 1) time-major stream in trajectory order."""
+        d, L = self.data, self.data.num_transitions
+        idx = torch.arange(L, device=self.device)
+        last = torch.zeros(L, dtype=torch.bool, device=self.device)
+        last[d.starts + d.lengths - 1] = True
+        col = lambda x: x.reshape(L, 1, *x.shape[1:])  # noqa: E731
+        return RolloutBatch(obs={k: col(v) for k, v in d.obs(idx).items()},
+                            next_obs={k: col(v) for k, v in d.obs(idx, next_=True).items()},
+                            actions=col(d.actions), rewards=col(d.rewards), terminated=col(d.terminated),
+                            truncated=col(last & ~d.terminated), latents=self._latents(d.traj_id).unsqueeze(1)
+                            if self.intrinsic.latent_dim else None)
+
+    def _latents(self, traj: torch.Tensor) -> torch.Tensor:
+        """One Gaussian z per trajectory, (len(traj), latent_dim), from a seeded generator."""
+        g = torch.Generator(device=self.device)
+        g.manual_seed(self.cfg.seed + 7)
+        z = torch.randn(self.data.num_trajectories, self.intrinsic.latent_dim, generator=g, device=self.device)
+        return z[traj]
+
+    def compute_bonus(self) -> torch.Tensor:
+        """Train the intrinsic module on the dataset, then score every trajectory: (L,) float32."""
+        d = self.data
+        if self.cfg.method == "ppo":
+            return torch.zeros(d.num_transitions, device=self.device)
+        stream = self._stream()
+        t0 = time.perf_counter()
+        for _ in range(self.bonus_updates):
+            self.intrinsic.update(stream)
+        batch, mask = d.padded()
+        if self.intrinsic.latent_dim:
+            z = self._latents(torch.arange(d.num_trajectories, device=self.device))
+            batch.latents = z.unsqueeze(0).expand(mask.shape[0], -1, -1)
+        scores = self.intrinsic.score_trajectories(batch).float()  # (T_max, M)
+        t = torch.arange(mask.shape[0], device=self.device).unsqueeze(1)
+        flat = (d.starts.unsqueeze(0) + t)[mask]  # transition index of every valid cell
+        bonus = torch.zeros(d.num_transitions, device=self.device)
+        bonus[flat] = scores[mask]
+        self.bonus_metrics = {f"intrinsic/{k}": float(v) for k, v in self.intrinsic.metrics().items()}
+        self.bonus_metrics["offline/bonus_fit_s"] = time.perf_counter() - t0
+        return bonus
+
+    def rewards(self) -> torch.Tensor:
+        """(L,) training rewards: ext_coef * reward_scale * r_data + int_coef * b / std(b)."""
+        cfg = self.cfg
+        r = cfg.effective_ext_coef * cfg.reward_scale * self.data.rewards
+        if cfg.method != "ppo":
+            b = self.bonus
+            scale = b.std().clamp_min(1e-8) if cfg.normalize_bonus else torch.ones((), device=b.device)
+            r = r + cfg.int_coef * b / scale
+        return r
+
+    # --- one iteration -------------------------------------------------------------------------
+    def iterate(self) -> dict[str, Any]:
+        """``cfg.num_steps`` gradient updates; returns the metrics row of this iteration."""
+        t0 = time.perf_counter()
+        first = self.bonus is None
+        if first:
+            self.bonus = self.compute_bonus()
+        if not hasattr(self, "_rewards"):
+            self._rewards = self.rewards()
+        d, B = self.data, self.sac_cfg.batch_size
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(self.cfg.num_steps):
+            idx = torch.randint(0, d.num_transitions, (B,), device=self.device, generator=self.generator)
+            mb = {"obs": d.obs(idx), "next_obs": d.obs(idx, next_=True), "actions": d.actions[idx],
+                  "rewards": self._rewards[idx], "terminated": d.terminated[idx]}
+            for k, v in self.learner.update(mb, self.generator).items():
+                sums[k] = sums.get(k, 0.0) + v
+        dt = time.perf_counter() - t0
+        self.train_time_s += dt
+        self.iteration += 1
+        self.env_steps += self.cfg.num_steps
+        row: dict[str, Any] = {"iteration": self.iteration, "env_steps": self.env_steps,
+                               "charts/SPS": self.cfg.num_steps / max(dt, 1e-9)}
+        for k, v in sums.items():  # one host sync per iteration
+            x = float(v) / self.cfg.num_steps
+            row[k] = x if math.isfinite(x) else None
+        row["offline/bonus_mean"] = float(self.bonus.mean())
+        row.update(self.bonus_metrics)
+        return row
+
+    # --- state ---------------------------------------------------------------------------------
+    def state_dict(self) -> dict[str, Any]:
+        return {
+            "regime": "offline", "config": asdict(self.cfg), "config_hash": self.cfg.config_hash(),
+            "iteration": self.iteration, "env_steps": self.env_steps, "time_s": self.time_s,
+            "train_time_s": self.train_time_s, "learner": self.learner.state_dict(),
+            "optim": self.learner.optim_state(), "intrinsic": self.intrinsic.state_dict(),
+            "bonus": self.bonus, "bonus_metrics": dict(self.bonus_metrics),
+            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()},
+        }
+
+    def load_state_dict(self, state: dict[str, Any]) -> None:
+        if state.get("regime") != "offline":
+            raise ValueError("checkpoint was written by an online (PPO) run, not an offline one")
+        if state["config_hash"] != self.cfg.config_hash():
+            changed = sorted(k for k, v in asdict(self.cfg).items() if state["config"].get(k) != v)
+            raise ValueError(f"checkpoint was written by a different configuration (fields differ: {', '.join(changed)})")
+        self.learner.load_state_dict(state["learner"])
+        self.learner.load_optim_state(state["optim"])
+        self.intrinsic.load_state_dict(state["intrinsic"])
+        self.bonus = state["bonus"]
+        self.bonus_metrics = dict(state["bonus_metrics"])
+        for k in ("iteration", "env_steps"):
+            setattr(self, k, int(state[k]))
+        self.time_s, self.train_time_s = float(state["time_s"]), float(state["train_time_s"])
+        torch.set_rng_state(state["rng"]["torch"])
+        self.generator.set_state(state["rng"]["generator"])
+
+    def close(self) -> None:
+        return None
