@@ -34,6 +34,7 @@ from pathlib import Path
 import numpy as np
 
 from cvm_bench.coverage import geometry
+from cvm_bench.coverage.checks import get_int, get_list, get_number, get_str, validate_plan
 from cvm_bench.coverage.generate import generate_layout
 from cvm_bench.coverage.geometry import (
     check_size,
@@ -80,19 +81,16 @@ class FloorPlan:
     _cache: dict = field(default_factory=dict, init=False, repr=False, compare=False, hash=False)
 
     def __post_init__(self):
-        if self.num_floors < 1:
-            raise ValueError(f"num_floors must be >= 1, got {self.num_floors}")
-        for i, r in enumerate(self.rooms):
-            if not 0 <= r.floor < self.num_floors:
-                raise ValueError(f"room {i} is on floor {r.floor}, valid floors are 0..{self.num_floors - 1}")
-            if r.kind not in ("room", "corridor", "stairwell"):
-                raise ValueError(f"room {i} has kind {r.kind!r}; valid kinds: 'room', 'corridor', 'stairwell'")
-        for d in self.doors:
-            if d.normal not in ("x", "y"):
-                raise ValueError(f"door normal {d.normal!r} is not one of 'x', 'y'")
-        for rp in self.ramps:
-            if rp.axis not in ("x", "y") or rp.ascent not in (1, -1):
-                raise ValueError(f"ramp axis/ascent {rp.axis!r}/{rp.ascent!r}: valid are 'x'|'y' and +1|-1")
+        for name in ("rooms", "doors", "ramps"):  # lists are accepted; the frozen plan keeps tuples
+            v = getattr(self, name)
+            if not isinstance(v, (tuple, list)):
+                raise ValueError(f"{name} must be a tuple or list, got {type(v).__name__}")
+            object.__setattr__(self, name, tuple(v))
+        if self.walls is not None:
+            if not isinstance(self.walls, (tuple, list)):
+                raise ValueError(f"walls must be None or a tuple of (floor, x0, y0, x1, y1), got {self.walls!r}")
+            object.__setattr__(self, "walls", tuple(tuple(w) if isinstance(w, list) else w for w in self.walls))
+        validate_plan(self)
 
     # ------------------------------------------------------------------ constructors
     @classmethod
@@ -110,8 +108,8 @@ class FloorPlan:
     @classmethod
     def single_room(cls, width: float, depth: float, wall_thickness: float = 0.1) -> FloorPlan:
         """One closed room whose free interior is exactly [0, width] x [0, depth] (walls stand outside it)."""
-        if width <= 0 or depth <= 0:
-            raise ValueError(f"single_room needs width > 0 and depth > 0, got {width}, {depth}")
+        width, depth = check_size("width", width), check_size("depth", depth)
+        wall_thickness = check_size("wall_thickness", wall_thickness)
         t = wall_thickness / 2
         room = Room(0, (make_rect((-t, -t, width + t, depth + t)),), "room", "room_0")
         return cls(rooms=(room,), wall_thickness=wall_thickness)
@@ -221,20 +219,40 @@ class FloorPlan:
 
     @classmethod
     def from_dict(cls, d: dict) -> FloorPlan:
+        """The plan of a :meth:`to_dict` dict; ValueError naming the first missing or wrongly typed field."""
         if not isinstance(d, dict) or "rooms" not in d:
             raise ValueError("not a floor-plan dict (expected the output of FloorPlan.to_dict)")
-        rooms = tuple(Room(int(r["floor"]), tuple(make_rect(q) for q in r["rects"]), r.get("kind", "room"),
-                           r.get("name", "")) for r in d["rooms"])
-        doors = tuple(Door(int(q["floor"]), float(q["x"]), float(q["y"]), float(q["width"]), q["normal"],
-                           tuple(int(v) for v in q.get("rooms", (-1, -1)))) for q in d.get("doors", []))
-        ramps = tuple(ramp_from_dict(q) for q in d.get("ramps", []))
+        rooms, doors, ramps = [], [], []
+        for i, r in enumerate(get_list(d, "rooms", "floor plan")):
+            w = f"rooms[{i}]"
+            if not isinstance(r, dict):
+                raise ValueError(f"{w} must be a dict, got {r!r}")
+            rects = tuple(make_rect(q) if isinstance(q, (list, tuple)) else make_rect([q])
+                          for q in get_list(r, "rects", w))
+            rooms.append(Room(get_int(r, "floor", w), rects, get_str(r, "kind", w, "room"), get_str(r, "name", w, "")))
+        for i, q in enumerate(get_list(d, "doors", "floor plan", [])):
+            w = f"doors[{i}]"
+            if not isinstance(q, dict):
+                raise ValueError(f"{w} must be a dict, got {q!r}")
+            joined = get_list(q, "rooms", w, [-1, -1])
+            doors.append(Door(get_int(q, "floor", w), get_number(q, "x", w), get_number(q, "y", w),
+                              get_number(q, "width", w), get_str(q, "normal", w), tuple(joined)))
+        for i, q in enumerate(get_list(d, "ramps", "floor plan", [])):
+            if not isinstance(q, dict):
+                raise ValueError(f"ramps[{i}] must be a dict, got {q!r}")
+            w = f"ramps[{i}]"
+            ramps.append(Ramp(make_rect(get_list(q, "rect", w)), get_str(q, "axis", w), get_int(q, "ascent", w),
+                              get_int(q, "floor_low", w), get_int(q, "floor_high", w),
+                              tuple(get_list(q, "rooms", w, [-1, -1]))))
         walls = d.get("walls")
         if walls is not None:
-            walls = tuple((int(w[0]), float(w[1]), float(w[2]), float(w[3]), float(w[4])) for w in walls)
-        return cls(rooms=rooms, doors=doors, ramps=ramps, num_floors=int(d.get("num_floors", 1)),
-                   floor_height=float(d.get("floor_height", 2.4)), wall_thickness=float(d.get("wall_thickness", 0.1)),
-                   slab_thickness=float(d.get("slab_thickness", 0.2)), walls=walls, tier=d.get("tier"),
-                   seed=d.get("seed"))
+            walls = tuple(tuple(v) if isinstance(v, (list, tuple)) else v for v in get_list(d, "walls", "floor plan"))
+        seed, tier = d.get("seed"), d.get("tier")
+        return cls(rooms=tuple(rooms), doors=tuple(doors), ramps=tuple(ramps),
+                   num_floors=get_int(d, "num_floors", "floor plan", 1),
+                   floor_height=get_number(d, "floor_height", "floor plan", 2.4),
+                   wall_thickness=get_number(d, "wall_thickness", "floor plan", 0.1),
+                   slab_thickness=get_number(d, "slab_thickness", "floor plan", 0.2), walls=walls, tier=tier, seed=seed)
 
     def save(self, path: str | Path) -> None:
         """Write the plan as JSON (atomically: temp file, then rename)."""
@@ -242,7 +260,20 @@ class FloorPlan:
 
     @classmethod
     def load(cls, path: str | Path) -> FloorPlan:
-        return cls.from_dict(json.loads(Path(path).read_text()))
+        """The plan saved at ``path``; ValueError naming the file if it cannot be read, is not JSON or not a plan."""
+        path = Path(path)
+        try:
+            text = path.read_text()
+        except (OSError, UnicodeDecodeError) as e:
+            raise ValueError(f"{path}: cannot read the floor plan ({e})") from None
+        try:
+            d = json.loads(text)
+        except json.JSONDecodeError as e:
+            raise ValueError(f"{path}: malformed JSON ({e})") from None
+        try:
+            return cls.from_dict(d)
+        except ValueError as e:
+            raise ValueError(f"{path}: {e}") from None
 
     # ------------------------------------------------------------------ queries
     @property

@@ -31,6 +31,7 @@ import numpy as np
 
 from cvm_bench.coverage.arrays import like_input, to_numpy
 from cvm_bench.coverage.floorplan import CellClass, FloorPlan
+from cvm_bench.coverage.geometry import check_size
 from cvm_bench.coverage.raycast import PlanRaycaster, scan_offsets
 
 __all__ = ["BatchedCoverage", "CoverageMap", "grid_frame", "record_trajectory"]
@@ -136,8 +137,7 @@ class BatchedCoverage:
 
     def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
                  max_range: float = 5.0, sensor_height: float = 0.5):
-        if cell_size <= 0:
-            raise ValueError(f"cell_size must be > 0, got {cell_size}")
+        cell_size = check_size("cell_size", cell_size)
         _check_sensor(fov_deg, max_range)
         self.cell_size = float(cell_size)
         self.fov_deg, self.max_range = float(fov_deg), float(max_range)

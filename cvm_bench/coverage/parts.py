@@ -10,6 +10,7 @@ import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 from enum import IntEnum
+from numbers import Real
 
 import numpy as np
 
@@ -48,9 +49,12 @@ Rect = tuple[float, float, float, float]  # (x0, y0, x1, y1), x0 < x1, y0 < y1
 def make_rect(r: Sequence[float]) -> Rect:
     """(x0, y0, x1, y1) floats of a 4-sequence; ValueError unless finite with x0 < x1 and y0 < y1."""
     try:
-        x0, y0, x1, y1 = (float(v) for v in r)
-    except (TypeError, ValueError):
-        raise ValueError(f"rectangle {r!r} must be 4 numbers (x0, y0, x1, y1)") from None
+        ok = len(r) == 4 and all(isinstance(v, Real) and not isinstance(v, bool) for v in r)
+    except TypeError:
+        ok = False
+    if not ok:
+        raise ValueError(f"rectangle {r!r} must be 4 numbers (x0, y0, x1, y1)")
+    x0, y0, x1, y1 = (float(v) for v in r)
     if not all(math.isfinite(v) for v in (x0, y0, x1, y1)):
         raise ValueError(f"rectangle {tuple(r)} has a non-finite coordinate")
     if not (x1 - x0 > EPS and y1 - y0 > EPS):

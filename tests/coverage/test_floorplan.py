@@ -118,8 +118,8 @@ def test_from_rectangles_auto_doors_and_explicit_doors():
     assert auto.is_connected() and len(auto.doors) == 3
     d = FloorPlan.from_rectangles([(0, 0, 4, 3), (4, 0, 7, 3)], doors=[(4.02, 1.5)])
     assert d.doors[0].normal == "x" and d.doors[0].x == 4.0 and d.doors[0].rooms == (0, 1)
-    none = FloorPlan.from_rectangles([(0, 0, 4, 3), (4, 0, 7, 3)], doors=None)
-    assert not none.is_connected()
+    with pytest.raises(ValueError, match="cannot be reached"):
+        FloorPlan.from_rectangles([(0, 0, 4, 3), (4, 0, 7, 3)], doors=None)
     with pytest.raises(ValueError, match="not on an edge"):
         FloorPlan.from_rectangles([(0, 0, 4, 3), (4, 0, 7, 3)], doors=[(2.0, 1.5)])
     with pytest.raises(ValueError, match="x0 < x1"):
@@ -137,8 +137,11 @@ def test_from_occupancy_reproduces_the_free_area():
     m = CoverageMap(p, cell_size=cs)
     assert m.total_area_m2 == pytest.approx((g == 0).sum() * cs * cs)
     g[18:22, 30] = 1
+    with pytest.raises(ValueError, match="cannot be reached"):  # two rooms, no way between them
+        FloorPlan.from_occupancy(g, cs)
+    g[1:-1, 31:-1] = 1  # fill room B: room A alone
     p2 = FloorPlan.from_occupancy(g, cs)
-    assert p2.num_rooms == 2
+    assert p2.num_rooms == 1
     m2 = CoverageMap(p2, cell_size=cs)
     m2.reveal(1.5, 2.0, 0.0, fov_deg=360.0, max_range=10.0)  # inside room A
     assert m2.revealed_area_m2 == pytest.approx(29 * 38 * cs * cs, rel=1e-6)

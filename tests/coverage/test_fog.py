@@ -46,11 +46,18 @@ def test_short_range_sees_a_quarter_disc(square, r):
 
 
 def test_closed_wall_hides_the_room_behind_it():
-    m = CoverageMap(two_rooms(doors=None))
+    # A and B share a closed wall; both open onto a corridor C above them, through doors on one line y = 4:
+    # no straight line from inside A passes both doors, so nothing of B can be seen from A
+    plan = FloorPlan.from_rectangles([(0, 0, 4, 4), (4, 0, 8, 4), (0, 4, 8, 5.5)], doors=[(0.8, 4.0), (7.2, 4.0)],
+                                     door_width=1.0)
+    m = CoverageMap(plan)
     m.reveal(2.0, 2.0, 0.0, fov_deg=360.0, max_range=10.0)
-    assert m.total_area_m2 == pytest.approx(2 * 3.9 * 3.9)
-    assert m.revealed_area_m2 == pytest.approx(3.9 * 3.9, rel=1e-3)
-    assert m.fraction == pytest.approx(0.5, abs=1e-3)
+    rows, cols = np.nonzero(m.revealed[0] & (m.classes[0] == 1))
+    x = m.origin[0] + (cols + 0.5) * m.cell_size
+    y = m.origin[1] + (rows + 0.5) * m.cell_size
+    assert not np.any((x > 4.05) & (y < 3.95))  # nothing of B
+    assert ((x < 3.95) & (y < 3.95)).sum() * m.cell_size**2 == pytest.approx(3.9 * 3.9, rel=1e-3)  # all of A
+    assert (y > 4.05).any()  # and some of C through A's door
 
 
 def test_doorway_reveals_only_the_visible_wedge():
