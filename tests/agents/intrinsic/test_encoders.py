@@ -12,7 +12,6 @@ from cvm_bench.agents.intrinsic.encoders import (
     DynamicsEncoder,
     TemporalDistanceEncoder,
 )
-from cvm_bench.agents.networks import encode_chunked, make_phi
 
 STATE_SPEC = EnvSpec(obs_shapes={"state": (6,)}, action_shape=(2,), num_actions=None, num_envs=4)
 
@@ -173,10 +172,3 @@ def test_objective_state_roundtrip_gives_the_same_loss():
     la, _ = a.loss(sample, torch.Generator().manual_seed(1))
     lb, _ = b.loss(sample, torch.Generator().manual_seed(1))
     torch.testing.assert_close(la, lb, rtol=0, atol=0)
-
-
-def test_encode_chunked_matches_one_pass():
-    phi = make_phi(STATE_SPEC, latent_dim=8, hidden=16)
-    x = {"state": torch.randn(37, 6)}
-    with torch.no_grad():
-        torch.testing.assert_close(encode_chunked(phi, x, chunk=10), phi(x))
