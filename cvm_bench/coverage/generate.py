@@ -109,8 +109,9 @@ def _spanning_doors(rooms: list[Room], candidates: list[int], rng: np.random.Gen
             continue
         parent[ri] = rj
         used.add((i, j))
-        c = _snap(rng.uniform(lo + _DOOR_MARGIN + _DOOR_WIDTH / 2, hi - _DOOR_MARGIN - _DOOR_WIDTH / 2))
-        c = min(max(c, lo + _DOOR_MARGIN + _DOOR_WIDTH / 2), hi - _DOOR_MARGIN - _DOOR_WIDTH / 2)
+        c_lo = lo + _DOOR_MARGIN + _DOOR_WIDTH / 2
+        c_hi = max(c_lo, hi - _DOOR_MARGIN - _DOOR_WIDTH / 2)  # an edge exactly 1.5 m long can round below c_lo
+        c = min(max(_snap(rng.uniform(c_lo, c_hi)), c_lo), c_hi)
         x, y = (line, c) if n == "x" else (c, line)
         doors.append(Door(fl, x, y, _DOOR_WIDTH, n, (i, j)))
     if len({root(i) for i in cand}) != 1:
