@@ -71,9 +71,37 @@ def check_name(name: str) -> None:
         raise ValueError(f"unknown method {name!r}.{hint} Valid names: {', '.join(valid)}")
 
 
+DOMAINS = ("navigation", "manipulation")
+
+
+def check_spec(spec: Any) -> None:
+    """ValueError naming what is wrong unless ``spec`` is an EnvSpec with non-empty spaces."""
+    if not isinstance(spec, EnvSpec):
+        raise ValueError(f"spec must be a cvm_bench.agents.types.EnvSpec, got {type(spec).__name__}: {spec!r:.200}")
+    if not spec.obs_shapes:
+        raise ValueError("spec.obs_shapes is empty: the observation space has no key (valid keys: state, rgb, depth)")
+    for key, shape in spec.obs_shapes.items():
+        if len(shape) == 0 or any(int(s) < 1 for s in shape):
+            raise ValueError(f"spec.obs_shapes[{key!r}] = {tuple(shape)} is an empty observation space")
+    if spec.num_actions is not None:
+        if int(spec.num_actions) < 1:
+            raise ValueError(f"spec.num_actions = {spec.num_actions} is an empty discrete action space (need >= 1)")
+    elif any(int(s) < 1 for s in spec.action_shape):
+        raise ValueError(f"spec.action_shape = {tuple(spec.action_shape)} is an empty continuous action space")
+    if int(spec.num_envs) < 1:
+        raise ValueError(f"spec.num_envs must be >= 1, got {spec.num_envs}")
+    if spec.domain not in DOMAINS:
+        raise ValueError(f"spec.domain must be one of {DOMAINS}, got {spec.domain!r}")
+
+
 def make(name: str, spec: EnvSpec, **cfg: Any) -> IntrinsicReward:
-    """Build method ``name`` for the env batch ``spec``; ``cfg`` overrides the registered defaults."""
+    """Build method ``name`` for the env batch ``spec``; ``cfg`` overrides the registered defaults.
+
+    Raises ValueError for an unknown name (naming the valid ones) and for a ``spec`` that is
+    not an :class:`EnvSpec` or has an empty observation or action space (``check_spec``).
+    """
     check_name(name)
+    check_spec(spec)
     cls, defaults, _ = _REGISTRY[name]
     module = cls(spec, **{**defaults, **cfg})
     module.name = name

@@ -475,3 +475,18 @@ def test_discrete_actions_are_supported():
         batch = rollout_latents(m, random_batch(spec))
         assert m.compute(batch).shape == (T, N)
         m.update(batch)
+
+
+@pytest.mark.parametrize("bad, match", [
+    ({"obs_shapes": {"state": (5,)}, "action_shape": (2,)}, r"EnvSpec, got dict"),
+    (EnvSpec({}, (2,), None, 2), r"obs_shapes is empty"),
+    (EnvSpec({"state": (0,)}, (2,), None, 2), r"obs_shapes\['state'\] = \(0,\).*empty observation"),
+    (EnvSpec({"state": (5,)}, (0,), None, 2), r"action_shape = \(0,\).*empty continuous action"),
+    (EnvSpec({"state": (5,)}, (), 0, 2), r"num_actions = 0.*empty discrete action"),
+    (EnvSpec({"state": (5,)}, (2,), None, 0), r"num_envs must be >= 1, got 0"),
+    (EnvSpec({"state": (5,)}, (2,), None, 2, domain="kitchen"), r"domain must be one of .*'kitchen'"),
+])
+@pytest.mark.parametrize("name", ["ppo", "cvm", "rnd"])
+def test_make_refuses_a_bad_spec_naming_what_is_wrong(name, bad, match):
+    with pytest.raises(ValueError, match=match):
+        make(name, bad)
