@@ -490,3 +490,62 @@ def test_discrete_actions_are_supported():
 def test_make_refuses_a_bad_spec_naming_what_is_wrong(name, bad, match):
     with pytest.raises(ValueError, match=match):
         make(name, bad)
+
+
+# ----------------------------------------------------------------------------- offline: score_trajectories
+def _state_equal(a: dict, b: dict) -> bool:
+    if a.keys() != b.keys():
+        return False
+    for k in a:
+        x, y = a[k], b[k]
+        if isinstance(x, torch.Tensor):
+            if not (isinstance(y, torch.Tensor) and x.shape == y.shape and torch.equal(x, y)):
+                return False
+        elif isinstance(x, dict):
+            if not (isinstance(y, dict) and _state_equal(x, y)):
+                return False
+        elif isinstance(x, (list, tuple)):
+            if len(x) != len(y) or not _state_equal(dict(enumerate(x)), dict(enumerate(y))):
+                return False
+        elif x != y:
+            return False
+    return True
+
+
+@pytest.mark.parametrize("name", names())
+def test_score_trajectories_is_per_trajectory_and_leaves_rollout_state(name):
+    spec = state_spec()  # N = 3 envs; the dataset has M = 5 trajectories
+    torch.manual_seed(0)
+    m = make(name, spec, **small_cfg(name))
+    warm = rollout_latents(m, random_batch(spec, seed=0))
+    m.compute(warm)
+    m.update(warm)
+    before = copy.deepcopy(m.state_dict())
+    traj = random_batch(EnvSpec(spec.obs_shapes, spec.action_shape, None, 5), t=7, seed=1, done_p=0.0)
+    traj.terminated[4, 1] = True  # trajectory 1 ends at step 4; rows 5, 6 are padding
+    if m.latent_dim is not None:
+        traj.latents = torch.randn(7, 5, m.latent_dim, generator=torch.Generator().manual_seed(2))
+    b = m.score_trajectories(traj)
+    assert b.shape == (7, 5) and b.dtype == torch.float32 and torch.isfinite(b).all()
+    assert torch.all(b[5:, 1] == 0)
+    assert _state_equal(before, m.state_dict()), f"{name}: score_trajectories changed the module's state"
+    if name.startswith("apt"):
+        return  # APT's particles are all trajectories' states together
+    # Each column is scored on its own: the first two trajectories alone give the same bonus.
+    first = RolloutBatch({k: v[:, :2] for k, v in traj.obs.items()}, {k: v[:, :2] for k, v in traj.next_obs.items()},
+                         traj.actions[:, :2], traj.rewards[:, :2], traj.terminated[:, :2], traj.truncated[:, :2],
+                         latents=None if traj.latents is None else traj.latents[:, :2])
+    torch.testing.assert_close(m.score_trajectories(first), b[:, :2], rtol=1e-5, atol=1e-6)
+
+
+def test_e3b_trajectories_start_from_a_fresh_covariance():
+    spec = state_spec(n=3)
+    m = make("e3b", spec, hidden=32, ridge=0.1, seed=0)
+    s = torch.randn(D)
+    m.compute(constant_batch(spec, s))  # the rollout covariance has seen s six times
+    traj = constant_batch(EnvSpec(spec.obs_shapes, spec.action_shape, None, 4), s)
+    b = m.score_trajectories(traj)
+    u = m.phi({"state": s[None]})[0].detach()
+    q = u.square().sum() / 0.1
+    closed = q / (1 + torch.arange(T, dtype=torch.float32) * q)  # from lambda I, not from the rollout's C
+    torch.testing.assert_close(b, closed[:, None].expand(T, 4), rtol=1e-4, atol=1e-6)

@@ -474,3 +474,30 @@ def test_image_observations_end_to_end():
     mod.update(batch)
     assert mod.metrics()["drift"] > 0
     assert mod.buffer.sample(3)["obs"]["rgb"].dtype == torch.uint8
+
+
+def test_score_trajectories_telescopes_per_trajectory_in_exact_mode():
+    # Offline regime: Sigma runs along each trajectory from ridge * I; in exact mode a trajectory's
+    # bonuses sum to log det(ridge I + sum_t dphi dphi^T) - d log ridge (Prop. 3), per trajectory.
+    torch.manual_seed(9)
+    mod = make("cvm-exact", SPEC, latent_dim=6, dtype="float64", **SMALL)
+    warm = walk_batch()
+    mod.compute(warm)
+    mod.update(warm)
+    cov_before = mod.cov.sigma_raw.clone()
+    m_traj, t = 5, 12  # M = 5 trajectories != num_envs = 3
+    traj = walk_batch(t=t, n=m_traj, seed=3)
+    traj.terminated[:] = False
+    traj.terminated[7, 2] = True  # trajectory 2 has 8 steps, then padding
+    b = mod.score_trajectories(traj)
+    assert b.shape == (t, m_traj) and torch.all(b[8:, 2] == 0)
+    with torch.no_grad():
+        dphi = (mod.phi(traj.next_obs) - mod.phi(traj.obs)).double()  # (T, M, d)
+    for i in range(m_traj):
+        steps = 8 if i == 2 else t
+        u = dphi[:steps, i]
+        expected = torch.linalg.slogdet(1e-3 * torch.eye(6, dtype=F64) + u.T @ u)[1] - 6 * math.log(1e-3)
+        torch.testing.assert_close(b[:steps, i].double().sum(), expected, rtol=1e-4, atol=1e-4)
+    torch.testing.assert_close(mod.cov.sigma_raw, cov_before, rtol=0, atol=0)  # rollout Sigma untouched
+    # The rollout's compute instead continues from the carried-over covariance: a different number.
+    assert not torch.allclose(mod.compute(walk_batch(t=12, seed=3)).sum(0).double(), b[:, :3].double().sum(0))
