@@ -1,34 +1,46 @@
 """Vector environments for the PPO loop: one interface over ManiSkill's GPU batch and CPU envs.
 
-``make_vec_env(...)`` returns a ``VecEnv`` whose ``reset``/``step`` speak torch on one
+``make_vec_env(cfg, purpose)`` returns a ``VecEnv`` whose ``reset``/``step`` speak torch on one
 device, with observations as dicts (``state``/``rgb``/``depth``, see
-``cvm_bench.agents.intrinsic.base.EnvSpec``) and flat actions:
+``cvm_bench.agents.types.EnvSpec``) and flat actions. Three kinds:
 
-- GPU sim (``physx_cuda``), or CPU sim with one env: ``ManiSkillVectorEnv`` over one
-  ManiSkill batch (tensors stay on the env device; no host sync per step).
-- CPU sim with N > 1: gymnasium's ``AsyncVectorEnv`` (one process per env) or
-  ``SyncVectorEnv`` over ``CPUGymWrapper`` (numpy, converted to torch here).
+- ``maniskill``: one ManiSkill batch: the GPU sim (``physx_cuda``), or the CPU sim with one env
+  and ``vector="auto"``. Tensors stay on the env device.
+- ``async`` / ``sync``: CPU sim, gymnasium's ``AsyncVectorEnv`` (one spawned process per env)
+  or ``SyncVectorEnv`` over ``CPUGymWrapper`` (numpy, converted to torch here), each env inside
+  a ``SeededEpisodes`` worker wrapper (``cvm_bench.agents.env_worker``).
 
-Both auto-reset in the SAME step (gymnasium's ``SAME_STEP`` mode): where an episode
-ended at step t, ``StepResult.obs`` is the first observation of the next episode and
-``StepResult.final_obs`` the last observation of the finished one. Multi-agent
-``Dict`` action spaces are flattened with ManiSkill's ``FlattenActionSpaceWrapper``;
-image observation modes with ``FlattenRGBDObservationWrapper``.
+Both auto-reset in the SAME step (gymnasium's ``SAME_STEP`` mode): where an episode ended at
+step t, ``StepResult.obs`` is the first observation of the next episode and
+``StepResult.final_obs`` the last observation of the finished one. Multi-agent ``Dict`` action
+spaces are flattened to one Box (ManiSkill's ``FlattenActionSpaceWrapper``, inside the worker on
+CPU); image observation modes use ``FlattenRGBDObservationWrapper``.
+
+Seeding (see ``docs/protocol.md``): env i's k-th episode (k = 0, 1, ...) is reset with
+``episode_seed(run_seed, purpose, i, k)``, auto-resets included; CPU workers own private
+python/numpy/torch generators seeded from ``(run_seed, purpose, i)``. So on the CPU sim a run
+is a pure function of its seed for any ``num_envs`` and vector mode, and ``sync`` and ``async``
+give the same numbers. ``state_dict``/``load_state_dict`` save and rebuild the envs' current
+episodes (CPU: bit-exact, by replaying the actions since each episode's seeded reset).
 """
 
 from __future__ import annotations
 
 import difflib
 import functools
+import warnings
 from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
 import torch
 
-from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.env_worker import PURPOSES, SeededEpisodes, batch_seed, episode_seed, make_cpu_env, wrap_maniskill
+from cvm_bench.agents.types import EnvSpec, Obs
 
-Obs = dict[str, torch.Tensor]
+__all__ = ["OBS_KEYS", "StepResult", "VecEnv", "check_task", "episode_seed", "make_vec_env", "to_obs_dict",
+           "SeededEpisodes"]
+
 OBS_KEYS = ("state", "rgb", "depth")
 
 
@@ -67,17 +79,24 @@ def registered_tasks() -> list[str]:
     """All ManiSkill task ids, sorted (importing ``cvm_bench`` registered the CVM-* tasks)."""
     from mani_skill.utils.registration import REGISTERED_ENVS
 
+    from cvm_bench.tasks import load_task_modules
+
+    load_task_modules()
     return sorted(REGISTERED_ENVS)
 
 
 def check_task(task: str) -> None:
     """Raise ValueError naming the valid tasks (CVM-* first) and the closest id when unknown."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    if isinstance(task, str) and task in REGISTERED_ENVS:  # a built-in, or a task module already imported
+        return
     valid = registered_tasks()
     if task in valid:
         return
     cvm = [t for t in valid if t.startswith("CVM-")]
     others = [t for t in valid if not t.startswith("CVM-")]
-    close = difflib.get_close_matches(task, valid, n=1)
+    close = difflib.get_close_matches(str(task), valid, n=1)
     hint = f" Did you mean {close[0]!r}?" if close else ""
     raise ValueError(
         f"unknown task {task!r}.{hint} Valid tasks: {', '.join(cvm) or '(no CVM tasks registered)'}; "
@@ -92,26 +111,6 @@ def max_episode_steps_of(task: str, env_kwargs: dict) -> int | None:
     if env_kwargs.get("max_episode_steps") is not None:
         return int(env_kwargs["max_episode_steps"])
     return REGISTERED_ENVS[task].max_episode_steps
-
-
-def _wrap_maniskill(env: gym.Env, obs_mode: str) -> gym.Env:
-    from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper, FlattenRGBDObservationWrapper
-
-    if obs_mode != "state":
-        env = FlattenRGBDObservationWrapper(
-            env, rgb=obs_mode in ("rgb", "rgbd"), depth=obs_mode in ("depth", "rgbd"), state=True
-        )
-    if isinstance(env.unwrapped.single_action_space, gym.spaces.Dict):
-        env = FlattenActionSpaceWrapper(env)
-    return env
-
-
-def _make_cpu_env(task: str, obs_mode: str, env_kwargs: dict):
-    """One CPU ManiSkill env behind CPUGymWrapper (module-level so spawned workers can pickle it)."""
-    from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
-
-    env = gym.make(task, num_envs=1, obs_mode=obs_mode, sim_backend="cpu", **env_kwargs)
-    return CPUGymWrapper(_wrap_maniskill(env, obs_mode))
 
 
 def to_obs_dict(obs, device: torch.device) -> Obs:
@@ -129,11 +128,24 @@ def to_obs_dict(obs, device: torch.device) -> Obs:
     return {"state": torch.as_tensor(obs, device=device).float()}
 
 
+def _stack_obs(items: list):
+    """Per-env numpy observations (arrays or dicts of arrays) -> one batched observation."""
+    if isinstance(items[0], dict):
+        return {k: np.stack([it[k] for it in items]) for k in items[0]}
+    return np.stack(items)
+
+
 class VecEnv:
     """Uniform torch interface over a batch of N envs (see module docstring).
 
-    Attributes: num_envs, device, spec (EnvSpec), max_episode_steps, discrete,
-    has_episode_records (the task offers ``last_episode_records()``).
+    Args: task, num_envs, obs_mode, sim_backend, vector (``auto``/``async``/``sync``; an explicit
+    mode is honoured at any N on the CPU sim), env_kwargs (for ``gym.make``), device, seed (the
+    run seed of the episode seeds), purpose (``train``/``eval``: separate episode streams),
+    ignore_terminations (success/failure never end an episode; only the time limit does;
+    ``StepResult.success`` is still reported).
+
+    Attributes: num_envs, device, spec (EnvSpec, set by the first reset), kind, max_episode_steps,
+    discrete, has_episode_records (the task offers ``last_episode_records()``).
     """
 
     def __init__(
@@ -145,6 +157,9 @@ class VecEnv:
         vector: str = "auto",
         env_kwargs: dict | None = None,
         device: str = "auto",
+        seed: int = 0,
+        purpose: str = "train",
+        ignore_terminations: bool = False,
     ):
         check_task(task)
         from mani_skill.utils.registration import REGISTERED_ENVS
@@ -153,30 +168,44 @@ class VecEnv:
             raise ValueError(f"unknown obs_mode {obs_mode!r}; valid values: state, rgb, depth, rgbd")
         if vector not in ("auto", "async", "sync"):
             raise ValueError(f"unknown vector mode {vector!r}; valid values: auto, async, sync")
+        if purpose not in PURPOSES:
+            raise ValueError(f"unknown purpose {purpose!r}; valid values: {', '.join(PURPOSES)}")
+        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
+            raise ValueError(f"num_envs={num_envs!r}; must be an integer >= 1")
+        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
+            raise ValueError(f"seed={seed!r}; must be an integer")
         env_kwargs = dict(env_kwargs or {})
-        self.task = task
-        self.num_envs = num_envs
+        self.task, self.num_envs, self.obs_mode = task, int(num_envs), obs_mode
+        self.seed, self.purpose, self.ignore_terminations = int(seed), purpose, bool(ignore_terminations)
         self.sim_backend = resolve_sim_backend(sim_backend)
         self.max_episode_steps = max_episode_steps_of(task, env_kwargs)
-        self.has_episode_records = hasattr(REGISTERED_ENVS[task].cls, "last_episode_records")
-        if self.sim_backend == "cpu" and num_envs > 1:
+        task_cls = REGISTERED_ENVS[task].cls
+        self.domain = str(getattr(task_cls, "domain", "manipulation"))
+        self.has_episode_records = hasattr(task_cls, "last_episode_records")
+        if self.sim_backend == "cpu" and (self.num_envs > 1 or vector != "auto"):
             self.kind = "sync" if vector == "sync" else "async"
         else:
             self.kind = "maniskill"
+        if self.sim_backend != "cpu" and vector != "auto":
+            warnings.warn(f"vector={vector!r} applies to the CPU sim only; {self.sim_backend} runs one batch")
 
         if self.kind == "maniskill":
             from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-            env = gym.make(
-                task, num_envs=num_envs, obs_mode=obs_mode, sim_backend=self.sim_backend,
-                **env_kwargs,
-            )
-            self.env = ManiSkillVectorEnv(_wrap_maniskill(env, obs_mode), auto_reset=True, ignore_terminations=False)
+            env = gym.make(task, num_envs=self.num_envs, obs_mode=obs_mode, sim_backend=self.sim_backend, **env_kwargs)
+            # resets are ours (seeded per env, see _reset_done); the wrapper only zeroes terminations
+            self.env = ManiSkillVectorEnv(wrap_maniskill(env, obs_mode), auto_reset=False,
+                                          ignore_terminations=self.ignore_terminations)
             env_device = torch.device(self.env.device)
             single_action_space = self.env.single_action_space
+            self._episode = np.zeros(self.num_envs, dtype=np.int64)  # k_i: the episode env i plays
+            # CPU sim: actions since each episode's reset, for state_dict (GPU: not kept, see load_state_dict)
+            self._actions: list[list[torch.Tensor]] | None = [[] for _ in range(self.num_envs)] \
+                if self.sim_backend == "cpu" else None
         else:
-            fns = [functools.partial(_make_cpu_env, task, obs_mode, env_kwargs) for _ in range(num_envs)]
-            mode = gym.vector.AutoresetMode.SAME_STEP
+            fns = [functools.partial(make_cpu_env, task, obs_mode, env_kwargs, self.seed, purpose, i,
+                                     self.ignore_terminations, self.kind == "async") for i in range(self.num_envs)]
+            mode = gym.vector.AutoresetMode.SAME_STEP  # gymnasium calls reset(): SeededEpisodes seeds it
             if self.kind == "async":
                 self.env = gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
             else:
@@ -197,22 +226,103 @@ class VecEnv:
             self.action_low = torch.as_tensor(single_action_space.low, device=self.device, dtype=torch.float32)
             self.action_high = torch.as_tensor(single_action_space.high, device=self.device, dtype=torch.float32)
         else:
-            raise ValueError(f"task {task!r}: unsupported action space {single_action_space}; need Box, Discrete or Dict of Box")
+            self.close()
+            raise ValueError(f"task {task!r}: unsupported action space {single_action_space}; "
+                             "the env must give a Box or Discrete space (Dict spaces of Boxes are flattened)")
         self.spec: EnvSpec | None = None
 
-    # ------------------------------------------------------------------------------
-    def reset(self, seed: int) -> Obs:
-        """Reset every env (env i seeded from ``seed``); returns obs (N, ...) and sets ``spec``."""
-        obs, _ = self.env.reset(seed=seed)
-        obs = to_obs_dict(obs, self.device)
+    # ------------------------------------------------------------------------------ episodes
+    def _seeds(self, env_idx: np.ndarray) -> list[int]:
+        seeds = episode_seed(self.seed, self.purpose, env_idx, self._episode[env_idx])
+        return [int(s) for s in np.atleast_1d(seeds)]
+
+    def _set_spec(self, obs: Obs) -> Obs:
         if self.spec is None:
             self.spec = EnvSpec(
                 obs_shapes={k: tuple(v.shape[1:]) for k, v in obs.items()},
                 action_shape=self.action_shape, num_actions=self.num_actions,
-                num_envs=self.num_envs, device=self.device,
+                num_envs=self.num_envs, device=self.device, domain=self.domain,
             )
         return obs
 
+    def reset(self, seed: int | None = None) -> Obs:
+        """Start episode k_i of every env i (the counters; 0 after construction): obs (N, ...).
+
+        Sets ``spec``. Each env is reset with ``episode_seed(seed, purpose, i, k_i)``. ``seed`` is
+        a deprecated, ignored argument (episode seeds come from the run seed and the counters).
+        """
+        if seed is not None:
+            warnings.warn("VecEnv.reset(seed=...) is ignored: episode seeds come from the run seed and the "
+                          "episode counters (see reset_episode_counters)", DeprecationWarning, stacklevel=2)
+        if self.kind == "maniskill":
+            obs, _ = self.env.reset(seed=self._seeds(np.arange(self.num_envs)))
+            if self._actions is not None:
+                self._actions = [[] for _ in range(self.num_envs)]
+        else:
+            obs, _ = self.env.reset()
+        return self._set_spec(to_obs_dict(obs, self.device))
+
+    def reset_episode_counters(self) -> None:
+        """Set every env's episode counter k_i to 0 (the next ``reset()`` replays episodes 0)."""
+        if self.kind == "maniskill":
+            self._episode[:] = 0
+        else:
+            self.env.call("set_episode", 0)
+
+    @property
+    def episode_counters(self) -> np.ndarray:
+        """(N,) int64 host array: k_i, the index of the episode env i plays now."""
+        if self.kind == "maniskill":
+            return self._episode.copy()
+        return np.asarray(self.env.call("get_episode"), dtype=np.int64)
+
+    def state_dict(self) -> dict:
+        """Counters and, per env, the actions since its episode started (CPU tensors; torch.save-able)."""
+        state = {"task": self.task, "num_envs": self.num_envs, "seed": self.seed, "purpose": self.purpose,
+                 "kind": self.kind}
+        if self.kind == "maniskill":
+            state["episode"] = self._episode.tolist()
+            state["actions"] = None if self._actions is None else [
+                torch.stack(a).cpu() if a else torch.zeros(0, *self.action_shape) for a in self._actions]
+        else:
+            replay = self.env.call("replay_state")
+            state["episode"] = [int(k) for k, _ in replay]
+            state["actions"] = [torch.as_tensor(a) for _, a in replay]
+        return state
+
+    def load_state_dict(self, state: dict) -> Obs:
+        """Rebuild every env's current episode from ``state_dict()``; returns the obs to act on next.
+
+        CPU sim: each env is reset with its episode's seed and the saved actions are replayed, so
+        the continuation is bit-exact. GPU batch (best effort): the counters are restored and every
+        env restarts its current episode k_i from its seeded reset (the actions of an unfinished
+        episode are not kept; GPU resets of a whole batch also draw torch randomness batch-wise).
+        """
+        for key in ("task", "num_envs", "seed", "purpose"):
+            if state.get(key) != getattr(self, key):
+                raise ValueError(f"VecEnv.load_state_dict: state has {key}={state.get(key)!r}, this env has "
+                                 f"{key}={getattr(self, key)!r}")
+        episode = np.asarray(state["episode"], dtype=np.int64)
+        actions = state.get("actions")
+        if self.kind != "maniskill":
+            if actions is None:
+                actions = [torch.zeros(0, *self.action_shape)] * self.num_envs
+            self.env.set_attr("pending_restore", [(int(k), np.asarray(a.cpu().numpy() if torch.is_tensor(a) else a))
+                                                  for k, a in zip(episode, actions)])
+            obs = _stack_obs(list(self.env.call("apply_restore")))
+            return self._set_spec(to_obs_dict(obs, self.device))
+        self._episode[:] = episode
+        obs = self.reset()
+        if self._actions is not None and actions is not None:
+            for a in actions[0] if self.num_envs == 1 else []:  # CPU ManiSkill batch: one env
+                res = self.step(a.unsqueeze(0).to(self.device))
+                if bool((res.terminated | res.truncated).any()):
+                    raise RuntimeError("VecEnv.load_state_dict: a replayed action ended the episode; "
+                                       "the state was saved by a different env configuration")
+                obs = res.obs
+        return obs
+
+    # ------------------------------------------------------------------------------ step
     def env_action(self, action: torch.Tensor) -> torch.Tensor:
         """Policy action (N, *A) -> what the env is given: clipped to the Box bounds, or int64 indices."""
         if self.discrete:
@@ -231,24 +341,51 @@ class VecEnv:
             return None
         return torch.as_tensor(info[key], device=self.device).to(dtype).reshape(self.num_envs)
 
+    def _reset_done(self, done: torch.Tensor):
+        """Seeded reset of the envs where ``done`` (one host sync, only on steps where an episode ended)."""
+        env_idx = torch.nonzero(done).flatten()
+        idx = env_idx.cpu().numpy()
+        self._episode[idx] += 1
+        if self.num_envs == 1:
+            obs, _ = self.env.reset(seed=self._seeds(idx))
+            return obs
+        # GPU partial reset: ManiSkill seeds a seeded reset's torch draws with the FIRST env's seed for
+        # the whole batch, so a seeded partial reset would repeat draws; set each env's episode seed and
+        # numpy episode RNG ourselves and seed torch from all the resetting envs' seeds.
+        from mani_skill.utils.randomization.batched_rng import BatchedRNG
+
+        base = self.env.base_env
+        seeds = np.asarray(self._seeds(idx), dtype=np.int64)
+        base._episode_seed[idx] = seeds
+        base._batched_episode_rng[idx] = BatchedRNG.from_seeds(seeds, backend=base._batched_rng_backend)
+        devices = [self.env.device] if torch.device(self.env.device).type == "cuda" else []
+        with torch.random.fork_rng(devices=devices):
+            torch.manual_seed(batch_seed(seeds))
+            obs, _ = self.env.reset(options=dict(env_idx=env_idx))
+        return obs
+
     def _step_maniskill(self, action: torch.Tensor) -> StepResult:
         obs, reward, terminated, truncated, info = self.env.step(action.to(self.env.device))
-        step_info = info.get("final_info", info)  # the step's own info, before partial resets
+        if self._actions is not None:
+            for i in range(self.num_envs):  # CPU sim only (one env): the replay log of state_dict
+                self._actions[i].append(action[i].detach().cpu().clone())
         obs_d = to_obs_dict(obs, self.device)
         terminated = torch.as_tensor(terminated, device=self.device).reshape(self.num_envs).bool()
         truncated = torch.as_tensor(truncated, device=self.device).reshape(self.num_envs).bool()
-        if "final_observation" in info:
-            done = terminated | truncated
-            final = to_obs_dict(info["final_observation"], self.device)
-            final_obs = {k: torch.where(done.view(-1, *[1] * (v.dim() - 1)), final[k], v) for k, v in obs_d.items()}
-        else:
-            final_obs = obs_d
+        done = terminated | truncated
+        step_obs = obs_d
+        if bool(done.any()):  # the same host sync ManiSkill's own auto-reset makes
+            new = to_obs_dict(self._reset_done(done.to(self.env.device)), self.device)
+            obs_d = {k: torch.where(done.view(-1, *[1] * (v.dim() - 1)), new[k], v) for k, v in step_obs.items()}
+            if self._actions is not None:
+                for i in np.flatnonzero(done.cpu().numpy()):
+                    self._actions[i] = []
         return StepResult(
-            obs=obs_d, final_obs=final_obs,
+            obs=obs_d, final_obs=step_obs,
             reward=torch.as_tensor(reward, device=self.device).float().reshape(self.num_envs),
             terminated=terminated, truncated=truncated,
-            success=self._info_field(step_info, "success", torch.bool),
-            coverage=self._info_field(step_info, "coverage", torch.float32),
+            success=self._info_field(info, "success", torch.bool),
+            coverage=self._info_field(info, "coverage", torch.float32),
         )
 
     def _step_gym(self, action: torch.Tensor) -> StepResult:
@@ -287,6 +424,10 @@ class VecEnv:
             out.extend(recs)
         return out
 
+    def worker_pids(self) -> list[int]:
+        """Process ids of the async workers (empty for the other kinds)."""
+        return [p.pid for p in getattr(self.env, "processes", [])] if self.kind == "async" else []
+
     def close(self) -> None:
         self.env.close()
 
@@ -306,9 +447,19 @@ def _replace_rows(obs, final_list: np.ndarray, done: np.ndarray):
     return out
 
 
-def make_vec_env(cfg, device: str | None = None) -> VecEnv:
-    """Build the ``VecEnv`` of a ``TrainConfig``."""
+def make_vec_env(cfg, purpose: str = "train", num_envs: int | None = None, device: str | None = None) -> VecEnv:
+    """Build the ``VecEnv`` of a ``TrainConfig`` for ``purpose`` (``train`` or ``eval``).
+
+    Eval envs use ``cfg.env_kwargs`` updated with ``cfg.eval_env_kwargs`` and their own episode
+    seeds; ``ignore_terminations`` is set for the train envs of reward-free runs only.
+    """
+    if purpose not in PURPOSES:
+        raise ValueError(f"unknown purpose {purpose!r}; valid values: {', '.join(PURPOSES)}")
+    env_kwargs = dict(cfg.env_kwargs)
+    if purpose == "eval":
+        env_kwargs.update(getattr(cfg, "eval_env_kwargs", None) or {})
     return VecEnv(
-        cfg.task, num_envs=cfg.num_envs, obs_mode=cfg.obs_mode, sim_backend=cfg.sim_backend,
-        vector=cfg.vector, env_kwargs=cfg.env_kwargs, device=device or cfg.device,
+        cfg.task, num_envs=cfg.num_envs if num_envs is None else num_envs, obs_mode=cfg.obs_mode,
+        sim_backend=cfg.sim_backend, vector=cfg.vector, env_kwargs=env_kwargs, device=device or cfg.device,
+        seed=cfg.seed, purpose=purpose, ignore_terminations=bool(cfg.reward_free) and purpose == "train",
     )

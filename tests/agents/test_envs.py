@@ -15,7 +15,7 @@ SCENE = slice(25, 35)
 
 
 def _run_to_truncation(env: VecEnv, steps: int):
-    obs = env.reset(seed=1)
+    obs = env.reset()
     n = env.num_envs
     out = []
     for _ in range(steps):
@@ -48,7 +48,7 @@ def test_final_observation_at_truncation(vector, num_envs):
 
 def test_room_coverage_discrete_actions_coverage_and_records():
     env = VecEnv("CVM-RoomCoverage-Easy-v1", num_envs=1, env_kwargs={"max_episode_steps": 6})
-    obs = env.reset(seed=0)
+    obs = env.reset()
     assert env.discrete and env.spec.num_actions == 7 and env.spec.action_shape == ()
     assert obs["state"].dtype == torch.float32 and env.has_episode_records
     covs = []
@@ -87,7 +87,7 @@ def test_obs_dict_conversion_and_image_networks():
 
 def test_multi_agent_dict_actions_are_flattened():
     env = VecEnv("TwoRobotPickCube-v1", num_envs=1)
-    obs = env.reset(seed=0)
+    obs = env.reset()
     assert env.action_shape == (16,) and env.spec.action_dim == 16  # two Pandas x 8
     res = env.step(torch.zeros(1, 16))
     env.close()
@@ -96,7 +96,7 @@ def test_multi_agent_dict_actions_are_flattened():
 
 def test_rgb_observations_are_flattened_to_dict_and_feed_the_cnn():
     env = VecEnv("PushCube-v1", num_envs=1, obs_mode="rgbd")
-    obs = env.reset(seed=0)
+    obs = env.reset()
     res = env.step(torch.zeros(1, 8))
     env.close()
     assert set(obs) == {"state", "rgb", "depth"}

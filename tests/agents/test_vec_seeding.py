@@ -1,0 +1,128 @@
+"""Seeded episodes of the VecEnv on the real CPU sim: same seed -> same numbers in every vector
+mode, auto-resets included; state_dict/load_state_dict continue bit-exactly; ignore_terminations."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+import torch
+
+from cvm_bench.agents.env_worker import episode_seed
+from cvm_bench.agents.envs import VecEnv
+
+HORIZON = 20  # short episodes: the runs below span many auto-resets
+STEPS = 200
+
+
+def _actions(env: VecEnv, steps: int, seed: int) -> list[torch.Tensor]:
+    g = torch.Generator().manual_seed(seed)
+    if env.discrete:
+        return [torch.randint(0, env.num_actions, (env.num_envs,), generator=g) for _ in range(steps)]
+    return [torch.rand((env.num_envs, *env.action_shape), generator=g) * 2 - 1 for _ in range(steps)]
+
+
+def _play(env: VecEnv, actions: list[torch.Tensor], obs=None) -> list[torch.Tensor]:
+    """One row per step: next obs, final obs, reward, terminated, truncated (all (N, ...) floats)."""
+    rows = [] if obs is None else [obs["state"].clone()]
+    for a in actions:
+        r = env.step(a)
+        rows.append(torch.cat([r.obs["state"], r.final_obs["state"], r.reward[:, None],
+                               r.terminated[:, None].float(), r.truncated[:, None].float()], dim=1))
+    return rows
+
+
+def _same(a: list[torch.Tensor], b: list[torch.Tensor]) -> bool:
+    return len(a) == len(b) and all(torch.equal(x, y) for x, y in zip(a, b))
+
+
+def test_episode_seed_is_a_pure_function_with_distinct_streams():
+    assert episode_seed(3, "train", 1, 7) == episode_seed(3, "train", 1, 7)
+    grid = episode_seed(3, "train", np.arange(4)[:, None], np.arange(50)[None, :])
+    assert grid.shape == (4, 50) and grid[2, 9] == episode_seed(3, "train", 2, 9)
+    assert len(np.unique(grid)) == grid.size and grid.min() >= 0 and grid.max() < 2**31
+    others = {episode_seed(4, "train", 2, 9), episode_seed(3, "eval", 2, 9), episode_seed(-3, "train", 2, 9)}
+    assert grid[2, 9] not in others and len(others) == 3
+    with pytest.raises(ValueError, match=r"unknown purpose 'test'; valid values: train, eval"):
+        episode_seed(0, "test", 0, 0)
+    with pytest.raises(ValueError, match="episode=-1"):
+        episode_seed(0, "train", 0, -1)
+
+
+@pytest.mark.parametrize("num_envs", [2, 4])
+def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
+    kw = dict(num_envs=num_envs, env_kwargs={"max_episode_steps": HORIZON}, seed=11)
+    runs = {}
+    for name, vector in (("sync_a", "sync"), ("sync_b", "sync"), ("async", "async")):
+        env = VecEnv("PushCube-v1", vector=vector, **kw)
+        runs[name] = _play(env, _actions(env, STEPS, 0), obs=env.reset())
+        counters = env.episode_counters
+        env.close()
+        assert counters.tolist() == [STEPS // HORIZON] * num_envs  # every auto-reset was counted
+    assert _same(runs["sync_a"], runs["sync_b"])
+    assert _same(runs["sync_a"], runs["async"])  # the workers' generators are private: modes agree
+    # the runs really were random and spanned resets: the reset observations differ per env and episode
+    first = torch.stack([runs["sync_a"][t][:, :35] for t in range(HORIZON, STEPS + 1, HORIZON)])
+    assert first[:, :, 25:35].flatten(0, 1).unique(dim=0).shape[0] == first.shape[0] * num_envs
+    env = VecEnv("PushCube-v1", vector="sync", **{**kw, "seed": 12})
+    other = _play(env, _actions(env, 5, 0), obs=env.reset())
+    env.close()
+    assert not torch.equal(other[0], runs["sync_a"][0])
+
+
+@pytest.mark.parametrize("vector, num_envs, task", [
+    ("async", 2, "PushCube-v1"), ("sync", 4, "PushCube-v1"), ("auto", 1, "PushCube-v1"),
+    ("sync", 2, "CVM-RoomCoverage-Easy-v1"),
+])
+def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task):
+    env_kwargs = {"max_episode_steps": HORIZON}
+    if "RoomCoverage" in task:
+        env_kwargs.update(layout_seed=0, reward_mode="dense")
+    kw = dict(num_envs=num_envs, vector=vector, env_kwargs=env_kwargs, seed=5)
+    env = VecEnv(task, **kw)
+    acts = _actions(env, 2 * HORIZON + 40, 1)
+    cut = HORIZON + 7  # mid-episode, after an auto-reset
+    env.reset()
+    _play(env, acts[:cut])
+    state = env.state_dict()
+    assert state["episode"] == [1] * num_envs and all(len(a) == 7 for a in state["actions"])
+    rest = _play(env, acts[cut:])
+    env.close()
+    fresh = VecEnv(task, **kw)
+    obs = fresh.load_state_dict(state)
+    assert fresh.spec is not None and obs["state"].shape == (num_envs, *fresh.spec.obs_shapes["state"])
+    again = _play(fresh, acts[cut:])
+    fresh.close()
+    assert _same(rest, again)
+    with pytest.raises(ValueError, match="state has seed=5, this env has seed=6"):
+        VecEnv(task, **{**kw, "seed": 6}).load_state_dict(state)
+
+
+def test_reset_episode_counters_replays_the_same_episodes():
+    env = VecEnv("PushCube-v1", num_envs=2, vector="sync", env_kwargs={"max_episode_steps": 5}, seed=2, purpose="eval")
+    acts = _actions(env, 12, 3)
+    first = _play(env, acts, obs=env.reset())
+    assert env.episode_counters.tolist() == [2, 2]
+    env.reset_episode_counters()
+    second = _play(env, acts, obs=env.reset())
+    env.close()
+    assert _same(first, second)
+
+
+@pytest.mark.parametrize("vector, num_envs", [("auto", 1), ("sync", 2)])
+def test_ignore_terminations_keeps_rewards_and_success_but_not_the_ending(vector, num_envs):
+    # a goal radius that covers the whole floor: success after one held step, from the first step on
+    easy = {"max_episode_steps": 6, "layout_seed": 0, "success_radius": 1000.0, "success_hold_steps": 1}
+    results = {}
+    for ignore in (False, True):
+        env = VecEnv("CVM-RoomCoverage-Easy-v1", num_envs=num_envs, vector=vector, env_kwargs=easy, seed=1,
+                     ignore_terminations=ignore)
+        env.reset()
+        results[ignore] = [env.step(torch.ones(num_envs, dtype=torch.long)) for _ in range(12)]
+        env.close()
+    kept, cut = results[True], results[False]
+    for r in kept + cut:
+        assert r.success.all() and (r.reward == 1.0).all()  # sparse: 1.0 at success, in both modes
+    assert all(r.terminated.all() for r in cut)  # success ends every episode ...
+    assert not any(r.terminated.any() for r in kept)  # ... unless terminations are ignored:
+    assert [bool(r.truncated.all()) for r in kept] == [t % 6 == 5 for t in range(12)]  # time limit only
+    torch.testing.assert_close(kept[0].final_obs["state"], cut[0].final_obs["state"], rtol=0, atol=0)
