@@ -96,7 +96,8 @@ class TrainConfig:
     ``cvm_bench.offline``): then ``total_steps`` counts gradient updates, ``num_steps`` is the
     gradient updates per iteration (one metrics row each), and the env only evaluates."""
     dataset: str | None = None
-    """Offline regime: the dataset directory written by ``cvm-bench collect`` (required there)."""
+    """Offline regime: the dataset directory written by ``cvm-bench collect`` (required there), or
+    ``auto``: the cached solver dataset of (task, obs_mode, env_kwargs), collected on first use."""
     offline_kwargs: dict = field(default_factory=dict)
     """Offline regime: overrides of the SAC+BC preset (``cvm_bench.offline.sac.SACConfig``, e.g.
     ``algo="bc"``) and of the bonus fit (``bonus_updates``)."""

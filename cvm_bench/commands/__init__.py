@@ -18,8 +18,9 @@ import os
 import sys
 
 from cvm_bench.commands import coverage_map, doctor, leaderboard, report, run, solve, throughput, train
+from cvm_bench.commands import collect
 
-COMMANDS = (doctor, solve, train, run, leaderboard, report, coverage_map, throughput)
+COMMANDS = (doctor, solve, collect, train, run, leaderboard, report, coverage_map, throughput)
 
 
 def build_parser() -> argparse.ArgumentParser:

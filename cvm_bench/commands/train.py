@@ -25,6 +25,9 @@ def add_parser(sub) -> None:
     p.add_argument("--out", default=None, help="run directory (default: runs/{task}__{method}__{seed}__{time})")
     p.add_argument("--resume", action="store_true", help="continue the run in --out from its newest checkpoint")
     p.add_argument("--reward-free", action="store_true", help="ignore the extrinsic reward (ext_coef = 0)")
+    p.add_argument("--regime", choices=("online", "offline"), default="online",
+                   help="online: PPO (default); offline: SAC+BC on --dataset, --steps counts gradient updates")
+    p.add_argument("--dataset", default=None, help="offline regime: a dataset directory written by `cvm-bench collect`")
     p.add_argument("--checkpoint-every", type=int, default=None, help="iterations between checkpoints (0: ~4 per run)")
     p.add_argument("--eval-episodes", type=int, default=None, help="episodes per evaluation (0 disables)")
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
@@ -72,6 +75,15 @@ def build_config(args: argparse.Namespace):
     try:
         return TrainConfig.from_dict(d)
     except TypeError as e:
+    if getattr(args, "regime", "online") == "offline" or getattr(args, "dataset", None):
+        from cvm_bench.offline.train import offline_defaults  # the dataset decides obs mode and env kwargs
+
+        if args.regime != "offline" or not args.dataset:
+            raise ValueError("--dataset goes with --regime offline, and --regime offline needs --dataset DIR")
+        defaults = offline_defaults(args.dataset)
+        if defaults["task"] != args.task:
+            raise ValueError(f"--task {args.task} but dataset {args.dataset} is of {defaults['task']}")
+        d.update(regime="offline", dataset=str(args.dataset), obs_mode=defaults["obs_mode"], env_kwargs=defaults["env_kwargs"])
         raise ValueError(str(e)) from None
 
 

@@ -42,7 +42,7 @@ from cvm_bench.offline import data as offline_data
 from cvm_bench.offline.sac import SACBC, SACConfig
 
 BONUS_UPDATES = 500  # module.update calls on the dataset before scoring (offline_kwargs["bonus_updates"])
-OWN_KEYS = ("bonus_updates",)
+OWN_KEYS = ("bonus_updates", "dataset_episodes")  # offline_kwargs that are not SACConfig fields
 # env_kwargs of the dataset that the evaluation env must share (the action / observation spaces)
 _ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
 
@@ -58,12 +58,32 @@ def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
     return {"task": card["task"], "obs_mode": card["obs_mode"], "env_kwargs": env_kwargs}
 
 
-def _check_matches(cfg: TrainConfig, card: dict) -> None:
-    want = offline_defaults(cfg.dataset)
+def resolve_dataset(cfg: TrainConfig, episodes: int | None = None) -> Path:
+    """The dataset directory of ``cfg``: ``cfg.dataset``, or for ``dataset="auto"`` the cache entry of
+    (task, obs_mode, env_kwargs), collected first (``episodes``: default the paper's count) when absent.
+
+    ``auto`` is what the suites use: datasets are built once per machine, then read from the cache.
+    """
+    if cfg.dataset != "auto":
+        return Path(cfg.dataset)
+    from cvm_bench.offline.datasets import collect, default_dataset_dir
+    from cvm_bench.tasks.solutions import get_solver
+
+    _, solver_kwargs = get_solver(cfg.task)
+    extra = {k: v for k, v in cfg.env_kwargs.items() if solver_kwargs.get(k) != v}
+    out = default_dataset_dir(cfg.task, cfg.obs_mode, 0.0, 0, extra)
+    if episodes is not None:
+        out = out.with_name(out.name + f"__{int(episodes)}ep")
+    collect(cfg.task, episodes=episodes, out_dir=out, obs_mode=cfg.obs_mode, env_kwargs=extra, progress=False)
+    return out
+
+
+def _check_matches(cfg: TrainConfig, dataset_dir: Path) -> None:
+    want = offline_defaults(dataset_dir)
     bad = [k for k in ("task", "obs_mode") if getattr(cfg, k) != want[k]]
     bad += [f"env_kwargs[{k!r}]" for k, v in want["env_kwargs"].items() if cfg.env_kwargs.get(k) != v]
     if bad:
-        raise ValueError(f"the run's {', '.join(bad)} differ from dataset {cfg.dataset} ({want}); "
+        raise ValueError(f"the run's {', '.join(bad)} differ from dataset {dataset_dir} ({want}); "
                          f"evaluation must use the dataset's env")
 
 
@@ -86,9 +106,10 @@ class OfflineTrainer:
             raise ValueError(f"OfflineTrainer needs cfg.regime='offline', got {cfg.regime!r}")
         self.cfg = cfg
         self.device = torch.device("cpu" if cfg.device == "auto" else cfg.device)
-        self.data = offline_data.load(cfg.dataset, self.device)
-        _check_matches(cfg, self.data.card)
         kwargs = dict(cfg.offline_kwargs)
+        self.dataset_dir = resolve_dataset(cfg, kwargs.pop("dataset_episodes", None))
+        self.data = offline_data.load(self.dataset_dir, self.device)
+        _check_matches(cfg, self.dataset_dir)
         self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))
         if self.bonus_updates < 0:
             raise ValueError(f"offline_kwargs bonus_updates must be >= 0, got {self.bonus_updates}")

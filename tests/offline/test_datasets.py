@@ -1,0 +1,89 @@
+"""collect(): ManiSkill trajectory format, resumability, the card, named errors."""
+
+import json
+
+import h5py
+import numpy as np
+import pytest
+
+from cvm_bench.offline import data as offline_data
+from cvm_bench.offline.datasets import collect
+
+
+def test_maniskill_reads_the_grasp_dataset(grasp_dataset):
+    from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
+    from mani_skill.utils.io_utils import load_json
+
+    meta = load_json(str(grasp_dataset / "trajectories.json"))
+    assert meta["env_info"]["env_id"] == "CVM-Grasp-v1"
+    assert meta["env_info"]["env_kwargs"]["control_mode"] == "pd_joint_pos"
+    assert len(meta["episodes"]) == 12 and meta["episodes"][3]["episode_seed"] == 3
+    ds = ManiSkillTrajectoryDataset(str(grasp_dataset / "trajectories.h5"))
+    card = json.loads((grasp_dataset / "card.json").read_text())
+    assert len(ds) == card["transitions"] == sum(e["elapsed_steps"] for e in meta["episodes"])
+    assert ds.actions.shape == (len(ds), 16) and ds.obs["state"].shape[0] == len(ds)
+    with h5py.File(grasp_dataset / "trajectories.h5") as f:
+        T = f["traj_0/actions"].shape[0]
+        assert f["traj_0/obs/state"].shape[0] == T + 1  # the reset observation first
+        for k in ("rewards", "terminated", "truncated", "success"):
+            assert f[f"traj_0/{k}"].shape == (T,)
+        assert bool(f["traj_0/terminated"][-1] or f["traj_0/truncated"][-1])
+    # the solver solves Grasp: the card's success rate is the episodes' own success flags
+    assert card["success_rate"] == np.mean([e["success"] for e in meta["episodes"]]) >= 0.9
+    assert card["task"] == "CVM-Grasp-v1" and card["seeds"] == [0, 11] and card["size_mb"] > 0
+    assert "solve_grasp" in card["solver"]
+
+
+def test_discrete_navigation_dataset(nav_dataset):
+    d = offline_data.load(nav_dataset)
+    spec = d.spec(1)
+    assert d.discrete and spec.num_actions == 7 and spec.domain == "navigation"
+    assert d.actions.dtype.is_floating_point is False and int(d.actions.max()) < 7
+    assert d.num_transitions == 3 * 40 and bool(d.truncated[d.starts + d.lengths - 1].all())
+    # s_{t+1} of a transition is s_t of the next one inside a trajectory
+    i = int(d.starts[1]) + 5
+    idx = np.array([i])
+    assert np.array_equal(d.obs(idx, next_=True)["state"].numpy(), d.obs(idx + 1)["state"].numpy())
+
+
+def test_resume_continues_and_matches_an_uninterrupted_collection(tmp_path, grasp_dataset):
+    out = tmp_path / "g"
+    collect("CVM-Grasp-v1", episodes=2, out_dir=out, action_noise=0.01, progress=False)
+    first = (out / "shards" / "ep_000001.npz").stat().st_mtime_ns
+    card = collect("CVM-Grasp-v1", episodes=3, out_dir=out, action_noise=0.01, progress=False)
+    assert card["episodes"] == 3 and (out / "shards" / "ep_000001.npz").stat().st_mtime_ns == first
+    ref = tmp_path / "ref"
+    collect("CVM-Grasp-v1", episodes=3, out_dir=ref, action_noise=0.01, progress=False)
+    with h5py.File(out / "trajectories.h5") as a, h5py.File(ref / "trajectories.h5") as b:
+        for k in ("actions", "rewards", "obs/state"):
+            assert np.array_equal(a[f"traj_2/{k}"][:], b[f"traj_2/{k}"][:])
+    # noise changes the actions (the noiseless fixture has the same seeds)
+    with h5py.File(out / "trajectories.h5") as a, h5py.File(grasp_dataset / "trajectories.h5") as c:
+        assert not np.array_equal(a["traj_0/actions"][:], c["traj_0/actions"][:])
+    with pytest.raises(ValueError, match="other settings.*action_noise"):
+        collect("CVM-Grasp-v1", episodes=3, out_dir=out, action_noise=0.0, progress=False)
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    (dict(task="CVM-Nope-v1"), "unknown task 'CVM-Nope-v1'.*CVM-Grasp-v1"),
+    (dict(task="PushCube-v1"), "no solver for task 'PushCube-v1'.*CVM-Grasp-v1"),
+    (dict(episodes=0), "episodes must be an int >= 1, got 0"),
+    (dict(action_noise=2.0), r"action_noise must be a number in \[0, 1\]"),
+    (dict(obs_mode="pointcloud"), "obs_mode='pointcloud'; valid values: state"),
+])
+def test_named_errors(tmp_path, kwargs, match):
+    args = {**dict(task="CVM-Grasp-v1", episodes=1, out_dir=tmp_path / "x", progress=False), **kwargs}
+    with pytest.raises(ValueError, match=match):
+        collect(**args)
+
+
+def test_unwritable_dir(tmp_path):
+    blocker = tmp_path / "file"
+    blocker.write_text("not a directory")
+    with pytest.raises(ValueError, match="cannot be created|not a writable directory"):
+        collect("CVM-Grasp-v1", episodes=1, out_dir=blocker / "sub", progress=False)
+
+
+def test_load_names_a_missing_dataset(tmp_path):
+    with pytest.raises(ValueError, match="lacks trajectories.h5.*cvm-bench collect"):
+        offline_data.load(tmp_path)
