@@ -2,48 +2,26 @@
 
 The ``cvm_rover`` (see :mod:`cvm_bench.tasks.rover`) drives through a procedural
 floor plan (:class:`cvm_bench.coverage.FloorPlan`) of the tier's room and floor
-counts; walls, floor slabs and ramps are PhysX static boxes built from the plan.
+counts; walls, floor slabs and ramps are PhysX static boxes built from the plan,
+and the goal is a red post (visual only: the rover drives through it).
 A fog-of-war map (:class:`cvm_bench.coverage.BatchedCoverage`, paper eq. 28)
 records the floor the robot's 90-degree, 5 m sensor has seen; ``info`` reports
-it every step.
-
-Observations (``obs_mode``):
-
-- ``"state"`` (the CPU default): ``agent.pose`` (x, y, z, cos yaw, sin yaw),
-  ``agent.velocity`` (forward, left, up m/s, yaw rate rad/s), ``extra.goal``
-  (goal x, y in the robot frame, distance in m, goal floor - robot floor),
-  ``extra.floor`` (robot floor), ``extra.scan`` (``scan_rays`` wall distances
-  over ``scan_fov_deg`` from the raycaster, divided by ``max_range``: in [0, 1]).
-- ``"rgb"``: the state plus a 128x128 RGB image of the rover's forward SAPIEN
-  camera (slow on CPU: rendered by lavapipe).
-- ``"depth"``: the state plus an egocentric 128x128 z-depth image raycast
-  against the plan mesh (int16 millimetres, 0 beyond ``depth_far``; ManiSkill's
-  depth convention), with the camera's pose and field of view.
-- ``"rgbd"``: both.
-
-Actions (``control_mode``): ``"se2_discrete"`` (default; ``Discrete(7)``: stop,
-forward, backward, turn left, turn right, forward-left, forward-right) or
-``"se2_vel"`` (``Box(-1, 1, (2,))`` scaled to (v, omega), 1 m/s and pi/2 rad/s).
-Control runs at 10 Hz on 50 Hz physics.
-
-Layouts: ``floor_plan=`` (a FloorPlan, its dict, a JSON path, or one per env)
-fixes the plan; else ``layout_seed=`` fixes ``FloorPlan.generate(tier,
-layout_seed)`` for every env; else each env's plan is generated from its
-episode seed, so ``reset(seed=s)`` gives the plan of seed ``s`` (it rebuilds the
-scene when the plan changes) and unseeded resets keep the plan.
+it every step. The observation modes, reward modes and layouts are documented on
+:class:`RoomCoverageEnv`; the protocol behind them is in docs/protocol.md.
 
 Episode records: ``env.unwrapped.last_episode_records()`` returns per env the
-record of its last finished episode (the contract in DESIGN.md):
-plan, trajectory ([x, y, yaw, floor] per control step, the start pose first),
-start, goal, final coverage, revealed area and success.
+record of its last finished episode (see docs/architecture.md): plan,
+trajectory ([x, y, yaw, floor] per control step, the start pose first), start,
+goal, final coverage, revealed area and success.
 """
 
 from __future__ import annotations
 
 import math
 from pathlib import Path
-from typing import Any
+from typing import Any, Sequence
 
+import gymnasium as gym
 import numpy as np
 import sapien
 import torch
@@ -51,20 +29,24 @@ from mani_skill.envs.sapien_env import BaseEnv
 from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.registration import register_env
+from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
 
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.fog import BatchedCoverage
 from cvm_bench.tasks import task_id_of
-from cvm_bench.tasks.rover import CAMERA_HEIGHT, DISCRETE_ACTION_NAMES, ROVER_RADIUS, Rover
+from cvm_bench.tasks.common import check_action, check_robot_uids
+from cvm_bench.tasks.rover import CAMERA_HEIGHT, MAX_ANGULAR, MAX_LINEAR, ROVER_RADIUS, Rover
 
-__all__ = ["RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv", "RoomCoverageHardEnv"]
+__all__ = ["BatchedDiscreteActions", "RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv",
+           "RoomCoverageHardEnv"]
 
 _CAMERA_FORWARD = 0.17  # camera_link offset ahead of the body centre (rover.urdf)
 _ROOM_COLOURS = np.array([  # floor colours per room, so RGB observations tell rooms apart
     [0.76, 0.60, 0.42], [0.62, 0.66, 0.70], [0.55, 0.70, 0.55], [0.80, 0.72, 0.55], [0.70, 0.55, 0.55],
     [0.55, 0.60, 0.75], [0.75, 0.75, 0.65], [0.60, 0.50, 0.40], [0.65, 0.75, 0.75]])
 _SPAWN_POINTS = 32  # candidate start / goal points per room, drawn once per layout
+_GOAL_POST = (0.08, 0.08, 0.35)  # half sizes (m) of the goal marker: a red post 0.7 m tall
 
 
 def _as_plan(p: Any) -> FloorPlan:
@@ -77,15 +59,36 @@ def _as_plan(p: Any) -> FloorPlan:
     raise ValueError(f"floor_plan must be a FloorPlan, its to_dict() dict or a JSON path; got {type(p).__name__}")
 
 
+def _as_seed(name: str, v: Any) -> int:
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 0:
+        raise ValueError(f"{name} must be a non-negative int layout seed, got {v!r}")
+    return int(v)
+
+
+def _as_pool(pool: Any) -> list[int | FloorPlan]:
+    """Entries of ``layout_pool``: layout seeds (ints, generated lazily, cached) or plans."""
+    if isinstance(pool, (str, bytes, dict, FloorPlan)) or not hasattr(pool, "__len__") or len(pool) == 0:
+        raise ValueError(f"layout_pool must be a non-empty list of layout seeds (ints) or floor plans "
+                         f"(FloorPlan, its dict, a JSON path); got {pool!r}")
+    return [_as_seed(f"layout_pool[{k}]", p) if isinstance(p, (int, np.integer, bool)) else _as_plan(p)
+            for k, p in enumerate(pool)]
+
+
 class RoomCoverageEnv(BaseEnv):
     """**Task Description:**
-    Drive the rover from a random room of a multi-room floor plan to a goal point in
-    another room (a far one in Hard, often on the other floor), exploring the plan on
-    the way; coverage of the plan's floor is reported every step.
+    Drive the rover from a random room of a multi-room floor plan to a goal point (a red
+    post) in another room (a far one in Hard, often on the other floor), exploring the
+    plan on the way; coverage of the plan's floor is reported every step.
 
     **Randomizations:**
-    - the floor plan: generated from each env's episode seed (or fixed: ``layout_seed``,
-      ``floor_plan``)
+    - the floor plan of each sub-scene, drawn only when the scene is (re)configured (the
+      first reset, ``reset(options={"reconfigure": True})``, or every ``reconfiguration_freq``
+      resets): from ``layout_pool`` (layout seeds or plans) with the episode RNG, else
+      generated from the sub-scene's episode seed (``FloorPlan.generate(tier, seed)``), unless
+      fixed by ``layout_seed`` (one plan) or ``floor_plan`` (one, or one per env). Any other
+      reset keeps the scene. ``reconfiguration_freq`` defaults as in ManiSkill's object-set
+      tasks: 1 for one env with varied layouts (a new layout every episode), else 0 (each
+      sub-scene keeps its draw; a fixed layout is never rebuilt).
     - the start room, point (at least 0.35 m + half a wall from its walls) and heading
     - the goal room (another room; in Hard at least half the start room's door
       eccentricity away) and point
@@ -93,12 +96,48 @@ class RoomCoverageEnv(BaseEnv):
     **Success Conditions:**
     - the robot is on the goal's floor within ``success_radius`` (0.5 m) of the goal for
       ``success_hold_steps`` (5) consecutive control steps
+
+    **Observations** (``obs_mode``; ManiSkill's convention: the state modes are the
+    privileged ground truth, the visual modes hold only what the robot senses):
+
+    - ``"state"`` / ``"state_dict"`` (privileged; the CPU default): ``agent.pose`` (x, y, z,
+      cos yaw, sin yaw), ``agent.velocity`` (forward, left, up m/s, yaw rate rad/s),
+      ``extra.goal`` (goal x, y in the robot frame, distance in m, goal floor - robot floor),
+      ``extra.floor`` (robot floor), ``extra.scan`` (``scan_rays`` wall distances over
+      ``scan_fov_deg``, default 360, divided by ``max_range``: in [0, 1]).
+    - ``"depth"``, ``"rgb"``, ``"rgbd"`` (egocentric): ``agent.velocity`` (odometry, as
+      above), ``extra.scan`` (``scan_rays`` wall distances / ``max_range`` over the
+      camera's 90-degree FOV only), ``extra.goal_seen`` ((N, 1) 1.0 while the goal is in
+      the camera's FOV, within ``max_range`` and not hidden by a wall, else 0.0),
+      ``extra.goal`` ((N, 2) bearing in rad (left positive) and distance in m from the
+      camera while seen, zeros otherwise), and the forward camera ``rover_camera``:
+      ``depth`` (N, S, S, 1) int16 mm z-depth raycast against the plan mesh (0 beyond
+      ``depth_far``; ManiSkill's depth convention; the goal post is not in it) and/or
+      ``rgb`` (N, S, S, 3) uint8 (SAPIEN; slow on CPU: lavapipe), S = ``image_size``.
+      ``sensor_param`` holds the camera intrinsics only. No global pose, floor index, map,
+      unseen goal or 360-degree scan.
+
+    **Rewards** (``reward_mode``): ``"sparse"`` (default) 1.0 at success, else 0.0;
+    ``"dense"``: newly revealed floor area over the area one turn step can reveal
+    (clipped to [0, 1]) plus the step's progress toward the goal (straight-line, over
+    one full-speed step, clipped to [-1, 1]); 3.0 at success; ``"normalized_dense"``:
+    dense / 3; ``"none"``: zeros.
+
+    **Actions** (``control_mode``): ``"se2_discrete"`` (default; ``Discrete(7)``: stop,
+    forward, backward, turn left, turn right, forward-left, forward-right) or
+    ``"se2_vel"`` (``Box(-1, 1, (2,))`` scaled to (v, omega), 1 m/s and pi/2 rad/s);
+    NaN/inf, out-of-range indices and wrong shapes are refused. 10 Hz control on 50 Hz
+    physics.
     """
 
     SUPPORTED_ROBOTS = ["cvm_rover"]
     SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd")
-    SUPPORTED_REWARD_MODES = ("sparse", "none")
+    SUPPORTED_REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
     agent: Rover
+    domain = "navigation"
+    """Task family, read by the trainer's VecEnv into ``EnvSpec.domain``."""
+    DENSE_SUCCESS_REWARD = 3.0
+    """The dense reward at success: its maximum (each dense term is at most 1 per step)."""
 
     TIER: str = ""
     TRAJECTORY_CAPACITY = 3001
@@ -112,6 +151,7 @@ class RoomCoverageEnv(BaseEnv):
         robot_uids: str = "cvm_rover",
         layout_seed: int | None = None,
         floor_plan: Any = None,
+        layout_pool: Sequence[Any] | None = None,
         cell_size: float = 0.05,
         fov_deg: float = 90.0,
         max_range: float = 5.0,
@@ -123,14 +163,26 @@ class RoomCoverageEnv(BaseEnv):
         success_hold_steps: int = 5,
         **kwargs,
     ):
+        robot_uids = check_robot_uids(type(self).__name__, robot_uids, self.SUPPORTED_ROBOTS)
+        given = [k for k, v in (("floor_plan", floor_plan), ("layout_seed", layout_seed),
+                                ("layout_pool", layout_pool)) if v is not None]
+        if len(given) > 1:
+            raise ValueError(f"pass at most one of floor_plan, layout_seed, layout_pool; got {', '.join(given)}")
+        self._fixed_plans: list[FloorPlan] | None = None
+        self._layout_pool: list[int | FloorPlan] | None = None
         if floor_plan is not None:
             plans = floor_plan if isinstance(floor_plan, (list, tuple)) else [floor_plan]
             self._fixed_plans = [_as_plan(p) for p in plans]
         elif layout_seed is not None:
-            self._fixed_plans = [FloorPlan.generate(self.TIER, int(layout_seed))]
-        else:
-            self._fixed_plans = None
+            self._fixed_plans = [FloorPlan.generate(self.TIER, _as_seed("layout_seed", layout_seed))]
+        elif layout_pool is not None:
+            self._layout_pool = _as_pool(layout_pool)
         num_envs = kwargs.get("num_envs", 1)
+        if kwargs.get("reconfiguration_freq") is None:
+            # as ManiSkill's object-set tasks (e.g. PickSingleYCB): one env redraws its layout at every
+            # reset, a batch keeps its per-sub-scene draw; a fixed layout never rebuilds
+            varied = self._fixed_plans is None and (self._layout_pool is None or len(self._layout_pool) > 1)
+            kwargs["reconfiguration_freq"] = 1 if varied and num_envs == 1 else 0
         if self._fixed_plans is not None and len(self._fixed_plans) not in (1, num_envs):
             raise ValueError(f"floor_plan: got {len(self._fixed_plans)} plans for num_envs={num_envs}; "
                              f"pass one plan or one per env")
@@ -142,8 +194,12 @@ class RoomCoverageEnv(BaseEnv):
             raise ValueError(f"need scan_rays >= 1, success_hold_steps >= 1, image_size >= 8; got "
                              f"{scan_rays}, {success_hold_steps}, {image_size}")
         self.layout_seed = layout_seed
+        # ManiSkill's guard of privileged extras: only the state modes see the ground truth
+        self._egocentric = "state" not in str(kwargs.get("obs_mode") or self.SUPPORTED_OBS_MODES[0])
         self.cell_size, self.fov_deg, self.max_range = float(cell_size), float(fov_deg), float(max_range)
         self.scan_rays, self.scan_fov_deg = int(scan_rays), float(scan_fov_deg)
+        # the egocentric scan stays inside the camera's field of view
+        self._obs_scan_fov = min(self.scan_fov_deg, Rover.camera_fov_deg) if self._egocentric else self.scan_fov_deg
         self.image_size, self.depth_far = int(image_size), float(depth_far)
         self.success_radius, self.success_hold_steps = float(success_radius), int(success_hold_steps)
         if self.image_size != Rover.camera_size:
@@ -152,7 +208,8 @@ class RoomCoverageEnv(BaseEnv):
             sc.setdefault("height", self.image_size)
             kwargs["sensor_configs"] = sc
         self._plans: list[FloorPlan] = []
-        self._plan_seeds: list[int | None] = []
+        self.num_scene_builds = 0
+        """How often the PhysX scene was built (reconfigurations), for checks that resets keep it."""
         self._coverage: BatchedCoverage | None = None
         self._plan_history: dict[int, list[FloorPlan]] = {}
         self._plan_version = -1
@@ -178,32 +235,29 @@ class RoomCoverageEnv(BaseEnv):
         return CameraConfig("top_down", pose=pose, width=512, height=512, fov=math.radians(75), near=0.1, far=100)
 
     # ------------------------------------------------------------------ layouts
-    def _target_plan_seeds(self, seed) -> list[int]:
-        """The per-env episode seeds ManiSkill derives from ``seed`` (BaseEnv._set_episode_rng)."""
-        seeds = list(np.atleast_1d(np.asarray(seed, dtype=np.int64)))
-        if len(seeds) == 1 and self.num_envs > 1:
-            seeds += list(np.random.RandomState(int(seeds[0])).randint(2**31, size=(self.num_envs - 1,)))
-        return [int(s) for s in seeds]
-
     def reset(self, seed=None, options=None):
-        options = dict(options or {})
         if self._coverage is not None:  # keep the finished episodes' records (auto-reset vector envs too)
-            self._save_records(options.get("env_idx"))
-        if seed is not None and self._fixed_plans is None and "env_idx" not in options:
-            if self._target_plan_seeds(seed) != self._plan_seeds:
-                options["reconfigure"] = True
+            self._save_records((options or {}).get("env_idx"))
         return super().reset(seed=seed, options=options)
 
     def _load_agent(self, options: dict):
         super()._load_agent(options, sapien.Pose())
 
-    def _load_scene(self, options: dict):
+    def _draw_plans(self) -> list[FloorPlan]:
+        """The N plans of a (re)configuration: fixed, drawn from the pool with the episode RNG
+        (ManiSkill's ``_batched_episode_rng``: the same seed draws the same layouts), or
+        generated from each sub-scene's episode seed."""
         if self._fixed_plans is not None:
-            plans = self._fixed_plans * self.num_envs if len(self._fixed_plans) == 1 else list(self._fixed_plans)
-            self._plan_seeds = [None] * self.num_envs
-        else:
-            self._plan_seeds = [int(s) for s in self._episode_seed]
-            plans = [FloorPlan.generate(self.TIER, s) for s in self._plan_seeds]
+            return self._fixed_plans * self.num_envs if len(self._fixed_plans) == 1 else list(self._fixed_plans)
+        if self._layout_pool is not None:
+            picks = np.asarray(self._batched_episode_rng.randint(0, len(self._layout_pool))).reshape(-1)
+            out = [self._layout_pool[int(k)] for k in picks]
+            return [FloorPlan.generate(self.TIER, p) if isinstance(p, int) else p for p in out]
+        return [FloorPlan.generate(self.TIER, int(s)) for s in np.asarray(self._episode_seed).reshape(-1)]
+
+    def _load_scene(self, options: dict):
+        plans = self._draw_plans()
+        self.num_scene_builds += 1
         self._plans = plans
         self._plan_version += 1
         self._plan_history[self._plan_version] = plans
@@ -211,8 +265,9 @@ class RoomCoverageEnv(BaseEnv):
             # forget layouts no record refers to any more (a host read, once per layout change)
             used = set(self._last["version"].cpu().tolist()) | {self._plan_version}
             self._plan_history = {v: p for v, p in self._plan_history.items() if v in used}
-        for i, plan in enumerate(plans):  # scene building: once per layout change
+        for i, plan in enumerate(plans):  # scene building: once per reconfiguration
             self._build_plan(i, plan)
+        self._build_goal_marker()
         if self._coverage is None:
             self._coverage = BatchedCoverage(plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
                                              max_range=self.max_range)
@@ -220,6 +275,14 @@ class RoomCoverageEnv(BaseEnv):
             self._coverage.set_plans(plans)
         self._build_spawn_tables(plans)
         self._alloc_buffers()
+
+    def _build_goal_marker(self) -> None:
+        """One red post per sub-scene (kinematic, no collision), moved to the goal every episode."""
+        b = self.scene.create_actor_builder()
+        red = sapien.render.RenderMaterial(base_color=[0.9, 0.08, 0.05, 1.0])
+        b.add_box_visual(sapien.Pose([0, 0, _GOAL_POST[2]]), list(_GOAL_POST), material=red)
+        b.initial_pose = sapien.Pose([0.0, 0.0, 0.0])
+        self._goal_marker = b.build_kinematic("goal_marker")
 
     def _build_plan(self, i: int, plan: FloorPlan) -> None:
         """Static actors of env i: one for the walls, one for the floor slabs, one per ramp."""
@@ -230,6 +293,7 @@ class RoomCoverageEnv(BaseEnv):
             half = [(x1 - x0) / 2, (y1 - y0) / 2, (z1 - z0) / 2]
             walls.add_box_collision(pose, half)
             walls.add_box_visual(pose, half, material=grey)
+        walls.initial_pose = sapien.Pose()  # the boxes are placed in world coordinates
         walls.set_scene_idxs([i])
         walls.build_static(f"walls_{i}")
 
@@ -247,6 +311,7 @@ class RoomCoverageEnv(BaseEnv):
                 floors.add_box_visual(pose, half, material=mat)
                 if room.floor > 0:  # the ground floor is the z joint's lower limit
                     floors.add_box_collision(pose, half)
+        floors.initial_pose = sapien.Pose()
         floors.set_scene_idxs([i])
         floors.build_static(f"floors_{i}")
 
@@ -351,6 +416,7 @@ class RoomCoverageEnv(BaseEnv):
             self.agent.set_base_pose(torch.stack([start_xy[:, 0], start_xy[:, 1], z, yaw], 1))
             self._start[env_idx] = torch.cat([start_xy, start_f[:, None].float()], 1)
             self._goal[env_idx] = torch.cat([goal_xy, goal_f[:, None].float()], 1)
+            self._place_marker(self._goal[env_idx], fh)  # the reset mask selects rows env_idx
             self._at_goal_steps[env_idx] = 0
             self._success_once[env_idx] = False
             self._traj_len[env_idx] = 0
@@ -362,7 +428,44 @@ class RoomCoverageEnv(BaseEnv):
             pose[env_idx] = torch.stack([start_xy[:, 0], start_xy[:, 1], yaw, start_f.float()], 1)
             self._pose = pose
             self._update_coverage(pose)
+            self._prev_dist = self._goal_distance(pose)
             self._record_pose(pose, env_idx)
+
+    def _place_marker(self, goal: torch.Tensor, floor_height: torch.Tensor) -> None:
+        """Move the goal posts of the envs the scene's reset mask selects (goal rows (k, 3) x, y, floor)."""
+        p = torch.stack([goal[:, 0], goal[:, 1], goal[:, 2] * floor_height], 1)
+        q = torch.tensor([[1.0, 0.0, 0.0, 0.0]], device=p.device).expand(len(p), 4)
+        self._goal_marker.set_pose(Pose.create_from_pq(p, q))
+
+    def set_goal(self, goal: torch.Tensor) -> None:
+        """Put every env's goal at ``goal`` ((N, 3) float32 x, y, floor on the env device): the success
+        test, the marker post and the observations follow at once. For tests and scripted curricula."""
+        goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 3)
+        self._goal = goal.clone()
+        self._place_marker(self._goal, self._floor_height)
+        self._at_goal_steps = torch.zeros_like(self._at_goal_steps)
+        self._prev_dist = self._goal_distance(self._pose)
+        self._goal_obs = self._detect_goal(self._pose)
+
+    def _goal_distance(self, pose: torch.Tensor) -> torch.Tensor:
+        """(N,) straight-line xy distance (m) from the body to the goal."""
+        return torch.linalg.norm(pose[:, :2] - self._goal[:, :2], dim=1)
+
+    def _detect_goal(self, pose: torch.Tensor) -> torch.Tensor:
+        """(N, 3) float32 egocentric goal detection: seen flag, bearing (rad, left positive) and distance (m)
+        from the camera; seen while the goal is on the robot's floor, inside the camera's horizontal FOV,
+        within ``max_range`` and no wall is nearer along the ray to it; zeros when not seen."""
+        c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+        cx, cy = pose[:, 0] + _CAMERA_FORWARD * c, pose[:, 1] + _CAMERA_FORWARD * s
+        dx, dy = self._goal[:, 0] - cx, self._goal[:, 1] - cy
+        dist = torch.sqrt(dx * dx + dy * dy)
+        bearing = torch.atan2(-s * dx + c * dy, c * dx + s * dy)
+        wall = self._coverage.raycaster.horizontal(cx, cy, pose[:, 3].long(), (pose[:, 2] + bearing)[:, None])
+        wall = torch.as_tensor(wall, device=self.device).reshape(-1)
+        seen = ((pose[:, 3] == self._goal[:, 2]) & (bearing.abs() <= math.radians(Rover.camera_fov_deg) / 2)
+                & (dist <= self.max_range) & (wall >= dist))
+        out = torch.stack([torch.ones_like(dist), bearing, dist], 1)
+        return torch.where(seen[:, None], out, torch.zeros_like(out))
 
     def _pose_floor(self) -> torch.Tensor:
         """(N, 4) float32 on the env device: x, y, yaw, floor (the nearest floor to the body's height)."""
@@ -374,10 +477,13 @@ class RoomCoverageEnv(BaseEnv):
     def _update_coverage(self, pose: torch.Tensor) -> None:
         """Reveal every env's current view and take its depth scan (pose (N, 4) x, y, yaw, floor):
         the coverage rays and the scan rays of all envs go in one raycast call."""
-        _, scan = self._coverage.reveal_and_scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(),
-                                                 num_rays=self.scan_rays, scan_fov_deg=self.scan_fov_deg,
-                                                 scan_max_range=self.max_range)
+        new_area, scan = self._coverage.reveal_and_scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(),
+                                                        num_rays=self.scan_rays, scan_fov_deg=self._obs_scan_fov,
+                                                        scan_max_range=self.max_range)
+        self._new_area = torch.as_tensor(new_area, device=self.device)
         self._scan = torch.as_tensor(scan, device=self.device) / self.max_range
+        if self._egocentric:
+            self._goal_obs = self._detect_goal(pose)
 
     def _record_pose(self, pose: torch.Tensor, env_idx: torch.Tensor | None = None) -> None:
         if env_idx is None:
@@ -407,46 +513,93 @@ class RoomCoverageEnv(BaseEnv):
         pose = self._pose = self._pose_floor()  # read once per step; evaluate() and the obs reuse it
         self._update_coverage(pose)
         self._record_pose(pose)
-        near = (torch.linalg.norm(pose[:, :2] - self._goal[:, :2], dim=1) < self.success_radius) & (
-            pose[:, 3] == self._goal[:, 2])
+        dist = self._goal_distance(pose)
+        self._progress = self._prev_dist - dist  # for the dense reward
+        self._prev_dist = dist
+        near = (dist < self.success_radius) & (pose[:, 3] == self._goal[:, 2])
         self._at_goal_steps = torch.where(near, self._at_goal_steps + 1, torch.zeros_like(self._at_goal_steps))
         self._success_once |= self._at_goal_steps >= self.success_hold_steps
 
     def _step_action(self, action):
-        if action is None or isinstance(action, dict):
-            out = super()._step_action(action)
-            self._after_step()
-            return out
-        a = action if isinstance(action, torch.Tensor) else torch.as_tensor(np.asarray(action))
-        discrete = self.agent.controller.config.discrete
-        if a.device.type == "cpu":  # checked on the host only, where it costs no device sync
-            if a.is_floating_point() and bool(torch.isnan(a).any()):
-                raise ValueError(f"Action cannot be NaN. Environment received: {action}")
-            if discrete and bool(((a < 0) | (a >= len(DISCRETE_ACTION_NAMES)) | (a != a.round())).any()):
-                raise ValueError(f"discrete action {action} is not an integer in range(7): "
-                                 f"{', '.join(DISCRETE_ACTION_NAMES)}")
-        if discrete:
-            a = a.reshape(-1)  # (N,): the controller maps indices to (v, omega)
-        out = super()._step_action(a)
+        check_action(self, action)  # the shared hook (cvm_bench.tasks.common): shape, NaN/inf, range
+        if action is not None and not isinstance(action, dict) and self.agent.controller.config.discrete:
+            a = action if isinstance(action, torch.Tensor) else torch.as_tensor(np.asarray(action))
+            action = a.reshape(-1)  # (N,): the controller maps indices to (v, omega)
+        out = super()._step_action(action)
         self._after_step()
         return out
 
+    def get_state_dict(self) -> dict:
+        """ManiSkill's sim state plus ``task``: the goal (N, 3) and the success hold counter (N, 1)."""
+        state = super().get_state_dict()
+        state["task"] = dict(goal=self._goal.clone(), at_goal_steps=self._at_goal_steps[:, None].float())
+        return state
+
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
-        super().set_state_dict(state, env_idx)
-        self._pose = self._pose_floor()
-        self._scan = self._depth_scan(self._pose)
+        """Set the sim state (and the goal, when ``state`` has ``task``); rows of ``state`` are the envs
+        ``env_idx`` (default all). The fog-of-war map is not part of the state: it keeps what it has seen."""
+        sim = {k: v for k, v in state.items() if k != "task"}
+        super().set_state_dict(sim, env_idx)
+        rows = torch.arange(self.num_envs, device=self.device) if env_idx is None else torch.as_tensor(
+            env_idx, device=self.device).long()
+        task = state.get("task")
+        pose = self._pose = self._pose_floor()
+        if task is not None:
+            goal = self._goal.clone()
+            goal[rows] = torch.as_tensor(task["goal"], dtype=torch.float32, device=self.device).reshape(-1, 3)
+            hold = torch.as_tensor(task["at_goal_steps"], device=self.device).reshape(-1).round().long()
+            self._at_goal_steps[rows] = hold
+            self._goal = goal
+            self._place_marker(goal, self._floor_height)
+        self._prev_dist = self._goal_distance(pose)
+        self._scan = self._depth_scan(pose)
+        if self._egocentric:
+            self._goal_obs = self._detect_goal(pose)
+
+    def set_state(self, state, env_idx: torch.Tensor = None):
+        """Flat ``get_state()`` vectors back into :meth:`set_state_dict`. ManiSkill's own
+        ``BaseEnv.set_state`` reads its layout from ``_init_raw_state``, which has no ``actors`` entry
+        (KeyError) in a scene without dynamic actors; this reads it from the live state instead."""
+        state = torch.as_tensor(state, dtype=torch.float32, device=self.device)
+        template = self.get_state_dict()
+        out, start = {}, 0
+        for group, entries in template.items():
+            out[group] = {}
+            for name, value in entries.items():
+                size = value.shape[-1] if value.dim() > 1 else 1
+                out[group][name] = state[:, start: start + size]
+                start += size
+        if start != state.shape[-1]:
+            raise ValueError(f"state vectors have {state.shape[-1]} entries; this env's state has {start}")
+        self.set_state_dict(out, env_idx)
 
     def evaluate(self) -> dict:
         pose = self._pose
-        dist = torch.linalg.norm(pose[:, :2] - self._goal[:, :2], dim=1)
         dev = self.device
         return dict(
             success=self._at_goal_steps >= self.success_hold_steps,
-            distance_to_goal=dist,
+            distance_to_goal=self._goal_distance(pose),
             same_floor=pose[:, 3] == self._goal[:, 2],
             coverage=torch.from_numpy(self._coverage.fraction.astype(np.float32)).to(dev),
             revealed_area_m2=torch.from_numpy(self._coverage.revealed_area_m2.astype(np.float32)).to(dev),
         )
+
+    # ------------------------------------------------------------------ rewards
+    def compute_sparse_reward(self, obs, action, info: dict) -> torch.Tensor:
+        """(N,) float32: 1.0 at success, else 0.0 (a float, as ManiSkill's sparse rewards are)."""
+        return info["success"].to(torch.float32)
+
+    def compute_dense_reward(self, obs, action, info: dict) -> torch.Tensor:
+        """(N,) float32 in [-1, 2], DENSE_SUCCESS_REWARD at success (see the class docstring)."""
+        turn_area = 0.5 * self.max_range ** 2 * MAX_ANGULAR / self.control_freq  # one turn step's new sector
+        reveal = (self._new_area / turn_area).clamp(0.0, 1.0)
+        progress = (self._progress / (MAX_LINEAR / self.control_freq)).clamp(-1.0, 1.0)
+        reward = reveal + progress
+        return torch.where(info["success"], torch.full_like(reward, self.DENSE_SUCCESS_REWARD), reward)
+
+    def compute_normalized_dense_reward(self, obs, action, info: dict) -> torch.Tensor:
+        """(N,) float32: the dense reward / DENSE_SUCCESS_REWARD (1.0 at success)."""
+        return self.compute_dense_reward(obs, action, info) / self.DENSE_SUCCESS_REWARD
 
     # ------------------------------------------------------------------ observations
     def _depth_scan(self, pose: torch.Tensor) -> torch.Tensor:
@@ -456,7 +609,14 @@ class RoomCoverageEnv(BaseEnv):
                                 fov_deg=self.scan_fov_deg, max_range=self.max_range)
         return torch.as_tensor(d, device=self.device) / self.max_range
 
+    def _get_obs_agent(self):
+        if self._egocentric:  # odometry only: no global pose outside the state modes
+            return dict(velocity=self.agent.body_velocity())
+        return super()._get_obs_agent()
+
     def _get_obs_extra(self, info: dict):
+        if self._egocentric:
+            return dict(scan=self._scan, goal_seen=self._goal_obs[:, :1], goal=self._goal_obs[:, 1:])
         pose = self._pose
         d = self._goal[:, :2] - pose[:, :2]
         c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
@@ -475,16 +635,26 @@ class RoomCoverageEnv(BaseEnv):
         d = torch.as_tensor(d, device=self.device)
         return (d * 1000.0).round().to(torch.int16).unsqueeze(-1)
 
+    def get_sensor_params(self) -> dict:
+        """Camera parameters; outside the state modes the intrinsics only (the extrinsics are the
+        camera's global pose, privileged)."""
+        params = super().get_sensor_params()
+        if not self._egocentric:
+            return params
+        return {name: {k: v for k, v in p.items() if k == "intrinsic_cv"} for name, p in params.items()}
+
     def _get_obs_sensor_data(self, apply_texture_transforms: bool = True) -> dict:
         vis = self.obs_mode_struct.visual
+        # the state modes render both (render_mode="sensors", get_sensor_images), as ManiSkill does
+        rgb, depth = (vis.rgb, vis.depth) if self._egocentric else (True, True)
         data = {}
-        if vis.rgb:
+        if rgb:
             self.scene.update_render(update_sensors=True, update_human_render_cameras=False)
             cam = self.scene.sensors["rover_camera"]
             cam.capture()
             data.update(cam.get_obs(rgb=True, depth=False, position=False, segmentation=False,
                                     apply_texture_transforms=apply_texture_transforms))
-        if vis.depth:
+        if depth:
             data["depth"] = self._raycast_depth()
         return {"rover_camera": data}
 
@@ -558,6 +728,22 @@ class RoomCoverageEnv(BaseEnv):
     def goal(self) -> torch.Tensor:
         """(N, 3) float32 goal x, y, floor."""
         return self._goal
+
+
+class BatchedDiscreteActions(gym.ActionWrapper):
+    """Give every discrete action a batch axis: a scalar index becomes shape (1,).
+
+    ManiSkill's ``RecordEpisode`` (mani-skill 3.0.1) stores actions with a batch axis and fails on a
+    scalar ``Discrete`` action of a one-env ManiSkill env (what ``env.action_space.sample()`` gives).
+    Wrap the recorder: ``BatchedDiscreteActions(RecordEpisode(env, ...))``; batched actions
+    ((num_envs,) arrays or tensors) pass unchanged, so the wrapper is harmless elsewhere.
+    """
+
+    def action(self, action):
+        if isinstance(action, torch.Tensor):
+            return action.reshape(1) if action.dim() == 0 else action
+        a = np.asarray(action)
+        return a.reshape(1) if a.ndim == 0 else a
 
 
 @register_env("CVM-RoomCoverage-Easy-v1", max_episode_steps=3000)

@@ -4,8 +4,8 @@ A cylinder body (radius ``ROVER_RADIUS`` = 0.18 m) on prismatic x / y / z and a
 continuous yaw joint (``assets/rover.urdf``). The x, y and yaw joints carry
 velocity drives with a bounded force, so the body is pushed by the drives and
 stopped by PhysX contacts: it collides with walls and slides along them. At the
-default 1 m/s and 100 Hz physics it moves 1 cm per physics step, far less than a
-wall's thickness, so it cannot tunnel. The z joint is passive: gravity holds the
+top 1 m/s and the room-coverage tasks' 50 Hz physics it moves 2 cm per physics
+step, far less than a wall's thickness (10 cm), so it cannot tunnel. The z joint is passive: gravity holds the
 body on the ground (its lower limit is the ground floor, z = 0) and a ramp's
 slanted surface pushes the body up to the next floor.
 

@@ -172,6 +172,7 @@ def test_seeded_resets_are_identical_and_seed_picks_the_plan():
     env = _make(control_mode="se2_vel")
     try:
         u = env.unwrapped
+        first = u.plans[0].to_dict()
         runs = []
         for seed in (7, 7, 8):
             obs, _ = env.reset(seed=seed)
@@ -182,8 +183,11 @@ def test_seeded_resets_are_identical_and_seed_picks_the_plan():
             runs.append((torch.cat(traj), u.plans[0].to_dict(), u._start.clone(), u.goal.clone()))
         assert torch.equal(runs[0][0], runs[1][0]) and runs[0][1] == runs[1][1]
         assert torch.equal(runs[0][2], runs[1][2]) and torch.equal(runs[0][3], runs[1][3])
-        assert runs[0][1] != runs[2][1]  # another seed, another layout
+        # one env, procedural layouts: every reset reconfigures (reconfiguration_freq 1, as ManiSkill's
+        # object-set tasks default to), and the layout is the one of the episode seed
+        assert u.reconfiguration_freq == 1 and runs[0][1] != runs[2][1] != first
         assert runs[0][1] == FloorPlan.generate("1F6R-easy", 7).to_dict()
+        assert runs[2][1] == FloorPlan.generate("1F6R-easy", 8).to_dict()
     finally:
         env.close()
 
@@ -295,8 +299,11 @@ def test_depth_image_matches_scan():
         # the centre pixels look at the east wall (x = 4) from the camera at x = 1 + 0.17 m
         centre = obs["depth"][0, 7:9, 7:9, 0].float() / 1000.0
         assert torch.allclose(centre, torch.full_like(centre, 4.0 - 1.17), atol=0.02)
-        scan = obs["state"][0, -u.scan_rays:] * u.max_range  # ray scan_rays // 2 points ahead
-        assert abs(float(scan[u.scan_rays // 2]) - 3.0) < 0.02
+        # egocentric state: velocity (4), then the forward scan over the camera's 90 degrees
+        assert obs["state"].shape == (1, 4 + u.scan_rays + 3)
+        scan = obs["state"][0, 4:4 + u.scan_rays] * u.max_range  # rays k/2 -+ 1 straddle the heading
+        assert abs(float(scan[u.scan_rays // 2 - 1: u.scan_rays // 2 + 1].mean()) - 3.0) < 0.02
+        assert float(scan[0]) == pytest.approx(float(scan[-1]), abs=0.02) and float(scan[0]) < 3.0 * 1.42
     finally:
         env.close()
 
@@ -380,5 +387,117 @@ def test_rgb_camera_observation():
         obs2, *_ = env.step(np.array([0]))
         assert float((obs2["rgb"][0].float() - img).abs().mean()) > 5.0
         assert u.agent.robot.get_qpos().shape == (1, 4)
+    finally:
+        env.close()
+
+
+# ---------------------------------------------------------------------- ManiSkill conformance (issue 15)
+def test_domain_reward_modes_and_float_sparse_reward():
+    from cvm_bench.tasks.room_coverage import RoomCoverageEnv
+
+    assert RoomCoverageEnv.domain == "navigation"
+    rewards = {}
+    for mode in ("sparse", "dense", "normalized_dense", "none"):
+        env = _make(floor_plan=ROOM, reward_mode=mode, control_mode="se2_vel", max_episode_steps=50)
+        try:
+            u = env.unwrapped
+            env.reset(seed=1)
+            _teleport(env, 1.5, 2.0, 0.0)
+            u.set_goal(torch.tensor([[3.0, 2.0, 0.0]]))  # 1.5 m east, straight ahead
+            got = []
+            for _ in range(3):  # full speed toward the goal: 0.1 m progress per step
+                _, rew, _, _, info = env.step(np.array([1.0, 0.0], np.float32))
+                assert rew.dtype == torch.float32 and rew.shape == (1,)
+                got.append(float(rew[0]))
+            for _ in range(u.success_hold_steps + 8):  # arrive and hold
+                _, rew, term, _, info = env.step(np.array([1.0 if float(info["distance_to_goal"][0]) > 0.2
+                                                           else 0.0, 0.0], np.float32))
+                if bool(term[0]):
+                    break
+            assert bool(info["success"][0])
+            got.append(float(rew[0]))
+            rewards[mode] = got
+        finally:
+            env.close()
+    assert rewards["sparse"] == [0.0, 0.0, 0.0, 1.0] and rewards["none"] == [0.0] * 4
+    assert all(0.95 <= r <= 2.0 for r in rewards["dense"][:3]) and rewards["dense"][3] == 3.0  # progress ~1
+    assert rewards["normalized_dense"] == pytest.approx([r / 3.0 for r in rewards["dense"]], abs=1e-5)
+
+
+def test_flat_state_round_trip():
+    env = _make(floor_plan=ROOM)
+    try:
+        u = env.unwrapped
+        env.reset(seed=0)
+        for _ in range(3):
+            env.step(np.array([5]))
+        flat, sd = u.get_state(), u.get_state_dict()
+        obs = u.get_obs()
+        goal = u.goal.clone()
+        for _ in range(5):
+            env.step(np.array([1]))
+        u.set_goal(goal + torch.tensor([[0.5, 0.0, 0.0]]))
+        u.set_state(flat)  # ManiSkill's own set_state raises KeyError here (no dynamic actors)
+        assert torch.allclose(u.get_state(), flat) and torch.equal(u.goal, goal)
+        assert torch.allclose(u.get_obs(), obs, atol=1e-5)
+        env.step(np.array([1]))
+        u.set_state_dict(sd)
+        assert torch.allclose(u.get_state(), flat)
+        with pytest.raises(ValueError, match="entries"):
+            u.set_state(flat[:, :-1])
+    finally:
+        env.close()
+
+
+def test_record_episode_video_and_trajectory(tmp_path):
+    import h5py
+    from mani_skill.utils.wrappers.record import RecordEpisode
+
+    from cvm_bench.tasks.room_coverage import BatchedDiscreteActions
+
+    # the plan as its dict: RecordEpisode writes the env kwargs to JSON
+    env = _make(floor_plan=ROOM.to_dict(), render_mode="rgb_array", max_episode_steps=6, image_size=32,
+                human_render_camera_configs=dict(width=64, height=64))
+    env.reset(seed=0)
+    # the sensors render in the state modes too (render_mode="sensors" uses this)
+    assert env.unwrapped.render_sensors().shape == (1, 32, 64, 3)  # rgb and depth side by side
+    env = BatchedDiscreteActions(RecordEpisode(env, str(tmp_path), save_trajectory=True, save_video=True,
+                                               trajectory_name="traj", video_fps=10))
+    env.reset(seed=0)
+    for _ in range(6):
+        env.step(env.action_space.sample())  # a scalar Discrete action
+    env.close()
+    assert list(tmp_path.glob("*.mp4"))
+    with h5py.File(tmp_path / "traj.h5") as f:
+        assert f["traj_0"]["actions"].shape == (6,) and f["traj_0"]["rewards"].dtype == np.float32
+
+
+def test_bad_robot_and_bad_actions_named():
+    with pytest.raises(ValueError, match="unsupported robot_uids 'panda'.*cvm_rover"):
+        _make(robot_uids="panda")
+    with pytest.raises(ValueError, match="at most one of"):
+        _make(layout_seed=1, floor_plan=ROOM)
+    env = _make(floor_plan=ROOM, control_mode="se2_vel")
+    try:
+        env.reset(seed=0)
+        for bad in (np.array([np.inf, 0.0], np.float32), np.array([0.0, -np.inf], np.float32)):
+            with pytest.raises(ValueError, match="NaN or inf"):
+                env.step(bad)
+        for bad in (np.zeros(3, np.float32), np.zeros((1, 1), np.float32), np.zeros((2, 2), np.float32)):
+            with pytest.raises(ValueError, match="shape"):
+                env.step(bad)
+        env.step(np.array([[0.5, 0.0]], np.float32))  # (N, 2) is fine
+    finally:
+        env.close()
+    env = _make(floor_plan=ROOM)
+    try:
+        env.reset(seed=0)
+        for bad in (np.array([[1, 2]]), np.array([[1]]), np.array([1, 1])):
+            with pytest.raises(ValueError, match="shape"):
+                env.step(bad)
+        with pytest.raises(ValueError, match="range"):
+            env.step(np.array([-1]))
+        env.step(3)
+        env.step(np.array([3]))
     finally:
         env.close()
