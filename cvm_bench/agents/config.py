@@ -186,6 +186,7 @@ class TrainConfig:
     """Write TensorBoard event files under ``tb/``."""
 
     def __post_init__(self) -> None:
+        check_field_types(self.to_dict())  # types first: the range checks below compare numbers
         checks = {
             "total_steps": self.total_steps > 0, "num_envs": self.num_envs > 0, "num_steps": self.num_steps > 0,
             "update_epochs": self.update_epochs > 0, "num_minibatches": self.num_minibatches > 0,
@@ -266,10 +267,13 @@ class TrainConfig:
 
         Raises ValueError naming unknown keys and listing the valid ones.
         """
+        if not isinstance(d, dict):
+            raise ValueError(f"a TrainConfig needs a dict of fields, got {type(d).__name__}")
         valid = cls.field_names()
         unknown = sorted(set(d) - set(valid))
         if unknown:
             raise ValueError(f"unknown TrainConfig key(s) {', '.join(map(repr, unknown))}; valid keys: {', '.join(valid)}")
+        check_field_types(d)
         task = d.get("task", cls.task)
         preset = d.get("preset", "auto")
         if preset == "auto":
@@ -282,3 +286,107 @@ class TrainConfig:
     def for_task(cls, task: str, **overrides: Any) -> TrainConfig:
         """``from_dict({"task": task, **overrides})``."""
         return cls.from_dict({"task": task, **overrides})
+
+
+# --- validation (issue 15: every bad value a ValueError naming the key) -------------------------
+_TYPE_NAMES: dict[str, tuple[type, ...]] = {
+    "int": (int,), "float": (int, float), "bool": (bool,), "str": (str,), "dict": (dict,), "list": (list,),
+    "tuple": (list, tuple), "None": (type(None),), "Any": (object,), "object": (object,),
+}
+
+
+def _accepted_types(annotation: Any) -> tuple[type, ...] | None:
+    """Python types a value of ``annotation`` may have (a JSON value: int passes for float); None = not checkable."""
+    if isinstance(annotation, str):
+        out: list[type] = []
+        for part in annotation.replace("Optional[", "").rstrip("]").split("|"):
+            base = part.strip().split("[")[0].removeprefix("typing.")
+            if base not in _TYPE_NAMES:
+                return None
+            out.extend(_TYPE_NAMES[base])
+        return tuple(out)
+    if isinstance(annotation, type):
+        return _TYPE_NAMES.get(annotation.__name__, (annotation,))
+    return None
+
+
+def check_value(where: str, value: Any, annotation: Any) -> None:
+    """Raise ValueError ``"{where} must be {annotation}, got {value!r}"`` when ``value`` does not fit."""
+    types = _accepted_types(annotation)
+    if types is None or object in types:
+        return
+    ok = isinstance(value, types) and not (isinstance(value, bool) and bool not in types)
+    if isinstance(value, float) and float not in types and int in types:
+        ok = False
+    if not ok:
+        want = annotation if isinstance(annotation, str) else getattr(annotation, "__name__", str(annotation))
+        raise ValueError(f"{where} must be {want}, got {value!r} ({type(value).__name__})")
+
+
+def check_field_types(values: dict[str, Any]) -> None:
+    """Type-check TrainConfig field values (a dict of field name -> value) against the annotations."""
+    annotations = {f.name: f.type for f in dataclasses.fields(TrainConfig)}
+    for name, value in values.items():
+        if name in annotations:
+            check_value(f"TrainConfig.{name}", value, annotations[name])
+
+
+def _init_parameters(cls: type) -> tuple[dict[str, Any], bool]:
+    """({name: annotation or default-derived type}, takes **kwargs) over ``cls.__init__`` and the bases it
+    forwards ``**kwargs`` to (ManiSkill envs pass theirs to ``BaseEnv.__init__``)."""
+    import inspect
+
+    params: dict[str, Any] = {}
+    for klass in cls.__mro__:
+        if "__init__" not in vars(klass):
+            continue
+        sig = inspect.signature(vars(klass)["__init__"])
+        var_kw = False
+        for p in list(sig.parameters.values())[1:]:
+            if p.kind is p.VAR_KEYWORD:
+                var_kw = True
+            elif p.kind is not p.VAR_POSITIONAL and p.name not in params:
+                ann = p.annotation if p.annotation is not p.empty else (
+                    type(p.default) if p.default not in (p.empty, None) else None)
+                params[p.name] = ann
+        if not var_kw:
+            return params, False
+    return params, True
+
+
+def check_kwargs(cfg: TrainConfig) -> None:
+    """Check ``method_kwargs`` against the method class's ``__init__`` (names and types) and
+    ``env_kwargs`` / ``eval_env_kwargs`` against the task's constructor (names), without building
+    anything. Imports the method and task registries (torch, ManiSkill). Raises ValueError naming
+    the key and listing the valid ones."""
+    from cvm_bench.agents.intrinsic import registry
+
+    registry.check_name(cfg.method)
+    cls, _, _ = registry._REGISTRY[cfg.method]
+    params, var_kw = _init_parameters(cls)
+    params.pop("spec", None)
+    for k, v in cfg.method_kwargs.items():
+        if k not in params:
+            if var_kw:
+                continue
+            raise ValueError(f"TrainConfig.method_kwargs: {cfg.method!r} takes no argument {k!r}; "
+                             f"valid: {', '.join(sorted(params)) or '(none)'}")
+        check_value(f"TrainConfig.method_kwargs[{k!r}] of {cfg.method!r}", v, params[k])
+
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from cvm_bench.tasks import load_task_modules
+
+    load_task_modules()
+    if cfg.task not in REGISTERED_ENVS:
+        return  # a task outside ManiSkill's registry: the trainer's check_task names the valid ones
+    env_params, env_var_kw = _init_parameters(REGISTERED_ENVS[cfg.task].cls)
+    env_params.update({"max_episode_steps": int, "disable_env_checker": bool})  # gym.make's own keywords
+    for field_name in ("env_kwargs", "eval_env_kwargs"):
+        for k, v in (getattr(cfg, field_name, {}) or {}).items():
+            if k not in env_params:
+                if env_var_kw:
+                    continue
+                raise ValueError(f"TrainConfig.{field_name}: {cfg.task} takes no argument {k!r}; "
+                                 f"valid: {', '.join(sorted(env_params))}")
+            check_value(f"TrainConfig.{field_name}[{k!r}] of {cfg.task}", v, env_params[k])

@@ -23,11 +23,14 @@ def load_groups(root: str, strict: bool = False):
     loaded = results.load_runs(root)
     for e in loaded.errors:
         print(f"warning: skipped a corrupt run record: {e}", file=sys.stderr)
+    for e in loaded.warnings:
+        print(f"warning: {e} (the run's learning curves are left out)", file=sys.stderr)
     if loaded.unfinished:
         print(f"note: {len(loaded.unfinished)} unfinished run(s) under {root} are not in the tables",
               file=sys.stderr)
-    if strict and loaded.errors:
-        raise ValueError(f"{len(loaded.errors)} corrupt run record(s) under {root} (see warnings above)")
+    if strict and (loaded.errors or loaded.warnings):
+        raise ValueError(f"{len(loaded.errors) + len(loaded.warnings)} corrupt run record(s) under {root} "
+                         f"(see warnings above)")
     groups = results.pool(loaded.finished)
     return groups, leaderboard.load_throughput_files(root), len(loaded.errors)
 

@@ -40,12 +40,13 @@ def run(args: argparse.Namespace) -> int:
         seeds = [int(s) for s in args.seeds.split(",") if s.strip()]
     except ValueError:
         raise ValueError(f"--seeds must be comma-separated integers, got {args.seeds!r}") from None
+    if args.out:  # a bad --out fails now, not after the measurement
+        Path(args.out).mkdir(parents=True, exist_ok=True)
     res = measure(args.task, [m.strip() for m in args.methods.split(",")], args.steps, seeds, args.num_envs,
                   args.repeats, args.threads)
     print(leaderboard.render_md([leaderboard.throughput_table_from_json(res)]))
     if args.out:
         path = Path(args.out) / f"throughput_{args.task}.json"
-        path.parent.mkdir(parents=True, exist_ok=True)
         io.atomic_write_json(path, res)
         print(f"wrote {path}")
     if args.json:

@@ -37,15 +37,27 @@ def add_parser(sub) -> None:
 
 
 def _parse_sets(items: list[str]) -> dict:
+    """``KEY=VALUE`` items -> {key: value}; a value is JSON when it parses, else kept as a string.
+
+    A value meant as JSON (starting with ``{``, ``[`` or ``"``, or for a dict/list field) that does not
+    parse is refused as malformed, naming the key; types are checked by ``TrainConfig``.
+    """
+    from cvm_bench.agents.config import TrainConfig
+
+    types = {f: str(t) for f, t in TrainConfig.__annotations__.items()}
     out = {}
     for item in items:
         if "=" not in item:
             raise ValueError(f"--set expects KEY=VALUE, got {item!r}")
-        key, value = item.split("=", 1)
+        key, value = (x.strip() for x in item.split("=", 1))
+        if key not in types:
+            raise ValueError(f"--set {key}: unknown TrainConfig key; valid keys: {', '.join(types)}")
         try:
-            out[key.strip()] = json.loads(value)
-        except json.JSONDecodeError:
-            out[key.strip()] = value
+            out[key] = json.loads(value)
+        except json.JSONDecodeError as e:
+            if (value[:1] and value[:1] in "{[\"") or any(t in types[key] for t in ("dict", "list")):
+                raise ValueError(f"--set {key}: malformed JSON {value!r} ({e.msg} at column {e.colno})") from None
+            out[key] = value
     return out
 
 
@@ -63,18 +75,6 @@ def build_config(args: argparse.Namespace):
         d["num_envs"] = args.num_envs
     if args.reward_free:
         d["reward_free"] = True
-    if args.checkpoint_every is not None:
-        d["checkpoint_every"] = args.checkpoint_every
-    if args.eval_episodes is not None:
-        d["eval_episodes"] = args.eval_episodes
-    d.update(_parse_sets(args.set))
-    if "num_envs" not in d:
-        gpu = d.get("sim_backend", "auto") in ("gpu", "cuda", "physx_cuda") or (
-            d.get("sim_backend", "auto") == "auto" and torch.cuda.is_available())
-        d["num_envs"] = 512 if gpu else 1
-    try:
-        return TrainConfig.from_dict(d)
-    except TypeError as e:
     if getattr(args, "regime", "online") == "offline" or getattr(args, "dataset", None):
         from cvm_bench.offline.train import offline_defaults  # the dataset decides obs mode and env kwargs
 
@@ -84,12 +84,39 @@ def build_config(args: argparse.Namespace):
         if defaults["task"] != args.task:
             raise ValueError(f"--task {args.task} but dataset {args.dataset} is of {defaults['task']}")
         d.update(regime="offline", dataset=str(args.dataset), obs_mode=defaults["obs_mode"], env_kwargs=defaults["env_kwargs"])
-        raise ValueError(str(e)) from None
+    if args.checkpoint_every is not None:
+        d["checkpoint_every"] = args.checkpoint_every
+    if args.eval_episodes is not None:
+        d["eval_episodes"] = args.eval_episodes
+    d.update(_parse_sets(args.set))
+    if "num_envs" not in d:
+        gpu = d.get("sim_backend", "auto") in ("gpu", "cuda", "physx_cuda") or (
+            d.get("sim_backend", "auto") == "auto" and torch.cuda.is_available())
+        d["num_envs"] = 512 if gpu else 1
+    return TrainConfig.from_dict(d)
+
+
+def _stored_config(out: Path):
+    """The TrainConfig of an existing run directory's config.json; ValueError naming the file."""
+    from cvm_bench.agents.config import TrainConfig
+
+    path = out / "config.json"
+    try:
+        stored = json.loads(path.read_text())
+        if not isinstance(stored, dict):
+            raise ValueError(f"holds a JSON {type(stored).__name__}, not an object")
+        fields = set(TrainConfig.field_names())
+        return TrainConfig.from_dict({k: v for k, v in stored.items() if k in fields})
+    except json.JSONDecodeError as e:
+        raise ValueError(f"--resume: {path} is not valid JSON ({e.msg} at line {e.lineno})") from None
+    except ValueError as e:
+        raise ValueError(f"--resume: {path}: {e}") from None
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.agents.config import TrainConfig, check_kwargs
     from cvm_bench.agents.rundir import train
+    from cvm_bench.suites.runner import LOCK_NAME, acquire_run_lock
 
     out = args.out
     if out is None:
@@ -97,18 +124,26 @@ def run(args: argparse.Namespace) -> int:
             raise ValueError("--resume needs --out DIR (the run directory to continue)")
         out = Path("runs") / f"{args.task}__{args.method}__{args.seed}__{time.strftime('%Y%m%d-%H%M%S')}"
     out = Path(out)
+    if out.exists() and not out.is_dir():
+        raise ValueError(f"--out {out} is a file, not a run directory")
     if args.resume and (out / "config.json").exists():
         # the stored configuration is the run's truth; flags given now must agree with it
-        stored = json.loads((out / "config.json").read_text())
-        fields = set(TrainConfig.field_names())
-        cfg = TrainConfig.from_dict({k: v for k, v in stored.items() if k in fields})
+        cfg = _stored_config(out)
         given = build_config(args)
         if given.config_hash() != cfg.config_hash():
-            diff = sorted(k for k in fields if getattr(given, k) != getattr(cfg, k))
-            raise ValueError(f"--resume: the flags differ from the run's config.json in: {', '.join(diff)}")
+            diff = sorted(k for k in TrainConfig.field_names() if getattr(given, k) != getattr(cfg, k))
+            raise ValueError(f"--resume: the flags differ from {out / 'config.json'} in: {', '.join(diff)}")
     else:
         cfg = build_config(args)
-    final = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    check_kwargs(cfg)  # method_kwargs / env_kwargs names and types, before any env is built
+    out.mkdir(parents=True, exist_ok=True)
+    lock = acquire_run_lock(out)  # the same lock as the suite runner's workers: one trainer per run folder
+    if lock is None:
+        raise ValueError(f"{out}: another process is training this run (lock {out / LOCK_NAME} is held)")
+    try:
+        final = train(cfg, out, resume=args.resume, progress=not args.no_progress)
+    finally:
+        lock.close()
     print(f"run directory: {out}")
     print(json.dumps(final))
     return 0

@@ -13,6 +13,7 @@ from pathlib import Path
 
 import numpy as np
 
+from cvm_bench import io
 from cvm_bench.suites.leaderboard import short_task, task_sort_key
 from cvm_bench.suites.results import ADHOC_SUITE, Group, RecordError
 
@@ -110,7 +111,7 @@ def plot_metric(groups: list[Group], metric: str, path: str | Path, title: str) 
     ax.legend(fontsize=8)
     fig.tight_layout()
     Path(path).parent.mkdir(parents=True, exist_ok=True)
-    fig.savefig(path)
+    io.atomic_write(path, lambda f: fig.savefig(f, format="png"))
     plt.close(fig)
     return True
 

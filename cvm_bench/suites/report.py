@@ -13,6 +13,7 @@ import shutil
 from dataclasses import dataclass, field
 from pathlib import Path
 
+from cvm_bench import io
 from cvm_bench.suites import leaderboard, maps, plots, results
 
 STYLE = """
@@ -92,6 +93,7 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
         f"{len(loaded.errors)} unreadable; generated {_dt.datetime.now(_dt.timezone.utc):%Y-%m-%d %H:%M UTC}"
         + (f"; code at git commit {e(', '.join(commits))}" if commits else "") + ".</p>",
     ]
+    notes = [f"{w} (learning curves left out)" for w in loaded.warnings] + notes
     if loaded.errors or notes:
         parts.append("<ul class='warn'>" + "".join(f"<li>{e(str(x))}</li>" for x in loaded.errors)
                      + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
@@ -116,8 +118,6 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
     parts.append("</body></html>\n")
     out_dir.mkdir(parents=True, exist_ok=True)
     index = out_dir / "index.html"
-    tmp = index.with_suffix(".html.tmp")
-    tmp.write_text("\n".join(parts))
-    tmp.replace(index)
+    io.atomic_write_text(index, "\n".join(parts))
     return ReportInfo(index=index, tables=len(tables), plots=[p.path for p in plot_infos],
                       maps=[m for m, _ in map_files], errors=[str(x) for x in loaded.errors] + notes)

@@ -7,7 +7,8 @@ benchmark runner made it: ``{"suite", "entry", "label", "run_id", "config",
 
 ``load_runs(root)`` finds every run directory under ``root``; a record that
 cannot be read becomes a ``RecordError`` naming the file and the problem, and
-the other records still load. ``pool(records)`` groups finished runs by
+the other records still load; a corrupt ``metrics.jsonl`` line is a warning
+naming the file and the line (the run keeps its final.json numbers). ``pool(records)`` groups finished runs by
 (suite, regime, task, label) and refuses (``PoolingError``) to pool runs whose
 budgets or configs differ, naming the field and the runs.
 """
@@ -225,7 +226,8 @@ def find_run_dirs(root: str | Path) -> list[Path]:
 @dataclass
 class LoadResult:
     records: list[RunRecord] = field(default_factory=list)   # finished and unfinished
-    errors: list[RecordError] = field(default_factory=list)
+    errors: list[RecordError] = field(default_factory=list)  # runs left out: their record is unusable
+    warnings: list[RecordError] = field(default_factory=list)  # runs kept (final.json is fine), a file is not
 
     @property
     def finished(self) -> list[RunRecord]:
@@ -241,9 +243,15 @@ def load_runs(root: str | Path) -> LoadResult:
     res = LoadResult()
     for d in find_run_dirs(root):
         try:
-            res.records.append(load_run(d))
+            rec = load_run(d)
         except RecordError as e:
             res.errors.append(e)
+            continue
+        res.records.append(rec)
+        try:  # the learning curves: a corrupt line is named (its curves are left out of the plots)
+            rec.curves()
+        except RecordError as e:
+            res.warnings.append(e)
     return res
 
 

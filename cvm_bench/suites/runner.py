@@ -64,8 +64,8 @@ def check_existing(suite: Suite, out: Path) -> None:
     problems = []
     for spec in suite.runs():
         p = out / spec.run_id / "bench.json"
-        if not p.exists():
-            continue
+        if not p.exists() or _run_state(p.parent) == "pending":
+            continue  # nothing trained yet (e.g. a start that failed): the corrected config may take it
         try:
             old = json.loads(p.read_text())
         except (OSError, json.JSONDecodeError) as e:
@@ -126,21 +126,25 @@ def execute_run(bench: dict[str, Any], run_dir: str, threads: int = 1, gpu: int 
     """
     d = Path(run_dir)
     d.mkdir(parents=True, exist_ok=True)
-    request = d / f".request-{os.getpid()}-{threading.get_ident()}.json"
-    atomic_write_json(request, bench)
     t0 = time.perf_counter()
     log = d / LOG_NAME
     with open(log, "a") as logf:
         logf.write(f"\n=== {time.strftime('%Y-%m-%d %H:%M:%S')} runner pid {os.getpid()} starts {bench['run_id']}\n")
         logf.flush()
+        # the request travels on the child's stdin, never as a file: a runner killed at any moment
+        # leaves nothing stale behind
         proc = subprocess.Popen(
-            [sys.executable, "-m", "cvm_bench.suites.runner", "--worker", str(d), "--request", str(request),
-             "--threads", str(threads)],
-            stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL, env=_worker_env(threads, gpu))
+            [sys.executable, "-m", "cvm_bench.suites.runner", "--worker", str(d), "--threads", str(threads)],
+            stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.PIPE, env=_worker_env(threads, gpu))
         with _CHILDREN_LOCK:
             _CHILDREN.add(proc)
         try:
             try:
+                try:
+                    proc.stdin.write(json.dumps(bench).encode())
+                    proc.stdin.close()
+                except BrokenPipeError:  # the child died before reading it: its exit code tells
+                    pass
                 rc = proc.wait()
             except BaseException:  # interrupted (Ctrl-C in an in-process caller): stop the child too
                 proc.terminate()
@@ -152,7 +156,6 @@ def execute_run(bench: dict[str, Any], run_dir: str, threads: int = 1, gpu: int 
         finally:
             with _CHILDREN_LOCK:
                 _CHILDREN.discard(proc)
-            request.unlink(missing_ok=True)
     if rc == BUSY_EXIT:
         status = "busy"
     elif rc in (0, ALREADY_DONE_EXIT) and (d / "final.json").exists():
@@ -263,8 +266,8 @@ def run_suite(suite: Suite, out: str | Path, ray_address: str | None = None, max
         raise ValueError(f"--max-parallel must be >= 1, got {max_parallel}")
     if threads < 1:
         raise ValueError(f"--threads must be >= 1, got {threads}")
-    if check_registries:
-        suite.check_registries()
+    if check_registries:  # every run's config, before anything is written
+        suite.validate()
     check_existing(suite, out)
     if not ray_address and not force:
         check_cpu_sized(suite, cuda_device_count())
@@ -422,20 +425,40 @@ def _die_with_parent() -> None:
         os._exit(1)
 
 
-def worker_main(run_dir: str, request: str, threads: int) -> int:
-    """Child process: lock the run folder, record bench.json, train (resuming), exit 0 when final.json exists."""
-    _die_with_parent()
-    d = Path(run_dir)
-    lock = open(d / LOCK_NAME, "a+")  # noqa: SIM115  (held for the life of the process)
+def acquire_run_lock(run_dir: str | Path):
+    """Take the exclusive, non-blocking ``flock`` on ``RUN_DIR/.lock`` that every trainer of a run holds
+    (the runner's workers and ``cvm-bench train``). Returns the open lock file (keep it open while
+    training; the lock dies with the process) or None when another process holds it."""
+    lock = open(Path(run_dir) / LOCK_NAME, "a+")  # noqa: SIM115  (a lock, not content)
     try:
         fcntl.flock(lock.fileno(), fcntl.LOCK_EX | fcntl.LOCK_NB)
     except BlockingIOError:
+        lock.close()
+        return None
+    return lock
+
+
+def worker_main(run_dir: str, request: str | None, threads: int) -> int:
+    """Child process: lock the run folder, record bench.json (the request: a file or stdin), train
+    (resuming), exit 0 when final.json exists."""
+    _die_with_parent()
+    d = Path(run_dir)
+    lock = acquire_run_lock(d)  # held for the life of the process
+    if lock is None:
         print(f"{d}: another process is training this run (lock {d / LOCK_NAME} is held)", flush=True)
         return BUSY_EXIT
-    bench = json.loads(Path(request).read_text())
+    bench = json.loads(Path(request).read_text() if request else sys.stdin.read())
     old_path = d / "bench.json"
+    if old_path.exists() and _run_state(d) == "pending":
+        # no checkpoint and no final.json: a start that failed before training anything; the
+        # (corrected) config now asked for replaces its record instead of being refused
+        old_path.unlink()
     if old_path.exists():
-        old = json.loads(old_path.read_text())
+        try:
+            old = json.loads(old_path.read_text())
+        except (OSError, json.JSONDecodeError) as e:
+            print(f"{old_path}: unreadable ({e}); not touching the run", flush=True)
+            return MISMATCH_EXIT
         if old.get("config_hash") != bench["config_hash"]:
             print(f"{d}: holds a run of a different config (bench.json hash {old.get('config_hash')} != "
                   f"{bench['config_hash']}); not touching it", flush=True)
@@ -493,7 +516,7 @@ def main(argv: list[str] | None = None) -> int:
     p = argparse.ArgumentParser(prog="python -m cvm_bench.suites.runner",
                                 description="internal: train one suite run (started by `cvm-bench run`)")
     p.add_argument("--worker", required=True, help="the run folder")
-    p.add_argument("--request", required=True, help="the run's bench.json content (a temp file)")
+    p.add_argument("--request", default=None, help="a file with the run's bench.json content (default: stdin)")
     p.add_argument("--threads", type=int, default=1)
     a = p.parse_args(argv)
     return worker_main(a.worker, a.request, a.threads)

@@ -173,6 +173,38 @@ class Suite:
             except ValueError as e:
                 raise SuiteError(f"suite {self.path or self.name}: methods entry {entry!r}: {e}") from None
 
+    def origin(self, task: str, entry: str, key: str, inner: str | None = None) -> str:
+        """Where a run's value of ``key`` (of ``key.inner`` for the merged dict fields) comes from:
+        ``[method_overrides."E"]``, ``[task_overrides."T"]``, ``[defaults]`` (the last layer that sets
+        it wins) or the suite's own keys."""
+        layers = ((f'[method_overrides."{entry}"]', self.method_overrides.get(entry, {})),
+                  (f'[task_overrides."{task}"]', self.task_overrides.get(task, {})), ("[defaults]", self.defaults))
+        for name, table in layers:
+            if key in table and (inner is None or key not in MERGED_FIELDS or inner in table[key]):
+                return f"{name} {key}" + (f".{inner}" if inner is not None and key in MERGED_FIELDS else "")
+        return {"task": "tasks", "method": "methods", "seed": "seeds", "total_steps": "steps"}.get(key, key)
+
+    def validate(self) -> None:
+        """Raise SuiteError unless every run's config is a valid TrainConfig whose ``method_kwargs``,
+        ``env_kwargs`` and ``eval_env_kwargs`` the method and task accept (names and types).
+
+        Builds each distinct (task, entry) config (imports torch and ManiSkill); the message names
+        the file, the table and the key. ``cvm-bench run --dry-run`` runs it too.
+        """
+        from cvm_bench.agents.config import TrainConfig, check_kwargs
+
+        self.check_registries()
+        seed0 = self.seeds[0]
+        for spec in self.runs():
+            if spec.seed != seed0:  # runs differ from the first seed's only in ``seed``
+                continue
+            try:
+                check_kwargs(TrainConfig.from_dict(spec.config))
+            except ValueError as e:
+                m = re.search(r"TrainConfig\.(\w+)(?:\['([^']+)'\]|: \S+ takes no argument '([^']+)')?", str(e))
+                where = self.origin(spec.task, spec.entry, m.group(1), m.group(2) or m.group(3)) if m else "config"
+                raise SuiteError(f"suite file {self.path or self.name}: {where} (run {spec.run_id}): {e}") from None
+
 
 def _err(src: str, msg: str) -> SuiteError:
     return SuiteError(f"suite file {src}: {msg}")

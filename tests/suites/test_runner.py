@@ -86,6 +86,7 @@ def suite_run(tmp_path_factory):
     os.kill(runner.pid, signal.SIGKILL)  # the worst case: no chance to clean up
     so, se = runner.communicate()
     assert killed_in is not None, f"the runner never reached a kill point: {so[-2000:]} {se[-2000:]}"
+    assert not list(out.glob("*/.request*")) and not list(out.glob("*/.*.tmp")), "stale files after SIGKILL"
     t_kill = time.time()
     while not _lock_is_free(out / killed_in):  # the child training process dies with its parent
         assert time.time() - t_kill < 20, "the training child outlived the killed runner"
