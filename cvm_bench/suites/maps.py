@@ -53,16 +53,13 @@ def load_episode(run_dir: str | Path, episode: int | None = None) -> tuple[Path,
 
 
 def write_map(record: dict[str, Any], out: str | Path) -> Path:
-    """Draw ``record``'s coverage map (uint8 RGB from ``episode_image``) to the PNG ``out``."""
-    import imageio.v3 as iio
-
+    """Draw ``record``'s coverage map (uint8 RGB from ``episode_image``) to the PNG ``out`` (atomically)."""
     from cvm_bench.coverage.pictures import episode_image
+    from cvm_bench.coverage.render import save_png
 
-    img = episode_image(record)
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    iio.imwrite(out, img)
-    return out
+    return save_png(episode_image(record), out)
 
 
 def write_gif(record: dict[str, Any], out: str | Path) -> Path:
