@@ -116,6 +116,35 @@ def test_truncated_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
         train(cfg, run, resume=True, progress=False)
 
 
+def test_truncated_newest_checkpoint_falls_back_to_the_previous_one(tmp_path):
+    cfg = TrainConfig.for_task("PushCube-v1", total_steps=48, num_steps=16, num_minibatches=2, update_epochs=1,
+                               eval_episodes=0, hidden_dim=16, hidden_layers=1, tensorboard=False,
+                               checkpoint_every=1, keep_checkpoints=2)
+    run = tmp_path / "run"
+    ref = train(cfg, run, progress=False)
+    (run / "final.json").unlink()
+    older, newest = checkpoint_paths(run)[-2:]
+    newest.write_bytes(newest.read_bytes()[:100])
+    with pytest.warns(UserWarning, match=rf"{newest.name}.*resuming from the older {older.name}"):
+        final = train(cfg, run, resume=True, progress=False)
+    assert final["env_steps"] == ref["env_steps"] == 48
+
+
+def test_resume_takes_the_runners_run_lock(tmp_path, capsys):
+    from cvm_bench.suites.runner import acquire_run_lock
+
+    run = tmp_path / "run"
+    run.mkdir()
+    held = acquire_run_lock(run)  # as a suite runner's worker holds it while training
+    try:
+        args = ["train", "--task", "PushCube-v1", "--steps", "16", "--out", str(run), "--no-progress", *TINY]
+        assert main([*args, "--resume"]) == 2
+        assert "another process is training this run" in capsys.readouterr().err
+        assert not (run / "config.json").exists()
+    finally:
+        held.close()
+
+
 @pytest.mark.gpu
 def test_gpu_batch_trains_on_device(tmp_path):
     """physx_cuda: one ManiSkill batch of 64 envs, rollouts and networks on cuda."""
