@@ -13,6 +13,29 @@ when the scene is (re)configured: the first reset, ``reset(options={"reconfigure
 ``reconfiguration_freq`` resets. Each episode then draws positions, yaw, robot joint noise, how many
 distractors are on the table and which of the sub-scene's ``MAX_DISTRACTORS`` pool they are; unused
 distractors are parked on the floor far from the table.
+
+Observations (``obs_mode``), following ManiSkill's convention that only ``state``-named modes are
+privileged:
+
+- ``"rgb"`` (the paper's protocol: multi-view RGB + proprio): ``sensor_data`` holds three
+  ``camera_size`` x ``camera_size`` uint8 RGB images (``top_camera`` high above the table's near edge,
+  ``panda_wristcam-0-hand_camera`` and ``panda_wristcam-1-hand_camera`` on the wrists) with their
+  ``sensor_param`` (intrinsics/extrinsics); ``agent`` holds each arm's ``qpos`` (9: 7 joints + 2
+  gripper fingers) and ``qvel``; ``extra`` holds only ``left_tcp_pose``/``right_tcp_pose`` (forward
+  kinematics of ``qpos``). ``"depth"``, ``"rgbd"``, ``"rgb+depth"`` add/replace the images with
+  depth. No pose of the pepper or the distractors, nor which object is the target, is in any of them.
+- ``"state"``/``"state_dict"`` (privileged ground truth): as above without images, plus
+  ``extra.object_poses`` (pepper and distractors in a per-episode random order), ``object_present``,
+  ``target_onehot`` and the TCP-to-pepper vectors.
+
+Camera size: ``camera_size=128`` by default; the paper's manipulation runs use 224 (``camera_size=224``).
+
+Actions (``control_mode``): a Dict with one ``Box(-1, 1, (8,))`` per arm (7 joints + gripper). The
+suites use ``"pd_joint_pos"`` (absolute joint position targets, 2 x 8 = 16-d over both arms: the
+paper's "absolute joint position" action space; the paper's 6-DoF ALOHA arms make it 14-d there);
+ManiSkill's Panda default ``"pd_joint_delta_pos"`` and ``"pd_ee_delta_pose"`` are available too. Wrap
+the env in ``mani_skill.utils.wrappers.FlattenActionSpaceWrapper`` for one flat array. Every action is
+checked by :func:`cvm_bench.tasks.common.check_action` (ValueError on a wrong shape, NaN or inf).
 """
 
 from __future__ import annotations
@@ -54,7 +77,10 @@ class BimanualPepperEnv(BaseEnv):
         robot_init_qpos_noise: std (rad) of the Gaussian noise on both arms' initial joint positions.
         num_distractors: int or (min, max) inclusive range of distractors on the table per episode,
             0 <= min <= max <= MAX_DISTRACTORS.
-        camera_size: width = height in pixels of every camera (top-down + two wrist cameras).
+        camera_size: width = height in pixels of every camera (top-down + two wrist cameras); 128 by
+            default, 224 in the paper's manipulation protocol.
+        robot_uids: only ``("panda_wristcam", "panda_wristcam")`` (a list is accepted); anything else
+            is a ValueError.
     """
 
     SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam")]
@@ -137,9 +163,10 @@ class BimanualPepperEnv(BaseEnv):
 
     @property
     def _default_sensor_configs(self):
-        # Straight down on the shared workspace (y in about [-0.45, 0.45] m), image "up" = -x (far side).
-        pose = sapien_utils.look_at(eye=[0.0, 0.0, 0.8], target=[0.0, 0.0, 0.0], up=[-1.0, 0.0, 0.0])
-        return [CameraConfig("top_camera", pose, self.camera_size, self.camera_size, 1.1, 0.01, 10)]
+        # High above the table's near edge, looking down at the shared workspace (as ALOHA's high camera).
+        # Straight down from above the centre, the left hand at rest hid the pepper in many episodes.
+        pose = sapien_utils.look_at(eye=[0.6, 0.0, 0.8], target=[-0.05, 0.0, 0.0])
+        return [CameraConfig("top_camera", pose, self.camera_size, self.camera_size, 0.9, 0.01, 10)]
 
     @property
     def _default_human_render_camera_configs(self):

@@ -12,10 +12,11 @@ import pytest
 import torch
 
 import cvm_bench  # noqa: F401  (registers the task ids)
-from cvm_bench.tasks import TASK_IDS
+from cvm_bench.tasks import task_ids
 from cvm_bench.tasks import objects as objs
 from cvm_bench.tasks.solutions import get_solver
 
+TASK_IDS = task_ids()  # from ManiSkill's registry
 MANIP = [t for t in ("CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1") if t in TASK_IDS]
 CAM = 32  # small cameras keep rendering cheap
 
@@ -251,3 +252,44 @@ def test_gpu_batched(task):
     assert torch.allclose(before[odd], after[odd])
     assert not torch.allclose(before[idx], after[idx])
     env.close()
+
+
+def _leaves(tree, prefix=""):
+    """{"a/b/c": tensor} for a nested observation dict."""
+    out = {}
+    for k, v in tree.items():
+        out.update(_leaves(v, f"{prefix}{k}/") if isinstance(v, dict) else {f"{prefix}{k}": v})
+    return out
+
+
+@pytest.mark.parametrize("task,obs_mode", [(t, m) for t in MANIP for m in ("rgb", "depth")])
+def test_visual_obs_carry_no_object_pose(task, obs_mode):
+    """Egocentric modes: cameras + proprio only. Shifting every object changes the images, nothing else.
+
+    Two envs play the same seeded episode; in one every object is moved 4 cm along x before both take
+    the same (hold-still) step, which also syncs the moved poses to the renderer.
+    """
+    envs = [_make(task, obs_mode=obs_mode) for _ in range(2)]
+    for env in envs:
+        env.reset(seed=4)
+    moved = envs[1].unwrapped
+    for actor in [moved.pepper, *moved.distractors]:
+        p = actor.pose
+        actor.set_pose(type(p).create_from_pq(p=p.p + torch.tensor([0.04, 0.0, 0.0]), q=p.q))
+    hold = {uid: np.zeros(8, dtype=np.float32) for uid in moved.single_action_space.keys()}
+    before, after = (_leaves(env.step(hold)[0]) for env in envs)
+    cams = {"top_camera", "panda_wristcam-0-hand_camera", "panda_wristcam-1-hand_camera"}
+    assert {k.split("/")[1] for k in before if k.startswith("sensor_data/")} == cams
+    assert {k for k in before if k.startswith(("agent/", "extra/"))} == {
+        *(f"agent/panda_wristcam-{i}/{q}" for i in (0, 1) for q in ("qpos", "qvel")),
+        "extra/left_tcp_pose",
+        "extra/right_tcp_pose",
+    }
+    assert before["agent/panda_wristcam-0/qpos"].shape == (1, 9)  # 7 joints + 2 gripper fingers
+    for key, value in before.items():
+        if not key.startswith("sensor_data/"):
+            assert torch.equal(value, after[key]), f"{key} depends on the object poses"
+    top = f"sensor_data/top_camera/{obs_mode}"
+    assert not torch.equal(before[top], after[top])  # the objects did move, in view of the top camera
+    for env in envs:
+        env.close()
