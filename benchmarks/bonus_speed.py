@@ -18,7 +18,7 @@ import time
 
 import torch
 
-from cvm_bench.agents.intrinsic.cvm import CVMBonus
+from cvm_bench.agents.intrinsic.covariance import CVMBonus
 
 
 def _sync(device: torch.device) -> None:

@@ -214,8 +214,8 @@ class TrainedReward(IntrinsicReward):
 
     1. ``super().__init__(spec, seed=..., policy_mixture=..., ...)``;
     2. builds its networks inside ``with self.init_rng():`` (initialisation from ``self.seed``;
-       the global torch RNG is neither read nor advanced, so the constructor has no side
-       effects and the policy's initialisation does not depend on the method);
+       the global torch RNG is not advanced, so the constructor has no side effects and
+       the policy's initialisation does not depend on the method);
     3. ``self.to(self.device)``, then ``self.optimizer = torch.optim.Adam(...)`` (or None).
 
     Its ``update(batch)``::

@@ -17,8 +17,6 @@ from cvm_bench.agents.networks import encode_chunked
 from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
-__all__ = ["CVM", "CVMBonus"]
-
 _BONUSES = ("cvm", "ld", "ds")
 _DTYPES = {"float32": torch.float32, "float64": torch.float64}
 

@@ -159,6 +159,20 @@ def test_state_dict_round_trip_reproduces_next_bonus(name):
         m2.update(b_b)
 
 
+@pytest.mark.parametrize("name", names())
+def test_constructor_has_no_side_effects_on_the_global_rng(name):
+    # The policy's initialisation (drawn from the global RNG after make) must not depend on the method.
+    torch.manual_seed(3)
+    before = torch.get_rng_state()
+    a = make(name, state_spec(), **small_cfg(name))
+    assert torch.equal(torch.get_rng_state(), before)
+    torch.manual_seed(3)
+    b = make(name, state_spec(), **small_cfg(name))  # seed=None: torch.initial_seed(), read not drawn
+    for (k, pa), pb in zip(a.state_dict().items(), b.state_dict().values()):
+        if isinstance(pa, torch.Tensor):
+            assert torch.equal(pa, pb), k
+
+
 def test_unknown_name_lists_valid_names_and_closest():
     with pytest.raises(ValueError) as err:
         make("e3c", state_spec())
