@@ -606,7 +606,7 @@ class RoomCoverageEnv(BaseEnv):
         """(N, scan_rays) float32 wall distances / max_range in [0, 1] from ``pose``, on the env device
         (the per-step scan comes with the coverage update; this one is for a state set from outside)."""
         d = self._coverage.scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(), num_rays=self.scan_rays,
-                                fov_deg=self.scan_fov_deg, max_range=self.max_range)
+                                fov_deg=self._obs_scan_fov, max_range=self.max_range)
         return torch.as_tensor(d, device=self.device) / self.max_range
 
     def _get_obs_agent(self):
