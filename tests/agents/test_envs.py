@@ -2,6 +2,11 @@
 
 from __future__ import annotations
 
+import json
+import subprocess
+import sys
+import time
+
 import pytest
 import torch
 
@@ -107,3 +112,46 @@ def test_rgb_observations_are_flattened_to_dict_and_feed_the_cnn():
     net = ActorCritic(env.spec, hidden_dim=32, hidden_layers=1)
     a, _, v = net.act(res.obs)
     assert a.shape == (1, 8) and v.shape == (1, 1)
+
+
+_WORKER_SCRIPT = """
+import json, sys, time, torch
+from cvm_bench.agents.envs import VecEnv
+if __name__ == "__main__":
+    env = VecEnv("PushCube-v1", num_envs=2, vector="async", env_kwargs={"max_episode_steps": 10**6})
+    env.reset()
+    print(json.dumps(env.worker_pids()), flush=True)
+    # keep the workers busy for minutes: a resume replaying a long episode (an idle worker would
+    # also notice the closed pipe; a busy one only learns of its parent's death from the kernel)
+    state = env.state_dict()
+    state["actions"] = [torch.zeros(200_000, 8)] * 2
+    env.load_state_dict(state)
+"""
+
+
+def _alive(pid: int) -> bool:
+    """The process exists and is not a zombie (a reaped or exited worker is gone)."""
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().rsplit(")", 1)[1].split()[0] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+@pytest.mark.skipif(not sys.platform.startswith("linux"), reason="PR_SET_PDEATHSIG is Linux-only")
+def test_async_workers_die_with_a_sigkilled_trainer(tmp_path):
+    script = tmp_path / "trainer.py"
+    script.write_text(_WORKER_SCRIPT)
+    proc = subprocess.Popen([sys.executable, str(script)], stdout=subprocess.PIPE, stderr=subprocess.DEVNULL, text=True)
+    try:
+        pids = json.loads(proc.stdout.readline())
+        assert len(pids) == 2 and all(_alive(p) for p in pids)
+        time.sleep(1.0)  # the replay is running in the workers
+        assert proc.poll() is None
+    finally:
+        proc.kill()  # SIGKILL: no atexit, no close(); only the kernel can stop the workers now
+        proc.wait()
+    deadline = time.monotonic() + 10
+    while any(_alive(p) for p in pids) and time.monotonic() < deadline:
+        time.sleep(0.1)
+    assert not any(_alive(p) for p in pids), f"workers {pids} outlived their trainer"

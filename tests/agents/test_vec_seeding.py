@@ -51,15 +51,27 @@ def test_episode_seed_is_a_pure_function_with_distinct_streams():
 @pytest.mark.parametrize("num_envs", [2, 4])
 def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
     kw = dict(num_envs=num_envs, env_kwargs={"max_episode_steps": HORIZON}, seed=11)
-    runs = {}
+    cut = 2 * HORIZON + 7  # mid-episode, after two auto-resets
+    runs, states = {}, {}
     for name, vector in (("sync_a", "sync"), ("sync_b", "sync"), ("async", "async")):
         env = VecEnv("PushCube-v1", vector=vector, **kw)
-        runs[name] = _play(env, _actions(env, STEPS, 0), obs=env.reset())
-        counters = env.episode_counters
+        acts = _actions(env, STEPS, 0)
+        obs = env.reset()
+        runs[name] = _play(env, acts[:cut], obs=obs)
+        states[name] = env.state_dict()
+        runs[name] += _play(env, acts[cut:])
+        assert env.episode_counters.tolist() == [STEPS // HORIZON] * num_envs  # every auto-reset counted
+        if name == "async":
+            # the sync run's state, rebuilt inside the async workers (replay via set_attr/call), in envs
+            # whose own history differs: continues exactly as the sync run did
+            obs = env.load_state_dict(states["sync_a"])
+            assert torch.equal(obs["state"], runs["sync_a"][cut][:, : obs["state"].shape[1]])
+            assert _same(_play(env, acts[cut:]), runs["sync_a"][cut + 1:])
         env.close()
-        assert counters.tolist() == [STEPS // HORIZON] * num_envs  # every auto-reset was counted
     assert _same(runs["sync_a"], runs["sync_b"])
     assert _same(runs["sync_a"], runs["async"])  # the workers' generators are private: modes agree
+    assert states["sync_a"]["episode"] == [2] * num_envs and all(len(a) == 7 for a in states["sync_a"]["actions"])
+    assert all(torch.equal(a, b) for a, b in zip(states["sync_a"]["actions"], states["async"]["actions"]))
     # the runs really were random and spanned resets: the reset observations differ per env and episode
     first = torch.stack([runs["sync_a"][t][:, :35] for t in range(HORIZON, STEPS + 1, HORIZON)])
     assert first[:, :, 25:35].flatten(0, 1).unique(dim=0).shape[0] == first.shape[0] * num_envs
@@ -70,7 +82,7 @@ def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
 
 
 @pytest.mark.parametrize("vector, num_envs, task", [
-    ("async", 2, "PushCube-v1"), ("sync", 4, "PushCube-v1"), ("auto", 1, "PushCube-v1"),
+    ("sync", 4, "PushCube-v1"), ("auto", 1, "PushCube-v1"),
     ("sync", 2, "CVM-RoomCoverage-Easy-v1"),
 ])
 def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task):
