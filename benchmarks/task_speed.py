@@ -1,13 +1,22 @@
-"""Simulation speed of the manipulation tasks next to ManiSkill's TwoRobotPickCube-v1, in one run.
+"""Simulation speed of the tasks next to their references, side by side in one run (CPU sim, one env).
 
-    python benchmarks/task_speed.py                       # state obs, CPU sim, one env, 3 rounds x 300 steps
-    python benchmarks/task_speed.py --steps 500 --rounds 5 --json
-    python benchmarks/task_speed.py --tasks CVM-Grasp-v1 --obs-mode rgb --steps 50
+    python benchmarks/task_speed.py                       # both groups below, 3 rounds
+    python benchmarks/task_speed.py --groups navigation --nav-steps 500 --json
+    python benchmarks/task_speed.py --groups manipulation --manip-tasks CVM-Grasp-v1 --manip-steps 30
 
-Each task's env is built once; then ``--rounds`` rounds go round-robin over the tasks, each stepping
-``--steps`` random actions (seeded; the env resets where an episode ends, the resets are timed too).
-A task's steps/s is its best round (least disturbed by other load on the machine); ``ratio`` is
-that over TwoRobotPickCube-v1's best round. With ``--json`` the last line is one JSON object.
+Groups (each entry's ratio is over its group's reference, the first row):
+
+- ``navigation``: CVM-RoomCoverage-Easy-v1 in the privileged ``state`` mode (reference) and in the
+  egocentric visual mode ``depth`` (the robot's own sensors: a 128x128 depth image, the forward scan
+  and the goal detection). Goal: depth >= 0.7x state.
+- ``manipulation``: ManiSkill's TwoRobotPickCube-v1 (reference) and the cvm-bench manipulation tasks,
+  all in ``--manip-obs-mode`` (default ``rgb``: every camera rendered by lavapipe on the CPU).
+
+Each env is built once (one fixed layout for navigation); then ``--rounds`` rounds go round-robin
+over all entries, each stepping its group's step count of seeded random actions (an env resets where
+an episode ends; the resets are timed too). An entry's steps/s is its best round (the least
+disturbed by other load on the machine). ``torch.set_num_threads(--threads)`` (default 1, as the
+coverage benchmarks measure). With ``--json`` the last line is one JSON object.
 """
 
 from __future__ import annotations
@@ -17,12 +26,13 @@ import json
 import os
 import time
 
-REFERENCE = "TwoRobotPickCube-v1"
-TASKS = ("CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1")
+NAV_TASK = "CVM-RoomCoverage-Easy-v1"
+MANIP_REFERENCE = "TwoRobotPickCube-v1"
+MANIP_TASKS = ("CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1")
 
 
 def _round(env, steps: int, seed: int) -> float:
-    """Steps/s of ``steps`` random-action steps (numpy sampling excluded from nothing: it is cheap)."""
+    """Steps/s of ``steps`` random-action steps (sampled before the clock starts)."""
     import numpy as np
 
     space = env.unwrapped.single_action_space
@@ -37,45 +47,71 @@ def _round(env, steps: int, seed: int) -> float:
     return steps / (time.perf_counter() - start)
 
 
+def _entries(args) -> list[dict]:
+    """(group, label, task, gym.make kwargs, steps) of every entry; each group's reference first."""
+    out = []
+    if "navigation" in args.groups:
+        for mode in ("state", "depth"):
+            out.append(dict(group="navigation", label=f"{NAV_TASK} {mode}", task=NAV_TASK, steps=args.nav_steps,
+                            kwargs=dict(obs_mode=mode, layout_seed=0, image_size=args.nav_image_size)))
+    if "manipulation" in args.groups:
+        for task in [MANIP_REFERENCE] + [t for t in args.manip_tasks if t != MANIP_REFERENCE]:
+            out.append(dict(group="manipulation", label=f"{task} {args.manip_obs_mode}", task=task,
+                            steps=args.manip_steps, kwargs=dict(obs_mode=args.manip_obs_mode)))
+    return out
+
+
 def main(argv: list[str] | None = None) -> dict:
-    parser = argparse.ArgumentParser(
-        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
-    )
-    parser.add_argument("--tasks", default=",".join(TASKS), help="comma-separated task ids")
-    parser.add_argument("--steps", type=int, default=300, help="steps per round and task")
+    parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    parser.add_argument("--groups", default="navigation,manipulation", help="comma-separated: navigation, manipulation")
+    parser.add_argument("--nav-steps", type=int, default=300, help="steps per round of each navigation entry")
+    parser.add_argument("--nav-image-size", type=int, default=128, help="the depth camera's image size")
+    parser.add_argument("--manip-steps", type=int, default=20, help="steps per round of each manipulation entry")
+    parser.add_argument("--manip-tasks", default=",".join(MANIP_TASKS), help="comma-separated task ids")
+    parser.add_argument("--manip-obs-mode", default="rgb")
     parser.add_argument("--rounds", type=int, default=3, help="round-robin rounds")
-    parser.add_argument("--obs-mode", default="state")
+    parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = parser.parse_args(argv)
-    if args.steps < 1 or args.rounds < 1:
-        raise SystemExit(f"--steps and --rounds must be >= 1, got {args.steps}, {args.rounds}")
+    args.groups = [g for g in args.groups.split(",") if g]
+    args.manip_tasks = [t for t in args.manip_tasks.split(",") if t]
+    bad = sorted(set(args.groups) - {"navigation", "manipulation"})
+    if bad or not args.groups:
+        raise SystemExit(f"--groups: unknown {bad or args.groups}; valid: navigation, manipulation")
+    for name in ("nav_steps", "manip_steps", "rounds", "threads"):
+        if getattr(args, name) < 1:
+            raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import gymnasium as gym
-    import mani_skill.envs  # noqa: F401
+    import mani_skill.envs  # noqa: F401  (the reference tasks)
+    import torch
 
-    import cvm_bench  # noqa: F401
+    import cvm_bench  # noqa: F401  (registers the cvm-bench ids)
 
-    tasks = [REFERENCE] + [t for t in args.tasks.split(",") if t and t != REFERENCE]
-    for t in tasks:
-        if t not in gym.registry:
-            raise SystemExit(f"unknown task {t!r}; try {', '.join(TASKS)}")
-    envs = {t: gym.make(t, obs_mode=args.obs_mode, sim_backend="cpu") for t in tasks}
-    best = {t: 0.0 for t in tasks}
-    for r in range(args.rounds):
-        for t in tasks:
-            best[t] = max(best[t], _round(envs[t], args.steps, seed=r))
-    for env in envs.values():
-        env.close()
-    result = {
-        "obs_mode": args.obs_mode,
-        "steps": args.steps,
-        "rounds": args.rounds,
-        "steps_per_s": {t: round(v, 1) for t, v in best.items()},
-        "ratio_vs_" + REFERENCE: {t: round(best[t] / best[REFERENCE], 3) for t in tasks if t != REFERENCE},
-    }
-    print(f"{'task':28s} {'steps/s':>9s} {'ratio':>7s}")
-    for t in tasks:
-        print(f"{t:28s} {best[t]:9.1f} {best[t] / best[REFERENCE]:7.2f}")
+    torch.set_num_threads(args.threads)
+    entries = _entries(args)
+    for e in entries:
+        if e["task"] not in gym.registry:
+            raise SystemExit(f"unknown task {e['task']!r}")
+    envs = [gym.make(e["task"], sim_backend="cpu", num_envs=1, **e["kwargs"]) for e in entries]
+    best = [0.0] * len(entries)
+    try:
+        for r in range(args.rounds):
+            for k, (e, env) in enumerate(zip(entries, envs)):
+                best[k] = max(best[k], _round(env, e["steps"], seed=r))
+    finally:
+        for env in envs:
+            env.close()
+    ref = {}
+    for e, b in zip(entries, best):
+        ref.setdefault(e["group"], b)
+    rows = [dict(group=e["group"], entry=e["label"], steps_per_s=round(b, 1), ratio=round(b / ref[e["group"]], 3))
+            for e, b in zip(entries, best)]
+    print(f"{'group':13s} {'entry':36s} {'steps/s':>9s} {'ratio':>7s}")
+    for row in rows:
+        print(f"{row['group']:13s} {row['entry']:36s} {row['steps_per_s']:9.1f} {row['ratio']:7.2f}")
+    result = dict(rounds=args.rounds, threads=args.threads, nav_steps=args.nav_steps,
+                  manip_steps=args.manip_steps, rows=rows)
     if args.json:
         print(json.dumps(result))
     return result

@@ -74,6 +74,12 @@ def _as_pool(pool: Any) -> list[int | FloorPlan]:
             for k, p in enumerate(pool)]
 
 
+def _full_height_walls(plan: FloorPlan) -> bool:
+    """Every wall box stands on floor 0 (z = 0) and reaches the plan's wall height."""
+    boxes = np.asarray(plan.wall_boxes(), dtype=np.float64).reshape(-1, 6)
+    return bool(np.allclose(boxes[:, 2], 0.0) and np.allclose(boxes[:, 5], plan.wall_height))
+
+
 class RoomCoverageEnv(BaseEnv):
     """**Task Description:**
     Drive the rover from a random room of a multi-room floor plan to a goal point (a red
@@ -275,6 +281,16 @@ class RoomCoverageEnv(BaseEnv):
             self._coverage.set_plans(plans)
         self._build_spawn_tables(plans)
         self._alloc_buffers()
+        self._set_column_tables(plans)
+
+    def _set_column_tables(self, plans: list[FloorPlan]) -> None:
+        """Whether depth images may be built by columns (see :meth:`_column_depth`), and its tables."""
+        self._flat_plans = all(p.num_floors == 1 and not p.ramps and _full_height_walls(p) for p in plans)
+        s = self.image_size
+        f = (s / 2) / math.tan(math.radians(Rover.camera_fov_deg) / 2)
+        u = (np.arange(s) + 0.5 - s / 2) / f  # image-plane offsets, right (columns) and down (rows)
+        self._column_tables = (u, -np.arctan(u), np.sqrt(1.0 + u * u), u.copy())
+        self._wall_top = np.array([p.wall_height for p in plans], dtype=np.float64)
 
     def _build_goal_marker(self) -> None:
         """One red post per sub-scene (kinematic, no collision), moved to the goal every episode."""
@@ -625,15 +641,45 @@ class RoomCoverageEnv(BaseEnv):
         return dict(goal=goal, floor=pose[:, 3:4], scan=self._scan)
 
     def _raycast_depth(self) -> torch.Tensor:
-        """(N, S, S, 1) int16 z-depth in mm of the forward camera, raycast against the plan meshes."""
+        """(N, S, S, 1) int16 z-depth in mm of the forward camera against the plan meshes (0 beyond
+        ``depth_far``): by columns on single-floor plans without ramps, else one ray per pixel."""
         p = self.agent.base_pose()
         x = p[:, 0] + _CAMERA_FORWARD * torch.cos(p[:, 3])
         y = p[:, 1] + _CAMERA_FORWARD * torch.sin(p[:, 3])
-        d = self._coverage.raycaster.depth_image(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3], width=self.image_size,
-                                                 height=self.image_size, hfov_deg=Rover.camera_fov_deg,
-                                                 max_range=self.depth_far)
-        d = torch.as_tensor(d, device=self.device)
-        return (d * 1000.0).round().to(torch.int16).unsqueeze(-1)
+        if self._flat_plans:
+            d = self._column_depth(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3])
+        else:
+            d = self._coverage.raycaster.depth_image(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3], width=self.image_size,
+                                                     height=self.image_size, hfov_deg=Rover.camera_fov_deg,
+                                                     max_range=self.depth_far)
+        # mm on the host (numpy: the raycasts are host arrays; torch's elementwise round here cost
+        # more than the raycast itself on a loaded 2-core CPU), then one copy to the env device
+        mm = np.rint(np.asarray(d, dtype=np.float32) * 1000.0).astype(np.int16)[..., None]
+        return torch.from_numpy(mm).to(self.device)
+
+    def _column_depth(self, x, y, z, yaw) -> np.ndarray:
+        """The level camera's depth image from one horizontal ray per image column: (N, S, S) float32 m.
+
+        Exact for a single floor without ramps, where every wall is a full-height vertical box from the
+        floor (z = 0) to ``wall_height`` and the floor is flat: a column's pixels share the wall's
+        horizontal distance d, so a pixel of image-plane offsets (u right, v down) sees the wall at
+        z-depth d / sqrt(1 + u^2) if it hits between floor and wall top, the floor at z-depth h / v
+        (camera height h) if that comes first, else nothing (0). S rays per env instead of S^2.
+        """
+        s = self.image_size
+        u, ang, norm, v = self._column_tables
+        xs, ys = np.asarray(x, np.float64).reshape(-1), np.asarray(y, np.float64).reshape(-1)
+        h = np.asarray(z, np.float64).reshape(-1)[:, None, None]  # camera height above floor 0
+        angles = np.asarray(yaw, np.float64).reshape(-1, 1) + ang[None]
+        d = self._coverage.raycaster.horizontal(xs, ys, np.zeros(len(xs), np.int64), angles)  # (N, S) m
+        t_wall = (d / norm[None])[:, None, :]  # (N, 1, S) z-depth of the wall in each column
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_floor = np.where(v[None, :, None] > 0, h / v[None, :, None], np.inf)  # (N, S, 1)
+            wall_z = h - v[None, :, None] * t_wall  # (N, S, S) height of the hit on the wall
+        wall = np.where(wall_z <= self._wall_top[:, None, None], t_wall, 0.0)
+        depth = np.where(t_floor < t_wall, t_floor, wall)
+        depth = np.where(np.isfinite(depth) & (depth <= self.depth_far), depth, 0.0)
+        return depth.astype(np.float32).reshape(-1, s, s)
 
     def get_sensor_params(self) -> dict:
         """Camera parameters; outside the state modes the intrinsics only (the extrinsics are the

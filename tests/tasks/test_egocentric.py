@@ -130,3 +130,37 @@ def test_moving_an_unseen_goal_changes_nothing(obs_mode):
             assert int(((rgb[..., 0] > 150) & (rgb[..., 1] < 80) & (rgb[..., 2] < 80)).sum()) == 0
     finally:
         env.close()
+
+
+def test_column_depth_matches_the_full_mesh_raycast():
+    """The depth image by columns (single floor, no ramps) against one open3d ray per pixel."""
+    from cvm_bench.tasks.rover import CAMERA_HEIGHT
+
+    for task, seed in (("CVM-RoomCoverage-Easy-v1", 1), ("CVM-RoomCoverage-Medium-v1", 2)):
+        env = gym.make(task, num_envs=1, sim_backend="cpu", obs_mode="depth", layout_seed=seed, image_size=32)
+        try:
+            u = env.unwrapped
+            env.reset(seed=0)
+            assert u._flat_plans
+            rng = np.random.default_rng(seed)
+            pts = u._spawn_pts[0].reshape(-1, 2).numpy()
+            off = total = sky = 0
+            for _ in range(150):  # random poses near the rooms' spawn points, any heading
+                x, y = pts[rng.integers(len(pts))] + rng.normal(0.0, 0.3, 2)
+                pose = [torch.tensor([v], dtype=torch.float32) for v in (x, y, CAMERA_HEIGHT, rng.uniform(-3.14, 3.14))]
+                fast = u._column_depth(*pose)
+                ref = np.asarray(u._coverage.raycaster.depth_image(*pose, width=32, height=32, hfov_deg=90.0,
+                                                                   max_range=u.depth_far))
+                off += int((np.abs(fast - ref) > 0.005).sum())
+                total += ref.size
+                sky += int((ref == 0).sum())
+            assert off / total <= 0.005, off / total
+            assert 0.01 < sky / total < 0.5  # over the wall tops: nothing (0), as the reference
+        finally:
+            env.close()
+    env = gym.make("CVM-RoomCoverage-Hard-v1", num_envs=1, sim_backend="cpu", obs_mode="depth", layout_seed=3,
+                   image_size=16)
+    try:  # two floors and a ramp: one ray per pixel
+        assert not env.unwrapped._flat_plans
+    finally:
+        env.close()
