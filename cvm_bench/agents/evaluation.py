@@ -88,7 +88,7 @@ class Evaluator:
                  make_env: Callable[[int], VecEnv] | None = None):
         self.cfg = cfg
         self.env = env
-        self.make_env = make_env or (lambda n: _make_eval_env(cfg, n))
+        self.make_env = make_env or (lambda n: make_vec_env(cfg, purpose="eval", num_envs=n))
 
     @torch.no_grad()
     def evaluate(self, agent, intrinsic, episodes: int, iteration: int = 0, uniform_random: bool = False,
@@ -113,11 +113,8 @@ class Evaluator:
         ne = env.num_envs
         gen = torch.Generator(device=dev)
         gen.manual_seed(derive_seed(self.cfg.seed, 2, iteration))
-        if hasattr(env, "reset_episode_counters"):
-            env.reset_episode_counters()
-            obs = env.reset()
-        else:  # TEMPORARY until the C3 VecEnv lands
-            obs = env.reset(seed=derive_seed(self.cfg.seed, 3))
+        env.reset_episode_counters()
+        obs = env.reset()
         z = intrinsic.latent()
         if z is not None:
             z = z[torch.arange(ne, device=z.device) % z.shape[0]].clone().to(dev)
@@ -204,16 +201,6 @@ class Evaluator:
         if self.env is not None:
             self.env.close()
             self.env = None
-
-
-def _make_eval_env(cfg: TrainConfig, num_envs: int) -> VecEnv:
-    import inspect
-
-    if "purpose" in inspect.signature(make_vec_env).parameters:
-        return make_vec_env(cfg, purpose="eval", num_envs=num_envs)
-    import dataclasses  # TEMPORARY until the C3 VecEnv lands
-
-    return make_vec_env(dataclasses.replace(cfg, num_envs=num_envs))
 
 
 def _put(table: torch.Tensor, row: torch.Tensor, col: torch.Tensor, mask: torch.Tensor, value: torch.Tensor) -> None:

@@ -10,9 +10,13 @@ One iteration, top to bottom in this file (see ``docs/architecture.md``)::
     update:      PPO epochs over minibatches of the flattened batch
     intrinsic:   intrinsic.update(batch)                     encoder / predictor training
 
-Evaluation lives in ``agents/evaluation.py``; the run directory, checkpoints and logging
-files in ``agents/rundir.py`` (``train(cfg, out_dir)``). ``PPOTrainer.state_dict`` holds
-everything that decides the rest of the run.
+Episodes run on across iterations and checkpoints: nothing but the time limit or the task
+ends one (in reward-free runs, only the time limit: the VecEnv ignores terminations). In
+reward-free runs every plug-in sees zero task reward (``batch.rewards`` zeroed), so no
+module learns the task; the task's success is still logged (``train/success_once``).
+Evaluation lives in ``agents/evaluation.py`` (its own envs); the run directory, checkpoints
+and logging files in ``agents/rundir.py`` (``train(cfg, out_dir)``). ``PPOTrainer.state_dict``
+holds everything that decides the rest of the run, the training envs' state included.
 """
 
 from __future__ import annotations
@@ -60,9 +64,9 @@ class PPOTrainer:
         random.seed(cfg.seed)
         np.random.seed(cfg.seed % 2**32)
         torch.manual_seed(cfg.seed)
-        self.env = env if env is not None else make_vec_env(cfg)
+        self.env = env if env is not None else make_vec_env(cfg, purpose="train")
         self.device = self.env.device
-        self.obs = self.env.reset(seed=derive_seed(cfg.seed, 0))
+        self.obs = self.env.reset()  # episode 0 of every env, seeded by (seed, "train", i, 0)
         self.spec = self.env.spec
         # ManiSkill reseeds torch's global RNG while building scenes: seed again for the networks.
         torch.manual_seed(cfg.seed)
@@ -98,19 +102,14 @@ class PPOTrainer:
     def num_iterations(self) -> int:
         return self.cfg.num_iterations
 
-    def is_boundary(self, iteration: int) -> bool:
-        """True after iteration ``iteration`` (1-based): checkpoint there."""
-        return iteration % self.cfg.checkpoint_interval == 0 or iteration == self.num_iterations
-
     # --- 1. rollout --------------------------------------------------------------------
     @torch.no_grad()
-    def collect(self, cut_at_end: bool = False) -> tuple[RolloutBatch, dict[str, torch.Tensor]]:
+    def collect(self) -> tuple[RolloutBatch, dict[str, torch.Tensor]]:
         """T steps of N envs into ``self.batch`` (T, N, ...), plus sums over the episodes that ended.
 
         Sums (0-d tensors on the env device): count, return, episode_len, success_once (tasks
-        with ``info["success"]``), coverage (room coverage). ``cut_at_end``: mark the
-        episodes still running as truncated at step T-1 (the next iteration resets the envs).
-        The batch's tensors are overwritten by the next ``collect`` (plug-ins copy what they keep).
+        with ``info["success"]``), coverage (room coverage). Episodes still running at step
+        T-1 continue in the next rollout (GAE bootstraps them from V(next_obs[T-1])). The batch's tensors are overwritten by the next ``collect`` (plug-ins copy what they keep).
         """
         b, ep, T = self.batch, self.episode, self.cfg.num_steps
         sums = {k: torch.zeros((), device=self.device) for k in ("count", "return", "episode_len")}
@@ -127,11 +126,10 @@ class PPOTrainer:
             b.values[t] = value
             b.rewards[t] = res.reward
             b.terminated[t] = res.terminated
-            truncated = res.truncated | cut_at_end if t == T - 1 else res.truncated
-            b.truncated[t] = truncated
+            b.truncated[t] = res.truncated
             if b.latents is not None:
                 b.latents[t] = z
-            # episode statistics, batched (no host sync); the cut at the end is not an episode end
+            # episode statistics, batched (no host sync)
             done = res.terminated | res.truncated
             donef = done.float()
             ep["return"] += res.reward
@@ -147,7 +145,7 @@ class PPOTrainer:
             ep["return"] *= ~done
             ep["length"] *= ~done
             ep["success_once"] &= ~done
-            self.intrinsic.observe_step(res.terminated | truncated)
+            self.intrinsic.observe_step(done)
             obs = res.obs
         self.obs = obs
         b.policy_version = self.iteration
@@ -266,11 +264,8 @@ class PPOTrainer:
         """Collect, bonus, GAE, PPO update, intrinsic update. Returns the metrics row (host floats)."""
         t0 = time.perf_counter()
         it = self.iteration + 1
-        if self.iteration > 0 and self.is_boundary(self.iteration):
-            self.obs = self.env.reset(seed=derive_seed(self.cfg.seed, self.iteration))
-            self.episode = self._fresh_episode_stats()
         self.agent.eval()
-        batch, sums = self.collect(cut_at_end=self.is_boundary(it) and it < self.num_iterations)
+        batch, sums = self.collect()
         # reward-free: the plug-ins see zero task reward (the same tensors otherwise)
         seen = dataclasses.replace(batch, rewards=self.zero_rewards) if self.cfg.reward_free else batch
         bonus_raw = self.intrinsic.compute(seen)
@@ -328,7 +323,7 @@ class PPOTrainer:
             "time_s": self.time_s, "train_time_s": self.train_time_s,
             "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "intrinsic": self.intrinsic.state_dict(), "bonus_normalizer": self.bonus_normalizer.state_dict(),
-            "episode": {k: v.clone() for k, v in self.episode.items()},
+            "env": self.env.state_dict(), "episode": {k: v.clone() for k, v in self.episode.items()},
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda_rng, "numpy": _np_rng_state(),
                     "python": random.getstate(), "generator": self.generator.get_state()},
         }
@@ -342,12 +337,13 @@ class PPOTrainer:
         self.optimizer.load_state_dict(state["optimizer"])
         self.intrinsic.load_state_dict(state["intrinsic"])
         self.bonus_normalizer.load_state_dict(state["bonus_normalizer"])
+        self.obs = self.env.load_state_dict(state["env"])  # the episodes in progress, rebuilt exactly
         self.episode = {k: v.to(self.device) for k, v in state["episode"].items()}
         self.iteration = int(state["iteration"])
         self.env_steps = int(state["env_steps"])
         self.time_s = float(state["time_s"])
         self.train_time_s = float(state["train_time_s"])
-        rng = state["rng"]
+        rng = state["rng"]  # last: rebuilding the envs may draw from the global RNGs
         torch.set_rng_state(rng["torch"])
         if rng["cuda"] and torch.cuda.is_available():
             torch.cuda.set_rng_state_all(rng["cuda"])

@@ -276,7 +276,7 @@ def test_bootstrap_at_done_modes(mode):
 
     cfg = bandit_cfg(bootstrap_at_done=mode)
     trainer = PPOTrainer(cfg, env=BanditVecEnv())
-    batch, _ = trainer.collect(cut_at_end=False)
+    batch, _ = trainer.collect()
     assert batch.terminated.all() and not batch.truncated.any()
     adv, ret = trainer.advantages(batch, torch.zeros_like(batch.rewards))
     v = batch.values[..., 0]
