@@ -74,7 +74,9 @@ class TrainConfig:
 
     # --- rewards ---------------------------------------------------------------------
     reward_free: bool = False
-    """The paper's unsupervised setting (Fig. 8/10): the extrinsic reward is not used (ext_coef = 0)."""
+    """The paper's unsupervised setting (Fig. 8/10): the task reward is not used (ext_coef = 0), every
+    intrinsic module sees zero reward, and success never ends a training episode (only the time limit
+    does); success is still logged as ``train/success_once`` (success during training)."""
     ext_coef: float = 1.0
     """Weight of the extrinsic reward in r = ext_coef * r_ext + int_coef * normalise(b)."""
     int_coef: float = 1.0

@@ -289,3 +289,55 @@ def test_bootstrap_at_done_modes(mode):
         expected, _ = compute_gae(batch.rewards, v, next_v, no, batch.terminated, cfg.gamma, cfg.gae_lambda)
         torch.testing.assert_close(adv, batch.rewards + cfg.gamma * next_v - v)
     torch.testing.assert_close(adv, expected)
+
+
+# --- reward-free means reward-free (C5) ---------------------------------------------------
+class ScaledReward:
+    """A real VecEnv whose task reward is multiplied by ``scale`` (everything else delegated)."""
+
+    def __init__(self, env, scale: float):
+        self._env, self.scale = env, scale
+
+    def __getattr__(self, name):
+        return getattr(self._env, name)
+
+    def step(self, action):
+        import dataclasses
+
+        res = self._env.step(action)
+        return dataclasses.replace(res, reward=res.reward * self.scale)
+
+    def close(self):
+        pass  # shared by the trainers of the test
+
+
+@pytest.mark.parametrize("method, kwargs", [
+    ("cvm", {"hidden": 32, "latent_dim": 8, "batch_size": 16}),
+    ("eme", {"hidden": 32, "embed_dim": 8, "batch_size": 16, "num_updates": 2}),
+])
+def test_reward_free_modules_never_see_the_task_reward(method, kwargs):
+    """Task reward 0 or x1000: the encoder updates (and so the whole run) are bit-identical when reward-free."""
+    from cvm_bench.agents.envs import make_vec_env
+
+    cfg = TrainConfig.for_task("PushCube-v1", method=method, method_kwargs=kwargs, reward_free=True, num_envs=1,
+                               num_steps=16, total_steps=48, num_minibatches=2, update_epochs=1, hidden_dim=16,
+                               hidden_layers=1, eval_episodes=0, tensorboard=False, sim_backend="cpu")
+    env = make_vec_env(cfg, purpose="train")
+    assert env.ignore_terminations  # reward-free: success never ends an episode
+    states, rewards = [], []
+    try:
+        for scale in (0.0, 1000.0):
+            env.reset_episode_counters()
+            trainer = PPOTrainer(cfg, env=ScaledReward(env, scale))
+            rows = [trainer.iterate() for _ in range(3)]
+            assert not trainer.batch.terminated.any()
+            states.append(trainer.intrinsic.state_dict())
+            rewards.append(rows[-1]["train/reward_mean"])
+    finally:
+        env.close()
+    assert rewards[0] == 0.0 and rewards[1] > 1.0  # the task reward is real, large, and logged
+    assert "train/success_once" in rows[-1]
+    assert states[0].keys() == states[1].keys()
+    for k, v in states[0].items():
+        if torch.is_tensor(v):
+            assert torch.equal(v, states[1][k]), k
