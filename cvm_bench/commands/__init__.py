@@ -17,8 +17,17 @@ import argparse
 import os
 import sys
 
-from cvm_bench.commands import coverage_map, doctor, leaderboard, report, run, solve, throughput, train
-from cvm_bench.commands import collect
+from cvm_bench.commands import (
+    collect,
+    coverage_map,
+    doctor,
+    leaderboard,
+    report,
+    run,
+    solve,
+    throughput,
+    train,
+)
 
 COMMANDS = (doctor, solve, collect, train, run, leaderboard, report, coverage_map, throughput)
 

@@ -9,8 +9,8 @@ import re
 
 import pytest
 
-from cvm_bench.suites import leaderboard, results
 from cvm_bench.commands import main
+from cvm_bench.suites import leaderboard, results
 
 EASY, GRASP = "CVM-RoomCoverage-Easy-v1", "CVM-Grasp-v1"
 

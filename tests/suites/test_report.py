@@ -6,8 +6,8 @@ import numpy as np
 import pytest
 from browser import browser_dom, check_report_in_browser
 
-from cvm_bench.suites.plots import aggregate_curves
 from cvm_bench.commands import main
+from cvm_bench.suites.plots import aggregate_curves
 
 EASY = "CVM-RoomCoverage-Easy-v1"
 

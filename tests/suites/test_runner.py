@@ -19,10 +19,10 @@ from pathlib import Path
 
 import pytest
 
+from cvm_bench.commands import main
 from cvm_bench.suites import results
 from cvm_bench.suites.runner import LOCK_NAME
 from cvm_bench.suites.suite import load_suite
-from cvm_bench.commands import main
 
 TASK = "CVM-RoomCoverage-Easy-v1"
 METHODS = ("ppo", "rnd")

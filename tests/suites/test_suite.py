@@ -6,8 +6,8 @@ import json
 
 import pytest
 
-from cvm_bench.suites.suite import SuiteError, builtin_suites, load_suite, parse_suite
 from cvm_bench.commands import main
+from cvm_bench.suites.suite import SuiteError, builtin_suites, load_suite, parse_suite
 
 GOOD = """
 name = "t"
