@@ -1,24 +1,30 @@
-"""Steps/s of the room-coverage tasks next to ManiSkill's PickCube-v1, and the share of step time in coverage.
+"""Env-steps/s of room coverage alone (numpy reference vs torch), and its share of a CPU navigation step.
 
-Runs every env in this one process on the CPU sim (one env each, state observations, random
-actions, a reset when an episode ends), interleaved in blocks so that the ratios are measured
-side by side on the same (shared) machine. The coverage share is the time spent in the task's
-``_update_coverage`` (one batched raycast for the fog-of-war reveal and the state's depth scan,
-then marking the map) over the whole step time.
+Part 1, coverage alone: ``BatchedCoverage.reveal_and_scan`` (the per-step call of the
+room-coverage task: fog-of-war reveal plus a 32-ray depth scan) at N = 1, 64, 512, 4096 envs
+for the numpy/open3d reference and the torch path (``device="cpu"`` with torch and open3d on
+one thread; ``device="cuda"`` too when a GPU is present), side by side in one run. The plans
+are a pool of 64 generated layouts (env i gets layout i % 64); every call gets new random
+poses, as a moving robot would. Reported: env-steps/s = N * calls / wall seconds.
 
-    python benchmarks/coverage_speed.py --steps 2000 [--json]
+Part 2, the share of a full CPU navigation step: every room-coverage task next to ManiSkill's
+PickCube-v1 in this one process (one env each, state observations, random actions, a reset
+when an episode ends), interleaved in blocks so that ratios are measured side by side on the
+same (shared) machine; the coverage share is the time in the task's ``_update_coverage``
+over the whole step time.
+
+    python benchmarks/coverage_speed.py [--calls 20] [--envs 1,64,512,4096] [--nav-steps 2000] [--json]
 """
 
 from __future__ import annotations
 
 import argparse
 import json
+import os
 import time
 
-import gymnasium as gym
 import numpy as np
-
-import cvm_bench  # noqa: F401  (registers the CVM-* tasks)
+import torch
 
 TIERS = ("CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1")
 
@@ -27,6 +33,10 @@ class _Timed:
     """One CPU env (state obs, random actions) with a stopwatch on its coverage update."""
 
     def __init__(self, task: str, seed: int):
+        import gymnasium as gym
+
+        import cvm_bench.tasks  # noqa: F401  (registers the CVM-* tasks)
+
         self.task = task
         self.env = gym.make(task, num_envs=1, obs_mode="state", sim_backend="cpu", render_backend="cpu")
         self.coverage_s = 0.0
@@ -77,20 +87,74 @@ def measure_all(tasks, steps: int, seed: int, rounds: int = 10) -> list[dict]:
     return rows
 
 
+def _threads(n: int) -> None:
+    """torch on n threads; open3d (the reference's raycaster, imported on its first cast) reads OMP_NUM_THREADS."""
+    torch.set_num_threads(n)
+    os.environ["OMP_NUM_THREADS"] = str(n)
+
+
+def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[dict]:
+    """Rows {impl, device, num_envs, env_steps_per_s, ms_per_call} for every N and implementation."""
+    from cvm_bench.coverage import BatchedCoverage, FloorPlan
+
+    pool = [FloorPlan.generate(tier, s) for s in range(64)]
+    impls = [("numpy", None), ("torch", "cpu")] + ([("torch", "cuda")] if torch.cuda.is_available() else [])
+    rows = []
+    for n in envs:
+        plans = [pool[i % len(pool)] for i in range(n)]
+        rng = np.random.default_rng(seed)
+        rooms = [[int(rng.choice(p.room_indices())) for p in plans] for _ in range(calls + 1)]
+        poses = []
+        for k in range(calls + 1):
+            xy = np.array([p.sample_point(r, rng) for p, r in zip(plans, rooms[k])])
+            fl = np.array([p.rooms[r].floor for p, r in zip(plans, rooms[k])])
+            poses.append((xy[:, 0], xy[:, 1], rng.uniform(-np.pi, np.pi, n), fl))
+        for impl, device in impls:
+            cov = BatchedCoverage(plans, device=device)
+            args = poses if device is None else [tuple(torch.as_tensor(v, device=device) for v in p) for p in poses]
+            cov.reveal_and_scan(*args[0])  # builds scenes / tables
+            if device == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            for k in range(1, calls + 1):
+                cov.reveal_and_scan(*args[k])
+            if device == "cuda":
+                torch.cuda.synchronize()
+            dt = time.perf_counter() - t0
+            rows.append({"impl": impl, "device": device or "host", "num_envs": n, "tier": tier,
+                         "env_steps_per_s": n * calls / dt, "ms_per_call": 1e3 * dt / calls})
+            print(f"coverage alone  {tier}  N={n:5d}  {impl:5s} {device or 'host':4s}  "
+                  f"{rows[-1]['env_steps_per_s']:11.0f} env-steps/s  {rows[-1]['ms_per_call']:8.2f} ms/call", flush=True)
+            del cov
+    return rows
+
+
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    p.add_argument("--steps", type=int, default=2000)
+    p.add_argument("--calls", type=int, default=20, help="reveal_and_scan calls per (N, implementation)")
+    p.add_argument("--envs", default="1,64,512,4096", help="comma-separated numbers of envs")
+    p.add_argument("--tier", default="1F6R-easy")
+    p.add_argument("--threads", type=int, default=1, help="CPU threads of torch and open3d")
+    p.add_argument("--nav-steps", type=int, default=2000, help="steps per task of part 2 (0: skip it)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     args = p.parse_args()
-    rows = measure_all(("PickCube-v1", *TIERS), args.steps, args.seed)
-    ref = rows[0]["steps_per_s"]
-    for r in rows:
-        r["vs_pickcube"] = r["steps_per_s"] / ref
-        print(f"{r['task']:28s} {r['steps_per_s']:8.1f} steps/s  x{r['vs_pickcube']:.2f} PickCube  "
-              f"coverage (reveal + scan) {100 * r['coverage_share']:5.1f}% of step time")
+    _threads(args.threads)
+    alone = coverage_alone([int(v) for v in args.envs.split(",")], args.calls, args.tier, args.seed)
+    by = {(r["num_envs"], r["impl"], r["device"]): r["env_steps_per_s"] for r in alone}
+    for n in sorted({r["num_envs"] for r in alone}):
+        ratio = by[(n, "torch", "cpu")] / by[(n, "numpy", "host")]
+        print(f"N={n:5d}  torch cpu / numpy: x{ratio:.2f}")
+    rows = []
+    if args.nav_steps > 0:
+        rows = measure_all(("PickCube-v1", *TIERS), args.nav_steps, args.seed)
+        ref = rows[0]["steps_per_s"]
+        for r in rows:
+            r["vs_pickcube"] = r["steps_per_s"] / ref
+            print(f"{r['task']:28s} {r['steps_per_s']:8.1f} steps/s  x{r['vs_pickcube']:.2f} PickCube  "
+                  f"coverage (reveal + scan) {100 * r['coverage_share']:5.1f}% of step time")
     if args.json:
-        print(json.dumps({"rows": rows, "steps": args.steps, "numpy": np.__version__}))
+        print(json.dumps({"coverage_alone": alone, "rows": rows, "numpy": np.__version__, "torch": torch.__version__}))
     return 0
 
 

@@ -25,99 +25,16 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from functools import lru_cache
 
 import numpy as np
 
 from cvm_bench.coverage.arrays import like_input, to_numpy
 from cvm_bench.coverage.floorplan import CellClass, FloorPlan
 from cvm_bench.coverage.geometry import check_size
+from cvm_bench.coverage.grid import grid_frame, polar_table, rasterise
 from cvm_bench.coverage.raycast import PlanRaycaster, scan_offsets
 
 __all__ = ["BatchedCoverage", "CoverageMap", "grid_frame", "record_trajectory"]
-
-
-def grid_frame(plan: FloorPlan, cell_size: float) -> tuple[tuple[float, float], tuple[int, int]]:
-    """The coverage grid of ``plan``: ((origin_x, origin_y), (H, W)).
-
-    Cell (i, j) (row i along y, column j along x) spans
-    [origin + (j, i) * cell_size, origin + (j + 1, i + 1) * cell_size); the origin is a
-    multiple of cell_size one cell outside the plan's bounds.
-    """
-    x0, y0, x1, y1 = plan.bounds()
-    ox = (math.floor(x0 / cell_size + 1e-9) - 1) * cell_size
-    oy = (math.floor(y0 / cell_size + 1e-9) - 1) * cell_size
-    w = int(math.ceil((x1 - ox) / cell_size - 1e-9)) + 1
-    h = int(math.ceil((y1 - oy) / cell_size - 1e-9)) + 1
-    return (ox, oy), (h, w)
-
-
-class _PolarTable:
-    """For a sensor anywhere in a cell, the cells within ``max_range`` grouped by bearing bin.
-
-    Bearings are cut into ``num_bins`` bins of width ``dtheta`` (bin b centred on b * dtheta),
-    so adjacent bin-centre rays are at most one cell apart at max range. The sensor's position
-    inside its cell is quantised to ``SUB`` x ``SUB`` sub-positions (error <= cell/8 per axis);
-    for each sub-position and bin the cells are sorted by distance, so the cells of a bin that a
-    wall at distance d leaves visible are a prefix of that bin's list. The lists of all
-    sub-positions and bins are concatenated in one array with sort keys
-    ``(sub * num_bins + bin) * key_stride + distance``, so one ``searchsorted`` finds the visible
-    prefix of every (pose, bin) at once.
-    """
-
-    SUB = 4
-
-    def __init__(self, max_range: float, cell_size: float):
-        self.max_range = max_range
-        self.num_bins = max(8, math.ceil(2 * math.pi * max_range / cell_size))
-        self.dtheta = 2 * math.pi / self.num_bins
-        self.key_stride = max_range + 1.0
-        r = int(math.ceil(max_range / cell_size)) + 2
-        di, dj = np.meshgrid(np.arange(-r, r + 1), np.arange(-r, r + 1), indexing="ij")
-        di, dj = di.ravel(), dj.ravel()
-        keys, dis, djs = [], [], []
-        q = self.SUB
-        for sub in range(q * q):
-            sy, sx = ((sub // q) + 0.5) / q, ((sub % q) + 0.5) / q  # sensor inside its cell, in cells
-            vx, vy = (dj + 0.5 - sx) * cell_size, (di + 0.5 - sy) * cell_size
-            dist = np.hypot(vx, vy)
-            keep = dist <= max_range
-            b = np.mod(np.rint(np.arctan2(vy[keep], vx[keep]) / self.dtheta).astype(np.int64), self.num_bins)
-            keys.append((sub * self.num_bins + b) * self.key_stride + dist[keep])
-            dis.append(di[keep])
-            djs.append(dj[keep])
-        keys = np.concatenate(keys)
-        order = np.argsort(keys, kind="stable")
-        self.keys = keys[order]
-        self.di = np.concatenate(dis)[order].astype(np.int32)
-        self.dj = np.concatenate(djs)[order].astype(np.int32)
-        groups = np.arange(q * q * self.num_bins + 1) * self.key_stride
-        self.group_start = np.searchsorted(self.keys, groups - 0.5)  # (SUB^2 * num_bins + 1,)
-        angle = np.arange(self.num_bins) * self.dtheta
-        self.cos, self.sin = np.cos(angle), np.sin(angle)  # (num_bins,) direction of each bin's ray
-        self._sectors: dict[float, np.ndarray] = {}
-
-    def sector(self, fov: float) -> np.ndarray:
-        """(B,) int64 bin offsets from the heading's bin covering a field of view of ``fov`` radians."""
-        k = self._sectors.get(fov)
-        if k is None:
-            if fov >= 2 * math.pi - 1e-9:
-                k = np.arange(self.num_bins)
-            else:
-                half = int(math.floor(fov / 2 / self.dtheta + 1e-9))
-                k = np.arange(-half, half + 1)
-            self._sectors[fov] = k
-        return k
-
-    def sector_bins(self, yaw: np.ndarray, fov: float) -> np.ndarray:
-        """(P, B) int64 bins in [0, num_bins) of the field of view of headings yaw (P,)."""
-        centre = np.rint(yaw / self.dtheta).astype(np.int64)
-        return np.mod(centre[:, None] + self.sector(fov)[None], self.num_bins)
-
-
-@lru_cache(maxsize=8)
-def _table(max_range: float, cell_size: float) -> _PolarTable:
-    return _PolarTable(max_range, cell_size)
 
 
 class BatchedCoverage:
@@ -135,10 +52,23 @@ class BatchedCoverage:
     are (N,) / (N, F) float64 numpy arrays.
     """
 
-    def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                 max_range: float = 5.0, sensor_height: float = 0.5):
-        cell_size = check_size("cell_size", cell_size)
+    def __new__(cls, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
+                max_range: float = 5.0, sensor_height: float = 0.5, device=None):
+        check_size("cell_size", cell_size)
         _check_sensor(fov_deg, max_range)
+        if device is None:
+            return super().__new__(cls)
+        # the torch path: a different class, so Python does not call __init__ below on it
+        from cvm_bench.coverage.fog_torch import TorchCoverage
+
+        plans = list(plans)
+        PlanRaycaster.check_plans(plans, sensor_height)
+        return TorchCoverage(plans, cell_size=float(cell_size), fov_deg=float(fov_deg), max_range=float(max_range),
+                             sensor_height=sensor_height, device=device)
+
+    def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
+                 max_range: float = 5.0, sensor_height: float = 0.5, device=None):
+        cell_size = check_size("cell_size", cell_size)
         self.cell_size = float(cell_size)
         self.fov_deg, self.max_range = float(fov_deg), float(max_range)
         self.raycaster = PlanRaycaster(plans, sensor_height=sensor_height)
@@ -148,15 +78,7 @@ class BatchedCoverage:
     def _set_all(self, plans: list[FloorPlan]) -> None:
         self.plans = plans
         n = len(plans)
-        frames = [grid_frame(p, self.cell_size) for p in plans]
-        self.origins = np.asarray([f[0] for f in frames], dtype=np.float64)  # (N, 2)
-        self.shapes = np.asarray([f[1] for f in frames], dtype=np.int64)  # (N, 2) (H, W)
-        self.num_floors = np.asarray([p.num_floors for p in plans], dtype=np.int64)
-        fmax, hmax, wmax = int(self.num_floors.max()), int(self.shapes[:, 0].max()), int(self.shapes[:, 1].max())
-        self.classes = np.zeros((n, fmax, hmax, wmax), dtype=np.uint8)
-        for i, p in enumerate(plans):  # rasterising a plan: once per plan change
-            h, w = frames[i][1]
-            self.classes[i, : p.num_floors, :h, :w] = p.cell_classes(self.cell_size, frames[i][0], (h, w))
+        self.origins, self.shapes, self.num_floors, self.classes = rasterise(plans, self.cell_size)
         self.floor_mask = self.classes == CellClass.FLOOR
         # (N, F, H, W) bool cells a sensor can reveal: floor (counted by coverage) and stairwells (drawn only)
         self.seeable = self.floor_mask | (self.classes == CellClass.RAMP)
@@ -343,7 +265,7 @@ class BatchedCoverage:
                              f"{yaws.shape}, {fl.shape}")
         if not np.isfinite(xs + ys + yaws).all():
             raise ValueError("reveal got a non-finite x, y or yaw")
-        tab = _table(rng, self.cell_size)
+        tab = polar_table(rng, self.cell_size)
         bins = tab.sector_bins(yaws, fov)  # (P, B) in [0, num_bins)
         nb = bins.shape[1]
         cos, sin = tab.cos[bins], tab.sin[bins]
@@ -404,6 +326,32 @@ class BatchedCoverage:
             ok = (ii >= 0) & (ii < h[pose]) & (jj >= 0) & (jj < w[pose])
             pose, flat = pose[ok], flat[ok]
         return (pose, flat) if scan_hit is None else (pose, flat, scan_hit)
+
+    def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,
+                     max_range: float | None = None):
+        """Whether point (gx, gy) on floor gfloor of env i is seen by env i's sensor at (x, y, yaw, floor):
+        same floor, within max_range and the field of view, and no wall in between.
+
+        All inputs (N,) -> (visible (N,) bool, bearing (N,) float32 radians in [-pi, pi] of the point from
+        the heading (counter-clockwise positive), distance (N,) float32 metres); torch on x's device if x is
+        a tensor. The torch path (``device=...``) has the same method, computed on the device.
+        """
+        n = self.num_envs
+        fov = math.radians(self.fov_deg if fov_deg is None else fov_deg)
+        rng = self.max_range if max_range is None else float(max_range)
+        xs, ys, yaws, gxs, gys = (to_numpy(v, np.float64).reshape(-1) for v in (x, y, yaw, gx, gy))
+        fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
+        gfl = to_numpy(gfloor, np.int64).reshape(-1)
+        if not all(v.shape == (n,) for v in (xs, ys, yaws, gxs, gys, fl, gfl)):
+            raise ValueError(f"goal_visible needs (N,) = ({n},) inputs")
+        dx, dy = gxs - xs, gys - ys
+        dist = np.hypot(dx, dy)
+        ang = np.arctan2(dy, dx)
+        bearing = np.mod(ang - yaws + math.pi, 2 * math.pi) - math.pi
+        wall = self.raycaster.horizontal(xs, ys, fl, ang[:, None])[:, 0]
+        visible = (gfl == fl) & (dist <= rng) & (np.abs(bearing) <= fov / 2 + 1e-9) & (wall >= dist)
+        return (like_input(visible, x), like_input(bearing.astype(np.float32), x),
+                like_input(dist.astype(np.float32), x))
 
     def scan(self, x, y, yaw, floor=None, num_rays: int = 32, fov_deg: float = 360.0, max_range: float | None = None):
         """(N, num_rays) float32 horizontal wall distances (see :meth:`PlanRaycaster.scan`)."""

@@ -77,17 +77,22 @@ class PlanRaycaster:
     def num_envs(self) -> int:
         return len(self.plans)
 
-    def set_plans(self, plans: Sequence[FloorPlan]) -> None:
-        """Replace all plans (the scenes are rebuilt on the next cast)."""
-        plans = list(plans)
+    @staticmethod
+    def check_plans(plans: list, sensor_height: float) -> None:
+        """ValueError unless ``plans`` is a non-empty list of FloorPlans whose walls are taller than sensor_height."""
         if not plans:
-            raise ValueError("PlanRaycaster needs at least one plan")
+            raise ValueError("need at least one plan")
         for i, p in enumerate(plans):
             if not isinstance(p, FloorPlan):
                 raise ValueError(f"plans[{i}] is a {type(p).__name__}, not a FloorPlan")
-            if not 0.0 < self.sensor_height < p.wall_height:
-                raise ValueError(f"sensor_height {self.sensor_height} m must lie in (0, wall height "
+            if not 0.0 < sensor_height < p.wall_height:
+                raise ValueError(f"sensor_height {sensor_height} m must lie in (0, wall height "
                                  f"{p.wall_height} m) of plans[{i}]")
+
+    def set_plans(self, plans: Sequence[FloorPlan]) -> None:
+        """Replace all plans (the scenes are rebuilt on the next cast)."""
+        plans = list(plans)
+        self.check_plans(plans, self.sensor_height)
         self.plans = plans
         self.num_floors = np.asarray([p.num_floors for p in plans], dtype=np.int64)  # (N,)
         fmax = int(self.num_floors.max())

@@ -13,44 +13,80 @@ def square():
     return FloorPlan.single_room(4.0, 4.0)
 
 
+class TorchMap:
+    """CoverageMap's interface over the torch path (one env), so the pencil tests hold on both paths."""
+
+    def __init__(self, plan, dense=False, **kw):
+        import torch
+
+        self.torch = torch
+        self.b = BatchedCoverage([plan], device="cpu", **kw)
+        self.b.dense = dense
+        self.plan, self.cell_size, self.origin = plan, self.b.cell_size, tuple(self.b.origins[0])
+        f, (h, w) = plan.num_floors, self.b.shapes[0]
+        self.classes = self.b.classes[0, :f, :h, :w].numpy()
+        self._crop = (f, h, w)
+
+    def reveal(self, x, y, yaw, fov_deg=90.0, max_range=5.0, floor=0):
+        t = self.torch.tensor
+        return float(self.b.reveal(t([x]), t([y]), t([yaw]), t([floor]), fov_deg=fov_deg, max_range=max_range)[0])
+
+    @property
+    def revealed(self):
+        f, h, w = self._crop
+        return self.b.revealed[0, :f, :h, :w].numpy()
+
+    fraction = property(lambda self: float(self.b.fraction[0]))
+    revealed_area_m2 = property(lambda self: float(self.b.revealed_area_m2[0]))
+    total_area_m2 = property(lambda self: float(self.b.total_area_m2[0]))
+
+
+@pytest.fixture(params=["numpy", "torch", "torch-dense"])
+def Map(request):
+    """The map class under test: the numpy reference, or the torch path (exact or dense enumeration)."""
+    if request.param == "numpy":
+        return CoverageMap
+    return lambda plan, **kw: TorchMap(plan, dense=request.param == "torch-dense", **kw)
+
+
 def two_rooms(doors):
     # partition rectangles; walls 0.1 m thick centred on their edges, so the free interiors are
     # A = [0.05, 3.95] x [0.05, 3.95] and B = [4.05, 7.95] x [0.05, 3.95]
     return FloorPlan.from_rectangles([(0, 0, 4, 4), (4, 0, 8, 4)], doors=doors, door_width=1.0)
 
 
-def test_single_room_floor_area_is_its_interior(square):
-    assert CoverageMap(square).total_area_m2 == pytest.approx(16.0)
+def test_single_room_floor_area_is_its_interior(Map, square):
+    assert Map(square).total_area_m2 == pytest.approx(16.0)
 
 
-def test_full_circle_beyond_the_corners_sees_everything(square):
-    m = CoverageMap(square)
+def test_full_circle_beyond_the_corners_sees_everything(Map, square):
+    m = Map(square)
     new = m.reveal(2.0, 2.0, 0.0, fov_deg=360.0, max_range=3.0)
     assert m.fraction == pytest.approx(1.0, abs=1e-3)
     assert new == pytest.approx(m.revealed_area_m2)
 
 
 @pytest.mark.parametrize("xy", [(2.0, 2.0), (2.013, 1.971)])
-def test_quarter_fov_facing_x_sees_a_quarter(square, xy):
-    m = CoverageMap(square)
+def test_quarter_fov_facing_x_sees_a_quarter(Map, square, xy):
+    m = Map(square)
     m.reveal(*xy, 0.0, fov_deg=90.0, max_range=10.0)
     # the triangle from the sensor to the east wall: (4 - x)^2 of 16 m^2
     assert m.fraction == pytest.approx((4 - xy[0]) ** 2 / 16.0, abs=0.01)  # cell-centre sampling of the edges
 
 
 @pytest.mark.parametrize("r", [0.8, 1.5])
-def test_short_range_sees_a_quarter_disc(square, r):
-    m = CoverageMap(square)
+def test_short_range_sees_a_quarter_disc(Map, square, r):
+    m = Map(square)
     m.reveal(2.0, 2.0, 0.3, fov_deg=90.0, max_range=r)
     assert m.fraction == pytest.approx((math.pi * r * r / 4) / 16.0, rel=0.02)
 
 
-def test_closed_wall_hides_the_room_behind_it():
+def test_closed_wall_hides_the_room_behind_it(Map):
     # A and B share a closed wall; both open onto a corridor C above them, through doors on one line y = 4:
     # no straight line from inside A passes both doors, so nothing of B can be seen from A
     plan = FloorPlan.from_rectangles([(0, 0, 4, 4), (4, 0, 8, 4), (0, 4, 8, 5.5)], doors=[(0.8, 4.0), (7.2, 4.0)],
                                      door_width=1.0)
-    m = CoverageMap(plan)
+    m = Map(plan)
     m.reveal(2.0, 2.0, 0.0, fov_deg=360.0, max_range=10.0)
     rows, cols = np.nonzero(m.revealed[0] & (m.classes[0] == 1))
     x = m.origin[0] + (cols + 0.5) * m.cell_size
@@ -60,9 +96,9 @@ def test_closed_wall_hides_the_room_behind_it():
     assert (y > 4.05).any()  # and some of C through A's door
 
 
-def test_doorway_reveals_only_the_visible_wedge():
+def test_doorway_reveals_only_the_visible_wedge(Map):
     plan = two_rooms(doors=[(4.0, 2.0)])
-    m = CoverageMap(plan)
+    m = Map(plan)
     m.reveal(2.0, 2.0, 0.0, fov_deg=90.0, max_range=10.0)
     rows, cols = np.nonzero(m.revealed[0] & (m.classes[0] == 1))
     x = m.origin[0] + (cols + 0.5) * m.cell_size
