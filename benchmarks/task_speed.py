@@ -105,11 +105,11 @@ def main(argv: list[str] | None = None) -> dict:
     ref = {}
     for e, b in zip(entries, best):
         ref.setdefault(e["group"], b)
-    rows = [dict(group=e["group"], entry=e["label"], steps_per_s=round(b, 1), ratio=round(b / ref[e["group"]], 3))
-            for e, b in zip(entries, best)]
+    rows = [dict(group=e["group"], entry=e["label"], steps_per_s=round(b, 1 if b >= 10 else 3),
+                 ratio=round(b / ref[e["group"]], 3)) for e, b in zip(entries, best)]
     print(f"{'group':13s} {'entry':36s} {'steps/s':>9s} {'ratio':>7s}")
     for row in rows:
-        print(f"{row['group']:13s} {row['entry']:36s} {row['steps_per_s']:9.1f} {row['ratio']:7.2f}")
+        print(f"{row['group']:13s} {row['entry']:36s} {row['steps_per_s']:9.3g} {row['ratio']:7.2f}")
     result = dict(rounds=args.rounds, threads=args.threads, nav_steps=args.nav_steps,
                   manip_steps=args.manip_steps, rows=rows)
     if args.json:

@@ -18,10 +18,9 @@ goal, final coverage, revealed area and success.
 from __future__ import annotations
 
 import math
-from pathlib import Path
-from typing import Any, Sequence
+from collections.abc import Sequence
+from typing import Any
 
-import gymnasium as gym
 import numpy as np
 import sapien
 import torch
@@ -34,53 +33,24 @@ from mani_skill.utils.structs.types import SimConfig
 
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.fog import BatchedCoverage
-from cvm_bench.tasks import task_id_of
 from cvm_bench.tasks.common import check_action, check_robot_uids
+from cvm_bench.tasks.room_records import EpisodeRecords
+from cvm_bench.tasks.room_scene import (
+    as_plan,
+    as_pool,
+    as_seed,
+    build_goal_marker,
+    build_plan,
+)
 from cvm_bench.tasks.rover import CAMERA_HEIGHT, MAX_ANGULAR, MAX_LINEAR, ROVER_RADIUS, Rover
+from cvm_bench.tasks.rover_sensing import CAMERA_FORWARD, ColumnDepth, detect_goal
 
-__all__ = ["BatchedDiscreteActions", "RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv",
-           "RoomCoverageHardEnv"]
+__all__ = ["RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv", "RoomCoverageHardEnv"]
 
-_CAMERA_FORWARD = 0.17  # camera_link offset ahead of the body centre (rover.urdf)
-_ROOM_COLOURS = np.array([  # floor colours per room, so RGB observations tell rooms apart
-    [0.76, 0.60, 0.42], [0.62, 0.66, 0.70], [0.55, 0.70, 0.55], [0.80, 0.72, 0.55], [0.70, 0.55, 0.55],
-    [0.55, 0.60, 0.75], [0.75, 0.75, 0.65], [0.60, 0.50, 0.40], [0.65, 0.75, 0.75]])
 _SPAWN_POINTS = 32  # candidate start / goal points per room, drawn once per layout
-_GOAL_POST = (0.08, 0.08, 0.35)  # half sizes (m) of the goal marker: a red post 0.7 m tall
 
 
-def _as_plan(p: Any) -> FloorPlan:
-    if isinstance(p, FloorPlan):
-        return p
-    if isinstance(p, dict):
-        return FloorPlan.from_dict(p)
-    if isinstance(p, (str, Path)):
-        return FloorPlan.load(p)
-    raise ValueError(f"floor_plan must be a FloorPlan, its to_dict() dict or a JSON path; got {type(p).__name__}")
-
-
-def _as_seed(name: str, v: Any) -> int:
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 0:
-        raise ValueError(f"{name} must be a non-negative int layout seed, got {v!r}")
-    return int(v)
-
-
-def _as_pool(pool: Any) -> list[int | FloorPlan]:
-    """Entries of ``layout_pool``: layout seeds (ints, generated lazily, cached) or plans."""
-    if isinstance(pool, (str, bytes, dict, FloorPlan)) or not hasattr(pool, "__len__") or len(pool) == 0:
-        raise ValueError(f"layout_pool must be a non-empty list of layout seeds (ints) or floor plans "
-                         f"(FloorPlan, its dict, a JSON path); got {pool!r}")
-    return [_as_seed(f"layout_pool[{k}]", p) if isinstance(p, (int, np.integer, bool)) else _as_plan(p)
-            for k, p in enumerate(pool)]
-
-
-def _full_height_walls(plan: FloorPlan) -> bool:
-    """Every wall box stands on floor 0 (z = 0) and reaches the plan's wall height."""
-    boxes = np.asarray(plan.wall_boxes(), dtype=np.float64).reshape(-1, 6)
-    return bool(np.allclose(boxes[:, 2], 0.0) and np.allclose(boxes[:, 5], plan.wall_height))
-
-
-class RoomCoverageEnv(BaseEnv):
+class RoomCoverageEnv(EpisodeRecords, BaseEnv):
     """**Task Description:**
     Drive the rover from a random room of a multi-room floor plan to a goal point (a red
     post) in another room (a far one in Hard, often on the other floor), exploring the
@@ -146,8 +116,6 @@ class RoomCoverageEnv(BaseEnv):
     """The dense reward at success: its maximum (each dense term is at most 1 per step)."""
 
     TIER: str = ""
-    TRAJECTORY_CAPACITY = 3001
-    """Initial rows of the per-env trajectory buffers (the registered horizon + the start row); doubled as needed."""
     GOAL_MIN_HOP_FRAC = 0.0
     """The goal room is at least ceil(frac * eccentricity of the start room) door hops away (at least 1)."""
 
@@ -178,11 +146,11 @@ class RoomCoverageEnv(BaseEnv):
         self._layout_pool: list[int | FloorPlan] | None = None
         if floor_plan is not None:
             plans = floor_plan if isinstance(floor_plan, (list, tuple)) else [floor_plan]
-            self._fixed_plans = [_as_plan(p) for p in plans]
+            self._fixed_plans = [as_plan(p) for p in plans]
         elif layout_seed is not None:
-            self._fixed_plans = [FloorPlan.generate(self.TIER, _as_seed("layout_seed", layout_seed))]
+            self._fixed_plans = [FloorPlan.generate(self.TIER, as_seed("layout_seed", layout_seed))]
         elif layout_pool is not None:
-            self._layout_pool = _as_pool(layout_pool)
+            self._layout_pool = as_pool(layout_pool)
         num_envs = kwargs.get("num_envs", 1)
         if kwargs.get("reconfiguration_freq") is None:
             # as ManiSkill's object-set tasks (e.g. PickSingleYCB): one env redraws its layout at every
@@ -272,8 +240,8 @@ class RoomCoverageEnv(BaseEnv):
             used = set(self._last["version"].cpu().tolist()) | {self._plan_version}
             self._plan_history = {v: p for v, p in self._plan_history.items() if v in used}
         for i, plan in enumerate(plans):  # scene building: once per reconfiguration
-            self._build_plan(i, plan)
-        self._build_goal_marker()
+            build_plan(self.scene, i, plan)
+        self._goal_marker = build_goal_marker(self.scene)
         if self._coverage is None:
             self._coverage = BatchedCoverage(plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
                                              max_range=self.max_range)
@@ -281,85 +249,7 @@ class RoomCoverageEnv(BaseEnv):
             self._coverage.set_plans(plans)
         self._build_spawn_tables(plans)
         self._alloc_buffers()
-        self._set_column_tables(plans)
-
-    def _set_column_tables(self, plans: list[FloorPlan]) -> None:
-        """Whether depth images may be built by columns (see :meth:`_column_depth`), and its tables."""
-        self._flat_plans = all(p.num_floors == 1 and not p.ramps and _full_height_walls(p) for p in plans)
-        s = self.image_size
-        f = (s / 2) / math.tan(math.radians(Rover.camera_fov_deg) / 2)
-        u = (np.arange(s) + 0.5 - s / 2) / f  # image-plane offsets, right (columns) and down (rows)
-        self._column_tables = (u, -np.arctan(u), np.sqrt(1.0 + u * u), u.copy())
-        self._wall_top = np.array([p.wall_height for p in plans], dtype=np.float64)
-
-    def _build_goal_marker(self) -> None:
-        """One red post per sub-scene (kinematic, no collision), moved to the goal every episode."""
-        b = self.scene.create_actor_builder()
-        red = sapien.render.RenderMaterial(base_color=[0.9, 0.08, 0.05, 1.0])
-        b.add_box_visual(sapien.Pose([0, 0, _GOAL_POST[2]]), list(_GOAL_POST), material=red)
-        b.initial_pose = sapien.Pose([0.0, 0.0, 0.0])
-        self._goal_marker = b.build_kinematic("goal_marker")
-
-    def _build_plan(self, i: int, plan: FloorPlan) -> None:
-        """Static actors of env i: one for the walls, one for the floor slabs, one per ramp."""
-        grey = sapien.render.RenderMaterial(base_color=[0.85, 0.85, 0.82, 1.0])
-        walls = self.scene.create_actor_builder()
-        for x0, y0, z0, x1, y1, z1 in plan.wall_boxes():
-            pose = sapien.Pose([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2])
-            half = [(x1 - x0) / 2, (y1 - y0) / 2, (z1 - z0) / 2]
-            walls.add_box_collision(pose, half)
-            walls.add_box_visual(pose, half, material=grey)
-        walls.initial_pose = sapien.Pose()  # the boxes are placed in world coordinates
-        walls.set_scene_idxs([i])
-        walls.build_static(f"walls_{i}")
-
-        floors = self.scene.create_actor_builder()
-        upper_wells = {rp.rooms[1] for rp in plan.ramps}
-        for k, room in enumerate(plan.rooms):
-            if k in upper_wells:
-                continue
-            colour = _ROOM_COLOURS[k % len(_ROOM_COLOURS)] if room.kind == "room" else np.array([0.5, 0.5, 0.5])
-            mat = sapien.render.RenderMaterial(base_color=[*colour.tolist(), 1.0])
-            z1 = room.floor * plan.floor_height
-            for x0, y0, x1, y1 in room.rects:
-                pose = sapien.Pose([(x0 + x1) / 2, (y0 + y1) / 2, z1 - plan.slab_thickness / 2])
-                half = [(x1 - x0) / 2, (y1 - y0) / 2, plan.slab_thickness / 2]
-                floors.add_box_visual(pose, half, material=mat)
-                if room.floor > 0:  # the ground floor is the z joint's lower limit
-                    floors.add_box_collision(pose, half)
-        floors.initial_pose = sapien.Pose()
-        floors.set_scene_idxs([i])
-        floors.build_static(f"floors_{i}")
-
-        for k, rp in enumerate(plan.ramps):
-            self._build_ramp(i, k, plan, rp)
-
-    def _build_ramp(self, i: int, k: int, plan: FloorPlan, rp) -> None:
-        """A tilted box whose top face runs from the low floor at the ramp's low edge to the high floor."""
-        (lx, ly), (hx, hy) = rp.end_points()
-        zl, zh = rp.floor_low * plan.floor_height, rp.floor_high * plan.floor_height
-        run = math.hypot(hx - lx, hy - ly)
-        ang = math.atan2(zh - zl, run)
-        x0, y0, x1, y1 = rp.rect
-        width = (y1 - y0) if rp.axis == "x" else (x1 - x0)
-        th = 0.1
-        length = math.hypot(run, zh - zl)
-        heading = math.atan2(hy - ly, hx - lx)
-        # box local x along the climb: yaw by heading, then pitch up by ang (rotation about local -y)
-        q_yaw = [math.cos(heading / 2), 0.0, 0.0, math.sin(heading / 2)]
-        q_pitch = [math.cos(-ang / 2), 0.0, math.sin(-ang / 2), 0.0]
-        q = (sapien.Pose(q=q_yaw) * sapien.Pose(q=q_pitch)).q
-        ux, uy = math.cos(heading), math.sin(heading)
-        mid = np.array([(lx + hx) / 2, (ly + hy) / 2, (zl + zh) / 2])
-        normal = np.array([-math.sin(ang) * ux, -math.sin(ang) * uy, math.cos(ang)])
-        centre = mid - normal * th / 2
-        b = self.scene.create_actor_builder()
-        half = [length / 2, width / 2, th / 2]
-        b.add_box_collision(sapien.Pose(), half)
-        b.add_box_visual(sapien.Pose(), half, material=sapien.render.RenderMaterial(base_color=[0.6, 0.45, 0.3, 1]))
-        b.initial_pose = sapien.Pose(centre.tolist(), q)
-        b.set_scene_idxs([i])
-        b.build_static(f"ramp_{i}_{k}")
+        self._column_depth = ColumnDepth(plans, self.image_size, Rover.camera_fov_deg, self.depth_far)
 
     def _build_spawn_tables(self, plans: list[FloorPlan]) -> None:
         """Per env: candidate points of every room (R_max, P, 2), room floors, valid mask and door hops."""
@@ -385,27 +275,6 @@ class RoomCoverageEnv(BaseEnv):
         self._room_hops = torch.from_numpy(hops).to(dev)
         self._floor_height = torch.tensor([p.floor_height for p in plans], dtype=torch.float32, device=dev)
         self._num_floors = torch.tensor([p.num_floors for p in plans], dtype=torch.long, device=dev)
-
-    def _alloc_buffers(self) -> None:
-        n, dev = self.num_envs, self.device
-        cap = self.TRAJECTORY_CAPACITY
-        if getattr(self, "_traj", None) is not None and self._traj.shape[0] == n:
-            return
-        self._max_traj_len = 0
-        self._env_arange = torch.arange(n, device=dev)
-        self._traj = torch.zeros(n, cap, 4, device=dev)
-        self._traj_len = torch.zeros(n, dtype=torch.long, device=dev)
-        self._start = torch.zeros(n, 3, device=dev)
-        self._goal = torch.zeros(n, 3, device=dev)
-        self._at_goal_steps = torch.zeros(n, dtype=torch.long, device=dev)
-        self._success_once = torch.zeros(n, dtype=torch.bool, device=dev)
-        self._last = dict(
-            traj=torch.zeros(n, cap, 4, device=dev), len=torch.zeros(n, dtype=torch.long, device=dev),
-            start=torch.zeros(n, 3, device=dev), goal=torch.zeros(n, 3, device=dev),
-            coverage=torch.zeros(n, device=dev), area=torch.zeros(n, device=dev),
-            success=torch.zeros(n, dtype=torch.bool, device=dev), version=torch.zeros(n, dtype=torch.long, device=dev),
-            valid=torch.zeros(n, dtype=torch.bool, device=dev),
-        )
 
     # ------------------------------------------------------------------ episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
@@ -468,20 +337,10 @@ class RoomCoverageEnv(BaseEnv):
         return torch.linalg.norm(pose[:, :2] - self._goal[:, :2], dim=1)
 
     def _detect_goal(self, pose: torch.Tensor) -> torch.Tensor:
-        """(N, 3) float32 egocentric goal detection: seen flag, bearing (rad, left positive) and distance (m)
-        from the camera; seen while the goal is on the robot's floor, inside the camera's horizontal FOV,
-        within ``max_range`` and no wall is nearer along the ray to it; zeros when not seen."""
-        c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
-        cx, cy = pose[:, 0] + _CAMERA_FORWARD * c, pose[:, 1] + _CAMERA_FORWARD * s
-        dx, dy = self._goal[:, 0] - cx, self._goal[:, 1] - cy
-        dist = torch.sqrt(dx * dx + dy * dy)
-        bearing = torch.atan2(-s * dx + c * dy, c * dx + s * dy)
-        wall = self._coverage.raycaster.horizontal(cx, cy, pose[:, 3].long(), (pose[:, 2] + bearing)[:, None])
-        wall = torch.as_tensor(wall, device=self.device).reshape(-1)
-        seen = ((pose[:, 3] == self._goal[:, 2]) & (bearing.abs() <= math.radians(Rover.camera_fov_deg) / 2)
-                & (dist <= self.max_range) & (wall >= dist))
-        out = torch.stack([torch.ones_like(dist), bearing, dist], 1)
-        return torch.where(seen[:, None], out, torch.zeros_like(out))
+        """(N, 3) float32 goal detection (seen, bearing, distance) on the env device, see :func:`detect_goal`."""
+        out = detect_goal(self._coverage.raycaster, pose.detach().cpu().numpy(), self._goal.detach().cpu().numpy(),
+                          Rover.camera_fov_deg, self.max_range, CAMERA_FORWARD)
+        return torch.from_numpy(out).to(self.device)
 
     def _pose_floor(self) -> torch.Tensor:
         """(N, 4) float32 on the env device: x, y, yaw, floor (the nearest floor to the body's height)."""
@@ -500,26 +359,6 @@ class RoomCoverageEnv(BaseEnv):
         self._scan = torch.as_tensor(scan, device=self.device) / self.max_range
         if self._egocentric:
             self._goal_obs = self._detect_goal(pose)
-
-    def _record_pose(self, pose: torch.Tensor, env_idx: torch.Tensor | None = None) -> None:
-        if env_idx is None:
-            self._traj[self._env_arange, self._traj_len.clamp(max=self._traj.shape[1] - 1)] = pose
-            self._traj_len += 1
-            return
-        row = self._traj_len[env_idx].clamp(max=self._traj.shape[1] - 1)
-        self._traj[env_idx, row] = pose[env_idx]
-        self._traj_len[env_idx] = self._traj_len[env_idx] + 1
-
-    def _grow_trajectories(self) -> None:
-        """Double the trajectory buffers (an episode outgrew them; the env does not know its time limit)."""
-
-        def grown(old: torch.Tensor) -> torch.Tensor:
-            new = torch.zeros(old.shape[0], 2 * old.shape[1], old.shape[2], device=old.device)
-            new[:, : old.shape[1]] = old
-            return new
-
-        self._traj = grown(self._traj)
-        self._last["traj"] = grown(self._last["traj"])
 
     def _after_step(self):
         """Per control step, after the physics (and, on GPU, after ManiSkill fetched the new state)."""
@@ -644,10 +483,10 @@ class RoomCoverageEnv(BaseEnv):
         """(N, S, S, 1) int16 z-depth in mm of the forward camera against the plan meshes (0 beyond
         ``depth_far``): by columns on single-floor plans without ramps, else one ray per pixel."""
         p = self.agent.base_pose()
-        x = p[:, 0] + _CAMERA_FORWARD * torch.cos(p[:, 3])
-        y = p[:, 1] + _CAMERA_FORWARD * torch.sin(p[:, 3])
-        if self._flat_plans:
-            d = self._column_depth(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3])
+        x = p[:, 0] + CAMERA_FORWARD * torch.cos(p[:, 3])
+        y = p[:, 1] + CAMERA_FORWARD * torch.sin(p[:, 3])
+        if self._column_depth.exact:
+            d = self._column_depth(self._coverage.raycaster, x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3])
         else:
             d = self._coverage.raycaster.depth_image(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3], width=self.image_size,
                                                      height=self.image_size, hfov_deg=Rover.camera_fov_deg,
@@ -656,30 +495,6 @@ class RoomCoverageEnv(BaseEnv):
         # more than the raycast itself on a loaded 2-core CPU), then one copy to the env device
         mm = np.rint(np.asarray(d, dtype=np.float32) * 1000.0).astype(np.int16)[..., None]
         return torch.from_numpy(mm).to(self.device)
-
-    def _column_depth(self, x, y, z, yaw) -> np.ndarray:
-        """The level camera's depth image from one horizontal ray per image column: (N, S, S) float32 m.
-
-        Exact for a single floor without ramps, where every wall is a full-height vertical box from the
-        floor (z = 0) to ``wall_height`` and the floor is flat: a column's pixels share the wall's
-        horizontal distance d, so a pixel of image-plane offsets (u right, v down) sees the wall at
-        z-depth d / sqrt(1 + u^2) if it hits between floor and wall top, the floor at z-depth h / v
-        (camera height h) if that comes first, else nothing (0). S rays per env instead of S^2.
-        """
-        s = self.image_size
-        u, ang, norm, v = self._column_tables
-        xs, ys = np.asarray(x, np.float64).reshape(-1), np.asarray(y, np.float64).reshape(-1)
-        h = np.asarray(z, np.float64).reshape(-1)[:, None, None]  # camera height above floor 0
-        angles = np.asarray(yaw, np.float64).reshape(-1, 1) + ang[None]
-        d = self._coverage.raycaster.horizontal(xs, ys, np.zeros(len(xs), np.int64), angles)  # (N, S) m
-        t_wall = (d / norm[None])[:, None, :]  # (N, 1, S) z-depth of the wall in each column
-        with np.errstate(divide="ignore", invalid="ignore"):
-            t_floor = np.where(v[None, :, None] > 0, h / v[None, :, None], np.inf)  # (N, S, 1)
-            wall_z = h - v[None, :, None] * t_wall  # (N, S, S) height of the hit on the wall
-        wall = np.where(wall_z <= self._wall_top[:, None, None], t_wall, 0.0)
-        depth = np.where(t_floor < t_wall, t_floor, wall)
-        depth = np.where(np.isfinite(depth) & (depth <= self.depth_far), depth, 0.0)
-        return depth.astype(np.float32).reshape(-1, s, s)
 
     def get_sensor_params(self) -> dict:
         """Camera parameters; outside the state modes the intrinsics only (the extrinsics are the
@@ -704,62 +519,6 @@ class RoomCoverageEnv(BaseEnv):
             data["depth"] = self._raycast_depth()
         return {"rover_camera": data}
 
-    # ------------------------------------------------------------------ records
-    def _save_records(self, env_idx) -> None:
-        """Copy the running episode of envs ``env_idx`` (None: all) that took a step into the records."""
-        if getattr(self, "_traj", None) is None:
-            return
-        idx = torch.arange(self.num_envs, device=self.device) if env_idx is None else torch.as_tensor(
-            env_idx, device=self.device).long()
-        keep = self._traj_len[idx] > 1
-        dev = self.device
-        cov = torch.from_numpy(self._coverage.fraction.astype(np.float32)).to(dev)
-        area = torch.from_numpy(self._coverage.revealed_area_m2.astype(np.float32)).to(dev)
-        last = self._last
-
-        def put(name, value):
-            k = keep.view(-1, *([1] * (value.dim() - 1)))
-            last[name][idx] = torch.where(k, value, last[name][idx])
-
-        put("traj", self._traj[idx])
-        put("len", self._traj_len[idx])
-        put("start", self._start[idx])
-        put("goal", self._goal[idx])
-        put("coverage", cov[idx])
-        put("area", area[idx])
-        put("success", self._success_once[idx])
-        put("version", torch.full_like(idx, self._plan_version))
-        put("valid", torch.ones_like(keep))
-
-    def last_episode_records(self) -> list[dict | None]:
-        """Per env (len N): the JSON-serialisable record of its last finished episode, or None.
-
-        Keys: task, plan (FloorPlan.to_dict), trajectory ([[x, y, yaw, floor], ...], one row per
-        control step, the start pose first), start / goal ([x, y, floor]), coverage,
-        revealed_area_m2, success (reached the goal at some step), fov_deg, max_range, cell_size.
-        A running episode is recorded when the env is next reset.
-        """
-        last = {k: v.cpu() for k, v in self._last.items()}  # converting for logging, not a hot path
-        task = task_id_of(type(self))  # the id ManiSkill's registry holds for this class
-        out: list[dict | None] = []
-        for i in range(self.num_envs):
-            if not bool(last["valid"][i]):
-                out.append(None)
-                continue
-            n = min(int(last["len"][i]), last["traj"].shape[1])
-            plan = self._plan_history[int(last["version"][i])][i]
-            traj = last["traj"][i, :n].tolist()
-            out.append({
-                "task": task, "plan": plan.to_dict(),
-                "trajectory": [[r[0], r[1], r[2], int(r[3])] for r in traj],
-                "start": [*last["start"][i, :2].tolist(), int(last["start"][i, 2])],
-                "goal": [*last["goal"][i, :2].tolist(), int(last["goal"][i, 2])],
-                "coverage": float(last["coverage"][i]), "revealed_area_m2": float(last["area"][i]),
-                "success": bool(last["success"][i]), "fov_deg": self.fov_deg, "max_range": self.max_range,
-                "cell_size": self.cell_size,
-            })
-        return out
-
     @property
     def plans(self) -> list[FloorPlan]:
         """The N floor plans of the current layout."""
@@ -774,22 +533,6 @@ class RoomCoverageEnv(BaseEnv):
     def goal(self) -> torch.Tensor:
         """(N, 3) float32 goal x, y, floor."""
         return self._goal
-
-
-class BatchedDiscreteActions(gym.ActionWrapper):
-    """Give every discrete action a batch axis: a scalar index becomes shape (1,).
-
-    ManiSkill's ``RecordEpisode`` (mani-skill 3.0.1) stores actions with a batch axis and fails on a
-    scalar ``Discrete`` action of a one-env ManiSkill env (what ``env.action_space.sample()`` gives).
-    Wrap the recorder: ``BatchedDiscreteActions(RecordEpisode(env, ...))``; batched actions
-    ((num_envs,) arrays or tensors) pass unchanged, so the wrapper is harmless elsewhere.
-    """
-
-    def action(self, action):
-        if isinstance(action, torch.Tensor):
-            return action.reshape(1) if action.dim() == 0 else action
-        a = np.asarray(action)
-        return a.reshape(1) if a.ndim == 0 else a
 
 
 @register_env("CVM-RoomCoverage-Easy-v1", max_episode_steps=3000)

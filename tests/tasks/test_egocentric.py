@@ -141,14 +141,14 @@ def test_column_depth_matches_the_full_mesh_raycast():
         try:
             u = env.unwrapped
             env.reset(seed=0)
-            assert u._flat_plans
+            assert u._column_depth.exact
             rng = np.random.default_rng(seed)
             pts = u._spawn_pts[0].reshape(-1, 2).numpy()
             off = total = sky = 0
             for _ in range(150):  # random poses near the rooms' spawn points, any heading
                 x, y = pts[rng.integers(len(pts))] + rng.normal(0.0, 0.3, 2)
                 pose = [torch.tensor([v], dtype=torch.float32) for v in (x, y, CAMERA_HEIGHT, rng.uniform(-3.14, 3.14))]
-                fast = u._column_depth(*pose)
+                fast = u._column_depth(u._coverage.raycaster, *pose)
                 ref = np.asarray(u._coverage.raycaster.depth_image(*pose, width=32, height=32, hfov_deg=90.0,
                                                                    max_range=u.depth_far))
                 off += int((np.abs(fast - ref) > 0.005).sum())
@@ -161,6 +161,6 @@ def test_column_depth_matches_the_full_mesh_raycast():
     env = gym.make("CVM-RoomCoverage-Hard-v1", num_envs=1, sim_backend="cpu", obs_mode="depth", layout_seed=3,
                    image_size=16)
     try:  # two floors and a ramp: one ray per pixel
-        assert not env.unwrapped._flat_plans
+        assert not env.unwrapped._column_depth.exact
     finally:
         env.close()

@@ -453,7 +453,7 @@ def test_record_episode_video_and_trajectory(tmp_path):
     import h5py
     from mani_skill.utils.wrappers.record import RecordEpisode
 
-    from cvm_bench.tasks.room_coverage import BatchedDiscreteActions
+    from cvm_bench.tasks.wrappers import BoxActionWrapper
 
     # the plan as its dict: RecordEpisode writes the env kwargs to JSON
     env = _make(floor_plan=ROOM.to_dict(), render_mode="rgb_array", max_episode_steps=6, image_size=32,
@@ -461,15 +461,15 @@ def test_record_episode_video_and_trajectory(tmp_path):
     env.reset(seed=0)
     # the sensors render in the state modes too (render_mode="sensors" uses this)
     assert env.unwrapped.render_sensors().shape == (1, 32, 64, 3)  # rgb and depth side by side
-    env = BatchedDiscreteActions(RecordEpisode(env, str(tmp_path), save_trajectory=True, save_video=True,
-                                               trajectory_name="traj", video_fps=10))
+    env = RecordEpisode(BoxActionWrapper(env), str(tmp_path), save_trajectory=True, save_video=True,
+                        trajectory_name="traj", video_fps=10)
     env.reset(seed=0)
     for _ in range(6):
-        env.step(env.action_space.sample())  # a scalar Discrete action
+        env.step(env.action_space.sample())  # the Discrete index as a 1-float Box
     env.close()
     assert list(tmp_path.glob("*.mp4"))
     with h5py.File(tmp_path / "traj.h5") as f:
-        assert f["traj_0"]["actions"].shape == (6,) and f["traj_0"]["rewards"].dtype == np.float32
+        assert f["traj_0"]["actions"].shape == (6, 1) and f["traj_0"]["rewards"].dtype == np.float32
 
 
 def test_bad_robot_and_bad_actions_named():

@@ -1,0 +1,120 @@
+"""Episode records of the room-coverage tasks: per-env trajectory buffers and the last finished episode.
+
+:class:`EpisodeRecords` is a mixin of :class:`cvm_bench.tasks.room_coverage.RoomCoverageEnv`: it keeps
+one (N, T, 4) trajectory buffer (x, y, yaw, floor per control step) on the env device, copies an
+env's running episode into ``_last`` when the env is reset, and turns those into JSON-ready records
+(the record contract is in docs/architecture.md). It reads the env's ``num_envs``, ``device``,
+``_coverage``, ``_start``/``_goal`` and plan history.
+"""
+
+from __future__ import annotations
+
+import numpy as np
+import torch
+
+from cvm_bench.tasks import task_id_of
+
+__all__ = ["EpisodeRecords"]
+
+
+class EpisodeRecords:
+    """Trajectory buffers and last-episode records (mixin; see the module docstring)."""
+
+    TRAJECTORY_CAPACITY = 3001
+    """Initial rows of the per-env trajectory buffers (the registered horizon + the start row); doubled as needed."""
+
+    def _alloc_buffers(self) -> None:
+        n, dev = self.num_envs, self.device
+        cap = self.TRAJECTORY_CAPACITY
+        if getattr(self, "_traj", None) is not None and self._traj.shape[0] == n:
+            return
+        self._max_traj_len = 0
+        self._env_arange = torch.arange(n, device=dev)
+        self._traj = torch.zeros(n, cap, 4, device=dev)
+        self._traj_len = torch.zeros(n, dtype=torch.long, device=dev)
+        self._start = torch.zeros(n, 3, device=dev)
+        self._goal = torch.zeros(n, 3, device=dev)
+        self._at_goal_steps = torch.zeros(n, dtype=torch.long, device=dev)
+        self._success_once = torch.zeros(n, dtype=torch.bool, device=dev)
+        self._last = dict(
+            traj=torch.zeros(n, cap, 4, device=dev), len=torch.zeros(n, dtype=torch.long, device=dev),
+            start=torch.zeros(n, 3, device=dev), goal=torch.zeros(n, 3, device=dev),
+            coverage=torch.zeros(n, device=dev), area=torch.zeros(n, device=dev),
+            success=torch.zeros(n, dtype=torch.bool, device=dev), version=torch.zeros(n, dtype=torch.long, device=dev),
+            valid=torch.zeros(n, dtype=torch.bool, device=dev),
+        )
+
+    def _record_pose(self, pose: torch.Tensor, env_idx: torch.Tensor | None = None) -> None:
+        if env_idx is None:
+            self._traj[self._env_arange, self._traj_len.clamp(max=self._traj.shape[1] - 1)] = pose
+            self._traj_len += 1
+            return
+        row = self._traj_len[env_idx].clamp(max=self._traj.shape[1] - 1)
+        self._traj[env_idx, row] = pose[env_idx]
+        self._traj_len[env_idx] = self._traj_len[env_idx] + 1
+
+    def _grow_trajectories(self) -> None:
+        """Double the trajectory buffers (an episode outgrew them; the env does not know its time limit)."""
+
+        def grown(old: torch.Tensor) -> torch.Tensor:
+            new = torch.zeros(old.shape[0], 2 * old.shape[1], old.shape[2], device=old.device)
+            new[:, : old.shape[1]] = old
+            return new
+
+        self._traj = grown(self._traj)
+        self._last["traj"] = grown(self._last["traj"])
+
+    def _save_records(self, env_idx) -> None:
+        """Copy the running episode of envs ``env_idx`` (None: all) that took a step into the records."""
+        if getattr(self, "_traj", None) is None:
+            return
+        idx = torch.arange(self.num_envs, device=self.device) if env_idx is None else torch.as_tensor(
+            env_idx, device=self.device).long()
+        keep = self._traj_len[idx] > 1
+        dev = self.device
+        cov = torch.from_numpy(self._coverage.fraction.astype(np.float32)).to(dev)
+        area = torch.from_numpy(self._coverage.revealed_area_m2.astype(np.float32)).to(dev)
+        last = self._last
+
+        def put(name, value):
+            k = keep.view(-1, *([1] * (value.dim() - 1)))
+            last[name][idx] = torch.where(k, value, last[name][idx])
+
+        put("traj", self._traj[idx])
+        put("len", self._traj_len[idx])
+        put("start", self._start[idx])
+        put("goal", self._goal[idx])
+        put("coverage", cov[idx])
+        put("area", area[idx])
+        put("success", self._success_once[idx])
+        put("version", torch.full_like(idx, self._plan_version))
+        put("valid", torch.ones_like(keep))
+
+    def last_episode_records(self) -> list[dict | None]:
+        """Per env (len N): the JSON-serialisable record of its last finished episode, or None.
+
+        Keys: task, plan (FloorPlan.to_dict), trajectory ([[x, y, yaw, floor], ...], one row per
+        control step, the start pose first), start / goal ([x, y, floor]), coverage,
+        revealed_area_m2, success (reached the goal at some step), fov_deg, max_range, cell_size.
+        A running episode is recorded when the env is next reset.
+        """
+        last = {k: v.cpu() for k, v in self._last.items()}  # converting for logging, not a hot path
+        task = task_id_of(type(self))  # the id ManiSkill's registry holds for this class
+        out: list[dict | None] = []
+        for i in range(self.num_envs):
+            if not bool(last["valid"][i]):
+                out.append(None)
+                continue
+            n = min(int(last["len"][i]), last["traj"].shape[1])
+            plan = self._plan_history[int(last["version"][i])][i]
+            traj = last["traj"][i, :n].tolist()
+            out.append({
+                "task": task, "plan": plan.to_dict(),
+                "trajectory": [[r[0], r[1], r[2], int(r[3])] for r in traj],
+                "start": [*last["start"][i, :2].tolist(), int(last["start"][i, 2])],
+                "goal": [*last["goal"][i, :2].tolist(), int(last["goal"][i, 2])],
+                "coverage": float(last["coverage"][i]), "revealed_area_m2": float(last["area"][i]),
+                "success": bool(last["success"][i]), "fov_deg": self.fov_deg, "max_range": self.max_range,
+                "cell_size": self.cell_size,
+            })
+        return out

@@ -1,0 +1,85 @@
+"""What the rover's own sensors give in the egocentric obs modes: depth images by columns, goal detection.
+
+Both work on host numpy arrays next to the plan raycaster (:class:`cvm_bench.coverage.PlanRaycaster`,
+open3d); :class:`cvm_bench.tasks.room_coverage.RoomCoverageEnv` calls them once per control step.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+
+from cvm_bench.coverage.floorplan import FloorPlan
+
+__all__ = ["CAMERA_FORWARD", "ColumnDepth", "detect_goal", "full_height_walls"]
+
+CAMERA_FORWARD = 0.17
+"""The forward camera's offset ahead of the body centre (m; camera_link in rover.urdf)."""
+
+
+def full_height_walls(plan: FloorPlan) -> bool:
+    """Every wall box stands on floor 0 (z = 0) and reaches the plan's wall height."""
+    boxes = np.asarray(plan.wall_boxes(), dtype=np.float64).reshape(-1, 6)
+    return bool(np.allclose(boxes[:, 2], 0.0) and np.allclose(boxes[:, 5], plan.wall_height))
+
+
+class ColumnDepth:
+    """The level forward camera's depth image from one horizontal ray per image column.
+
+    Exact (``exact``) when every plan has one floor, no ramps and full-height walls: every wall is
+    then a vertical box from the floor (z = 0) to ``wall_height`` and the floor is flat, so a column's
+    pixels share the wall's horizontal distance d, and a pixel of image-plane offsets (u right,
+    v down) sees the wall at z-depth d / sqrt(1 + u^2) if it hits between floor and wall top, the
+    floor at z-depth h / v (camera height h) if that comes first, else nothing (0). S rays per env
+    instead of S^2; tests hold it against the per-pixel mesh raycast.
+    """
+
+    def __init__(self, plans: list[FloorPlan], image_size: int, hfov_deg: float, depth_far: float):
+        self.exact = all(p.num_floors == 1 and not p.ramps and full_height_walls(p) for p in plans)
+        self.size, self.depth_far = int(image_size), float(depth_far)
+        f = (self.size / 2) / math.tan(math.radians(hfov_deg) / 2)
+        self._u = (np.arange(self.size) + 0.5 - self.size / 2) / f  # offsets: right (columns), down (rows)
+        self._angle = -np.arctan(self._u)  # each column's ray relative to the heading (left positive)
+        self._norm = np.sqrt(1.0 + self._u * self._u)
+        self._wall_top = np.array([p.wall_height for p in plans], dtype=np.float64)
+
+    def __call__(self, raycaster, x, y, z, yaw) -> np.ndarray:
+        """x, y, z, yaw: (N,) camera positions (m, z above floor 0) and headings (rad), host arrays or
+        CPU tensors -> (N, S, S) float32 z-depth in m, 0 beyond ``depth_far`` or where nothing is hit."""
+        xs, ys = np.asarray(x, np.float64).reshape(-1), np.asarray(y, np.float64).reshape(-1)
+        h = np.asarray(z, np.float64).reshape(-1)[:, None, None]
+        v = self._u[None, :, None]  # (1, S, 1) rows
+        angles = np.asarray(yaw, np.float64).reshape(-1, 1) + self._angle[None]
+        d = raycaster.horizontal(xs, ys, np.zeros(len(xs), np.int64), angles)  # (N, S) m, inf: no wall
+        t_wall = (d / self._norm[None])[:, None, :]  # (N, 1, S) the wall's z-depth per column
+        with np.errstate(divide="ignore", invalid="ignore"):
+            t_floor = np.where(v > 0, h / v, np.inf)  # (N, S, 1)
+            wall_z = h - v * t_wall  # (N, S, S) height of the hit on the wall
+        wall = np.where(wall_z <= self._wall_top[:, None, None], t_wall, 0.0)
+        depth = np.where(t_floor < t_wall, t_floor, wall)
+        depth = np.where(np.isfinite(depth) & (depth <= self.depth_far), depth, 0.0)
+        return depth.astype(np.float32).reshape(-1, self.size, self.size)
+
+
+def detect_goal(raycaster, pose: np.ndarray, goal: np.ndarray, fov_deg: float, max_range: float,
+                camera_forward: float = CAMERA_FORWARD) -> np.ndarray:
+    """Egocentric goal detection from the camera, ``camera_forward`` m ahead of the body centre.
+
+    pose: (N, 4) x, y, yaw, floor of the body; goal: (N, 3) x, y, floor -> (N, 3) float32 seen flag,
+    bearing (rad, left positive) and distance (m) from the camera. Seen while the goal is on the
+    robot's floor, inside the camera's horizontal FOV, within ``max_range`` and no wall is nearer
+    along the horizontal ray to it; all zeros when not seen.
+    """
+    p, g = np.asarray(pose, np.float64), np.asarray(goal, np.float64)
+    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
+    cx, cy = p[:, 0] + camera_forward * c, p[:, 1] + camera_forward * s
+    dx, dy = g[:, 0] - cx, g[:, 1] - cy
+    dist = np.hypot(dx, dy)
+    bearing = np.arctan2(-s * dx + c * dy, c * dx + s * dy)
+    floor = p[:, 3].astype(np.int64)
+    wall = raycaster.horizontal(cx, cy, floor, (p[:, 2] + bearing)[:, None])[:, 0]
+    seen = ((floor == g[:, 2].astype(np.int64)) & (np.abs(bearing) <= math.radians(fov_deg) / 2)
+            & (dist <= max_range) & (wall >= dist))
+    out = np.stack([np.ones_like(dist), bearing, dist], 1)
+    return np.where(seen[:, None], out, 0.0).astype(np.float32)
