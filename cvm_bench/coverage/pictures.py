@@ -18,7 +18,7 @@ from cvm_bench.coverage import render
 from cvm_bench.coverage.fog import CoverageMap, record_trajectory
 from cvm_bench.io import atomic_write_bytes
 
-__all__ = ["coverage_image", "episode_frames", "episode_gif", "episode_image"]
+__all__ = ["coverage_image", "episode_frames", "episode_gif", "episode_image", "episode_picture", "episode_title"]
 
 
 def coverage_image(cov: CoverageMap, trajectory=None, start=None, goal=None, robot=None,
@@ -61,3 +61,26 @@ def episode_gif(record: dict, path: str | Path, num_frames: int = 60, fps: float
     path = Path(path)
     atomic_write_bytes(path, render.gif_bytes(episode_frames(record, num_frames, scale), fps))
     return path
+
+
+def episode_title(record: dict) -> str:
+    """"task · method · episode k · coverage c%" of a record (parts it lacks are left out)."""
+    parts = [str(record.get("task", "room coverage"))]
+    if record.get("method") is not None:
+        parts.append(str(record["method"]))
+    if record.get("episode") is not None:
+        parts.append(f"episode {record['episode']}")
+    cov = record.get("coverage")
+    if isinstance(cov, (int, float)) and not isinstance(cov, bool):
+        parts.append(f"coverage {100 * cov:.1f}%")
+    return "  ·  ".join(parts)
+
+
+def episode_picture(record: dict, title: str | None = None, size: int = 800) -> np.ndarray:
+    """uint8 (H, W, 3) RGB picture of an episode's final map to read: :func:`episode_image`'s map with a
+    title (default :func:`episode_title`), a legend and a metre scale bar (:func:`render.map_picture`)."""
+    cov = CoverageMap.from_record(record)
+    traj = record_trajectory(record)
+    return render.map_picture(cov.classes, cov.revealed, cov.origin, cov.cell_size, traj, record.get("start"),
+                              record.get("goal"), _robot(traj, len(traj)),
+                              episode_title(record) if title is None else title, size)

@@ -20,8 +20,8 @@ import numpy as np
 from cvm_bench.coverage.floorplan import CellClass
 from cvm_bench.io import atomic_write_bytes
 
-__all__ = ["COLORS", "Display", "compose", "display_classes", "draw_overlay", "gif_bytes", "map_image", "png_bytes",
-           "save_png"]
+__all__ = ["COLORS", "Display", "compose", "display_classes", "draw_overlay", "gif_bytes", "map_image", "map_picture",
+           "png_bytes", "save_png"]
 
 
 class Display(IntEnum):
@@ -179,3 +179,79 @@ def save_png(image: np.ndarray, path: str | Path) -> Path:
     path = Path(path)
     atomic_write_bytes(path, data)
     return path
+
+
+# ---------------------------------------------------------------------- the annotated picture
+_LEGEND = (("start", Display.START, "disc"), ("goal", Display.GOAL, "disc"), ("path", Display.PATH, "line"),
+           ("robot at the end", Display.ROBOT, "disc"), ("revealed floor", Display.FLOOR_SEEN, "box"),
+           ("unseen floor", Display.FLOOR_UNSEEN, "box"), ("wall", Display.WALL, "box"),
+           ("stairwell", Display.RAMP_SEEN, "box"))
+_NICE_M = (0.5, 1.0, 2.0, 5.0, 10.0, 20.0, 50.0)
+
+
+def _font(size: int):
+    from PIL import ImageFont
+
+    try:
+        return ImageFont.load_default(size=size)  # Pillow's bundled scalable font
+    except TypeError:  # pragma: no cover  (Pillow < 10.1: a fixed bitmap font)
+        return ImageFont.load_default()
+
+
+def map_picture(classes: np.ndarray, revealed: np.ndarray, origin, cell_size: float, trajectory=None, start=None,
+                goal=None, robot=None, title: str = "", size: int = 800) -> np.ndarray:
+    """The map as a picture to read: uint8 (H, W, 3) RGB with a title bar, every floor labelled
+    (side by side, +y up), a legend (start, goal, path, robot, revealed / unseen floor, wall,
+    stairwell when the plan has one) and a metre scale bar. The map's long side is about
+    ``size`` pixels. Arguments as :func:`map_image`.
+    """
+    from PIL import Image, ImageDraw
+
+    classes = np.asarray(classes)
+    f, h, w = classes.shape
+    board_w = f * w + (f - 1) * _GAP_CELLS
+    scale = max(1, int(round(size / max(h, board_w))))
+    disp = display_classes(classes, revealed)
+    draw_overlay(disp, origin, cell_size, trajectory, start, goal, robot, marker_m=max(0.25, 5 * cell_size))
+    board = compose(disp, scale)
+    pad, title_h, label_h, legend_h = 16, 46, (26 if f > 1 else 0), 64
+    width = max(board.shape[1] + 2 * pad, 720)
+    height = title_h + label_h + board.shape[0] + legend_h
+    canvas = Image.new("RGB", (width, height), (255, 255, 255))
+    x0, y0 = (width - board.shape[1]) // 2, title_h + label_h
+    canvas.paste(Image.fromarray(board), (x0, y0))
+    d = ImageDraw.Draw(canvas)
+    ink = (20, 20, 20)
+    d.text((pad, 12), title, fill=ink, font=_font(20))
+    d.line([(0, title_h - 4), (width, title_h - 4)], fill=(200, 200, 200), width=1)
+    if f > 1:
+        for k in range(f):
+            d.text((x0 + (k * (w + _GAP_CELLS)) * scale + 4, title_h + 2), f"floor {k}", fill=ink, font=_font(16))
+    # legend: swatches in one row (two if it does not fit), then the scale bar on the right
+    font = _font(15)
+    has_ramp = bool((classes == CellClass.RAMP).any())
+    items = [it for it in _LEGEND if it[0] != "stairwell" or has_ramp]
+    bar_m = next((m for m in _NICE_M if m / cell_size * scale >= 0.12 * board.shape[1]), _NICE_M[-1])
+    bar_px = int(round(bar_m / cell_size * scale))
+    x, y = pad, y0 + board.shape[0] + 12
+    right = width - pad - bar_px - 60
+    for name, cls, kind in items:
+        tw = int(d.textlength(name, font=font))
+        if x + 22 + tw > right and x > pad:
+            x, y = pad, y + 24
+        c = tuple(int(v) for v in COLORS[cls])
+        if kind == "disc":
+            d.ellipse([x, y + 2, x + 14, y + 16], fill=c, outline=ink)
+        elif kind == "line":
+            d.line([(x, y + 9), (x + 16, y + 9)], fill=c, width=4)
+        else:
+            d.rectangle([x, y + 2, x + 14, y + 16], fill=c, outline=(120, 120, 120))
+        d.text((x + 20, y + 1), name, fill=ink, font=font)
+        x += 20 + tw + 18
+    bx, by = width - pad - bar_px, y0 + board.shape[0] + 22
+    d.rectangle([bx, by, bx + bar_px, by + 5], fill=ink)
+    for tx in (bx, bx + bar_px):
+        d.line([(tx, by - 5), (tx, by + 10)], fill=ink, width=2)
+    label = f"{bar_m:g} m"
+    d.text((bx + bar_px / 2 - d.textlength(label, font=font) / 2, by + 12), label, fill=ink, font=font)
+    return np.asarray(canvas, dtype=np.uint8)

@@ -1,9 +1,10 @@
 """Coverage maps of evaluation episodes: a run's ``eval/episode_XXX.json`` -> PNG / GIF.
 
-The records are the room-coverage env's episode records (see the contracts:
-plan, trajectory, start, goal, coverage, ...); drawing is
-``cvm_bench.coverage.pictures.episode_image`` / ``episode_gif``, which replay the
-reveal along the trajectory and draw every floor side by side.
+The records are the room-coverage env's episode records (plan, trajectory, start, goal,
+coverage, ...). The PNG (``cvm-bench coverage-map`` and the report's maps alike) is
+``cvm_bench.coverage.pictures.episode_picture``: the reveal replayed along the trajectory,
+every floor side by side, titled with the task, method, episode and coverage, with a legend
+and a metre scale bar, about 800 px wide. The GIF is ``episode_gif``.
 """
 
 from __future__ import annotations
@@ -49,17 +50,32 @@ def load_episode(run_dir: str | Path, episode: int | None = None) -> tuple[Path,
     missing = [k for k in RECORD_KEYS if not isinstance(record, dict) or k not in record]
     if missing:
         raise ValueError(f"{path}: not an episode record (missing {', '.join(missing)})")
+    # what the picture's title names, when the record itself does not say
+    record.setdefault("episode", int(path.stem.split("_")[1]))
+    if "method" not in record:
+        method = _run_method(run_dir)
+        if method is not None:
+            record["method"] = method
     return path, record
 
 
+def _run_method(run_dir: Path) -> str | None:
+    """The run's method from its config.json (None if unreadable)."""
+    try:
+        method = json.loads((run_dir / "config.json").read_text()).get("method")
+    except (OSError, ValueError, AttributeError):
+        return None
+    return method if isinstance(method, str) else None
+
+
 def write_map(record: dict[str, Any], out: str | Path) -> Path:
-    """Draw ``record``'s coverage map (uint8 RGB from ``episode_image``) to the PNG ``out`` (atomically)."""
-    from cvm_bench.coverage.pictures import episode_image
+    """Draw ``record``'s coverage map (``episode_picture``: title, legend, scale bar) to the PNG ``out``."""
+    from cvm_bench.coverage.pictures import episode_picture
     from cvm_bench.coverage.render import save_png
 
     out = Path(out)
     out.parent.mkdir(parents=True, exist_ok=True)
-    return save_png(episode_image(record), out)
+    return save_png(episode_picture(record), out)
 
 
 def write_gif(record: dict[str, Any], out: str | Path) -> Path:

@@ -98,3 +98,35 @@ def test_from_record_rebuilds_the_map_of_the_replayed_trajectory():
     assert np.array_equal(b.env_map(1).revealed, full.revealed) and b.fraction[1] == pytest.approx(full.fraction)
     with pytest.raises(ValueError, match="non-finite"):
         CoverageMap.from_record({**rec, "trajectory": [[float("nan"), 0.0, 0.0, 0]]})
+
+
+def test_episode_picture_has_title_legend_scale_bar_and_a_readable_size(tmp_path):
+    from cvm_bench.coverage.pictures import episode_picture, episode_title
+    from cvm_bench.suites import maps
+
+    plan = FloorPlan.generate("1F6R-easy", 1)
+    rec = {**record_for(plan), "task": "CVM-RoomCoverage-Easy-v1", "coverage": 0.4567}
+    run = tmp_path / "run"
+    (run / "eval").mkdir(parents=True)
+    (run / "eval" / "episode_003.json").write_text(json.dumps(rec))
+    (run / "config.json").write_text(json.dumps({"method": "cvm", "task": rec["task"]}))
+    _, loaded = maps.load_episode(run, 3)
+    assert loaded["method"] == "cvm" and loaded["episode"] == 3
+    assert episode_title(loaded) == "CVM-RoomCoverage-Easy-v1  ·  cvm  ·  episode 3  ·  coverage 45.7%"
+    img = episode_picture(loaded)
+    assert img.dtype == np.uint8 and 700 <= max(img.shape[:2]) <= 1100  # about 800 px
+    plain = episode_image(loaded, scale=1)
+    top, bottom = img[:40], img[-60:]
+    assert (top.sum(-1) < 200).sum() > 200  # dark title text above the map
+    for cls in (Display.START, Display.GOAL, Display.PATH, Display.FLOOR_SEEN, Display.FLOOR_UNSEEN):
+        assert colour_count(bottom, cls) > 20, cls  # a legend swatch of each
+    assert colour_count(img, Display.FLOOR_SEEN) > 0.9 * colour_count(plain, Display.FLOOR_SEEN) * 4  # map >= 2x
+    dark = np.all(bottom < 40, axis=-1)
+    def longest_run(row):
+        edges = np.flatnonzero(np.diff(np.r_[0, row, 0].astype(int)))  # starts and ends of the dark runs
+        return int((edges[1::2] - edges[::2]).max())
+
+    run_len = max(longest_run(row) for row in dark if row.any())
+    assert run_len >= 0.1 * img.shape[1]  # the scale bar: a long dark horizontal run
+    out = maps.write_map(loaded, tmp_path / "map.png")
+    assert np.array_equal(iio.imread(out), img)
