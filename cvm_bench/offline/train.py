@@ -87,6 +87,21 @@ def _check_matches(cfg: TrainConfig, dataset_dir: Path) -> None:
                          f"evaluation must use the dataset's env")
 
 
+def action_bounds(data: offline_data.OfflineData, margin: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
+    """(A,) low, high of the tanh policy: the dataset's action range widened by ``margin`` of itself
+    on each side (at least 1e-3 of the Box), inside the env's Box.
+
+    Why not the Box itself: absolute joint targets span a small part of the joint range, and a
+    squashing over the whole range makes a small normalised error a large one in radians.
+    """
+    space = data.card["action_space"]
+    box_low = torch.tensor(space["low"], dtype=torch.float32, device=data.actions.device)
+    box_high = torch.tensor(space["high"], dtype=torch.float32, device=data.actions.device)
+    amin, amax = data.actions.min(0).values, data.actions.max(0).values
+    pad = torch.maximum(margin * (amax - amin), 1e-3 * (box_high - box_low))
+    return torch.maximum(box_low, amin - pad), torch.minimum(box_high, amax + pad)
+
+
 class _Policy:
     """The learner's actor with the ``act(obs, z, deterministic, generator) -> (action, None, None)``
     signature the Evaluator calls (z is ignored: the offline policy is not latent-conditioned)."""
@@ -95,7 +110,12 @@ class _Policy:
         self.learner = learner
 
     def act(self, obs, z=None, deterministic: bool = True, generator: torch.Generator | None = None):
-        return self.learner.act(obs, deterministic=deterministic, generator=generator), None, None
+        dev = next(iter(obs.values())).device
+        own = self.learner.log_alpha.device
+        if dev != own:  # e.g. a GPU-sim eval env and a CPU learner
+            obs = {k: v.to(own) for k, v in obs.items()}
+            generator = None
+        return self.learner.act(obs, deterministic=deterministic, generator=generator).to(dev), None, None
 
 
 class OfflineTrainer:
@@ -120,8 +140,7 @@ class OfflineTrainer:
         random.seed(cfg.seed)
         low = high = None
         if not self.data.discrete:
-            space = self.data.card["action_space"]
-            low, high = space["low"], space["high"]
+            low, high = action_bounds(self.data)
         state = self.data.frames.get("state")
         mean = state.float().mean(0) if state is not None else None
         std = state.float().std(0) if state is not None else None

@@ -119,10 +119,11 @@ def _rank(rows: list[Row], n_cols: int) -> list[Row]:
     return rows
 
 
-def _suite_title(suite: str, reward_free: bool) -> str:
+def _suite_title(suite: str, reward_free: bool, groups: list[Group] = ()) -> str:
     where = "" if suite == ADHOC_SUITE else f"suite {suite!r}"
     regime = "reward-free" if reward_free else ""
-    parts = [p for p in (where, regime) if p]
+    offline = "offline regime (SAC+BC on demonstrations)" if any(g.regime == "offline" for g in groups) else ""
+    parts = [p for p in (where, offline, regime) if p]
     return f" ({', '.join(parts)})" if parts else ""
 
 
@@ -142,11 +143,12 @@ def success_table(groups: list[Group], suite: str, reward_free: bool) -> Table:
     _bold_best(rows, len(tasks) + 1)
     which = "Table 3" if suite == "ablations" else "Table 2"
     budget = sorted({g.runs[0].config.get("total_steps") for g in groups})
+    unit = "gradient updates" if any(g.regime == "offline" for g in groups) else "env steps"
     return Table(
         key=f"success-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
-        title=f"Success rate{_suite_title(suite, reward_free)}",
+        title=f"Success rate{_suite_title(suite, reward_free, groups)}",
         caption=(f"{which}-style: final-evaluation success rate (success once per episode), mean ± std over "
-                 f"seeds; {', '.join(f'{b:,}' for b in budget)} env steps per run. Methods ranked by their "
+                 f"seeds; {', '.join(f'{b:,}' for b in budget)} {unit} per run. Methods ranked by their "
                  f"average over tasks (last column); the best entry of each column is bold."),
         columns=[short_task(t) for t in tasks] + ["Average"],
         rows=rows,
@@ -178,7 +180,7 @@ def coverage_table(groups: list[Group], suite: str, reward_free: bool) -> Table 
     _bold_best(rows, len(tasks) + 1)
     return Table(
         key=f"coverage-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
-        title=f"Exploration coverage{_suite_title(suite, reward_free)}",
+        title=f"Exploration coverage{_suite_title(suite, reward_free, groups)}",
         caption=("Fig. 6/9-style: map revealed (%) in the final evaluation, mean ± standard error over seeds; "
                  "the last column averages the tiers per seed (only seeds that ran every tier)."),
         columns=[short_task(t) for t in tasks] + ["Mean over tiers"],
@@ -237,7 +239,7 @@ def throughput_table_from_runs(groups: list[Group], suite: str, reward_free: boo
     rows.sort(key=lambda r: (r.method != base.label, -(r.cells[0].stat.mean if r.cells[0].stat else 0)))
     return Table(
         key=f"throughput-runs-{suite}-{task}".replace("(", "").replace(")", ""),
-        title=f"Throughput on {short_task(task)}{_suite_title(suite, reward_free)}",
+        title=f"Throughput on {short_task(task)}{_suite_title(suite, reward_free, groups)}",
         caption=("Table 4-style from the training runs: env steps/s, mean ± std over seeds; overhead vs the "
                  "`ppo` (plain PPO) runs. Runs that shared a machine unevenly distort the wall-clock figures"
                  + ("; the CPU columns (env steps per CPU second of each run's process tree, evaluation "

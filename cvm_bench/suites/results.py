@@ -38,7 +38,7 @@ BOOKKEEPING_FIELDS = frozenset({
     "vector",
 })
 # Fields every method of one task column must share: the budget and the task configuration.
-TASK_FIELDS = ("total_steps", "env_kwargs", "eval_env_kwargs", "num_envs", "eval_episodes", "reward_free")
+TASK_FIELDS = ("total_steps", "env_kwargs", "eval_env_kwargs", "num_envs", "eval_episodes", "reward_free", "regime")
 ADHOC_SUITE = "(runs)"
 
 
@@ -142,6 +142,11 @@ class RunRecord:
     @property
     def reward_free(self) -> bool:
         return bool(self.config.get("reward_free", False))
+
+    @property
+    def regime(self) -> str:
+        """``online`` (PPO) or ``offline`` (SAC+BC on a dataset); runs older than the field are online."""
+        return str(self.config.get("regime") or "online")
 
     @property
     def finished(self) -> bool:
@@ -330,6 +335,10 @@ class Group:
     label: str
     runs: list[RunRecord]
 
+    @property
+    def regime(self) -> str:
+        return self.runs[0].regime
+
     def stat(self, key: str, scale: float = 1.0) -> Stat | None:
         vals = [r.final.get(key) for r in self.runs]
         s = stat(v for v in vals if isinstance(v, (int, float)))
@@ -354,4 +363,11 @@ def pool(records: Iterable[RunRecord]) -> list[Group]:
         by_column.setdefault((g.suite, g.reward_free, g.task), []).append(g.runs[0])
     for runs in by_column.values():
         check_comparable(runs)
+    by_table: dict[tuple, set[str]] = {}
+    for g in groups:  # one table = one regime: online and offline numbers are never ranked together
+        by_table.setdefault((g.suite, g.reward_free), set()).add(g.regime)
+    for (suite, _), regimes in by_table.items():
+        if len(regimes) > 1:
+            raise PoolingError(f"refusing to pool online and offline runs in one table (suite {suite!r}); "
+                               f"keep each regime in its own suite or results folder")
     return groups

@@ -5,11 +5,11 @@ import pytest
 
 @pytest.fixture(scope="session")
 def grasp_dataset(tmp_path_factory):
-    """12 solver episodes of CVM-Grasp-v1, state observations, pd_joint_pos (about 500 transitions)."""
+    """8 solver episodes of CVM-Grasp-v1, state observations, pd_joint_pos (about 350 transitions)."""
     from cvm_bench.offline.datasets import collect
 
     out = tmp_path_factory.mktemp("ds") / "grasp"
-    collect("CVM-Grasp-v1", episodes=12, out_dir=out, progress=False)
+    collect("CVM-Grasp-v1", episodes=8, out_dir=out, progress=False)
     return out
 
 

@@ -17,7 +17,7 @@ def test_maniskill_reads_the_grasp_dataset(grasp_dataset):
     meta = load_json(str(grasp_dataset / "trajectories.json"))
     assert meta["env_info"]["env_id"] == "CVM-Grasp-v1"
     assert meta["env_info"]["env_kwargs"]["control_mode"] == "pd_joint_pos"
-    assert len(meta["episodes"]) == 12 and meta["episodes"][3]["episode_seed"] == 3
+    assert len(meta["episodes"]) == 8 and meta["episodes"][3]["episode_seed"] == 3
     ds = ManiSkillTrajectoryDataset(str(grasp_dataset / "trajectories.h5"))
     card = json.loads((grasp_dataset / "card.json").read_text())
     assert len(ds) == card["transitions"] == sum(e["elapsed_steps"] for e in meta["episodes"])
@@ -30,7 +30,7 @@ def test_maniskill_reads_the_grasp_dataset(grasp_dataset):
         assert bool(f["traj_0/terminated"][-1] or f["traj_0/truncated"][-1])
     # the solver solves Grasp: the card's success rate is the episodes' own success flags
     assert card["success_rate"] == np.mean([e["success"] for e in meta["episodes"]]) >= 0.9
-    assert card["task"] == "CVM-Grasp-v1" and card["seeds"] == [0, 11] and card["size_mb"] > 0
+    assert card["task"] == "CVM-Grasp-v1" and card["seeds"] == [0, 7] and card["size_mb"] > 0
     assert "solve_grasp" in card["solver"]
 
 

@@ -1,0 +1,48 @@
+"""The intrinsic bonus over a dataset: every paper method, right shapes, finite, per-trajectory."""
+
+import pytest
+import torch
+
+from cvm_bench.agents.config import TrainConfig
+from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+
+PAPER_METHODS = ["rnd", "rle", "ride", "eme", "e3b", "metra", "hilp", "cvm"]
+
+
+def _trainer(dataset, method, **offline):
+    cfg = TrainConfig.from_dict({"regime": "offline", "dataset": str(dataset), "method": method, "total_steps": 2,
+                                 "num_steps": 1, "offline_kwargs": {"bonus_updates": 3, **offline},
+                                 **offline_defaults(dataset)})
+    return OfflineTrainer(cfg)
+
+
+@pytest.mark.parametrize("method", PAPER_METHODS)
+def test_bonus_shape_and_finite_on_both_domains(grasp_dataset, nav_dataset, method):
+    for ds in (grasp_dataset, nav_dataset):
+        tr = _trainer(ds, method)
+        b = tr.bonus = tr.compute_bonus()
+        assert b.shape == (tr.data.num_transitions,) and b.dtype == torch.float32
+        assert bool(torch.isfinite(b).all()), f"{method} on {ds.name}: non-finite bonus"
+        assert float(b.abs().sum()) > 0, f"{method} on {ds.name}: the bonus is identically 0"
+        r = tr.rewards()
+        assert r.shape == b.shape and bool(torch.isfinite(r).all())
+
+
+def test_cvm_sigma_runs_along_each_trajectory(grasp_dataset):
+    """Trajectory j's CVM bonus does not depend on the other trajectories (fresh Sigma per trajectory),
+    and its first step is scored against Sigma_0 = ridge * I."""
+    tr = _trainer(grasp_dataset, "cvm")
+    b = tr.compute_bonus()
+    d = tr.data
+    batch, mask = d.padded(torch.tensor([2]))
+    alone = tr.intrinsic.score_trajectories(batch)[:, 0][mask[:, 0]]
+    s, n = int(d.starts[2]), int(d.lengths[2])
+    torch.testing.assert_close(b[s:s + n], alone.float())
+    assert not torch.allclose(b[s:s + n], b[int(d.starts[3]):int(d.starts[3]) + n])
+
+
+def test_plain_method_has_no_bonus(grasp_dataset):
+    tr = _trainer(grasp_dataset, "ppo")
+    tr.bonus = tr.compute_bonus()
+    assert float(tr.bonus.abs().sum()) == 0
+    torch.testing.assert_close(tr.rewards(), tr.data.rewards)

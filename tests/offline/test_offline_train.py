@@ -1,0 +1,64 @@
+"""`cvm-bench train --regime offline` end to end: run directory, metrics schema, exact --resume."""
+
+import json
+import os
+import subprocess
+import sys
+
+TIMING = {"time_s", "charts/SPS", "sps", "wall_time_s", "offline/bonus_fit_s"}
+ENV = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}
+
+
+def _train(dataset, out, *extra):
+    cmd = [sys.executable, "-m", "cvm_bench", "train", "--task", "CVM-Grasp-v1", "--method", "cvm",
+           "--regime", "offline", "--dataset", str(dataset), "--steps", "40", "--seed", "3", "--out", str(out),
+           "--eval-episodes", "1", "--checkpoint-every", "1", "--no-progress",
+           "--set", "num_steps=10", "--set", "eval_every=2", "--set", "keep_checkpoints=10",
+           "--set", 'offline_kwargs={"bonus_updates": 2, "hidden": [32, 32], "batch_size": 32}', *extra]
+    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=600)
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    return proc
+
+
+def _rows(run):
+    return [{k: v for k, v in json.loads(line).items() if k not in TIMING}
+            for line in (run / "metrics.jsonl").read_text().splitlines()]
+
+
+def test_offline_run_directory_and_exact_resume(grasp_dataset, tmp_path):
+    ref = tmp_path / "ref"
+    _train(grasp_dataset, ref)
+    config = json.loads((ref / "config.json").read_text())
+    assert config["regime"] == "offline" and config["dataset"] == str(grasp_dataset)
+    assert config["env_kwargs"]["control_mode"] == "pd_joint_pos"  # taken from the dataset
+    rows = _rows(ref)
+    assert [r["iteration"] for r in rows] == [1, 2, 3, 4] and rows[-1]["env_steps"] == 40  # gradient updates
+    for k in ("offline/critic_loss", "offline/actor_loss", "offline/bc_loss", "offline/alpha", "intrinsic/logdet"):
+        assert isinstance(rows[-1][k], float), k
+    assert "eval/success_once" in rows[1] and "eval/success_once" in rows[3] and "eval/success_once" not in rows[0]
+    final = json.loads((ref / "final.json").read_text())
+    assert final["env_steps"] == 40 and final["success_rate"] == rows[-1]["eval/success_once"]
+    assert any((ref / "tb").iterdir())
+
+    # interrupted after iteration 2: the newer checkpoints and final.json are gone
+    run = tmp_path / "run"
+    _train(grasp_dataset, run)
+    (run / "final.json").unlink()
+    for ckpt in sorted((run / "checkpoints").glob("ckpt_*.pt"))[2:]:
+        ckpt.unlink()
+    _train(grasp_dataset, run, "--resume")
+    assert _rows(run) == rows
+    again = {k: v for k, v in json.loads((run / "final.json").read_text()).items() if k not in TIMING}
+    assert again == {k: v for k, v in final.items() if k not in TIMING}
+
+
+def test_offline_flags_are_checked(grasp_dataset, tmp_path):
+    base = [sys.executable, "-m", "cvm_bench", "train", "--method", "ppo", "--steps", "10", "--out", str(tmp_path / "x")]
+    cases = [
+        (["--task", "CVM-Grasp-v1", "--regime", "offline"], "needs --dataset"),
+        (["--task", "CVM-Handover-v1", "--regime", "offline", "--dataset", str(grasp_dataset)], "is of CVM-Grasp-v1"),
+        (["--task", "CVM-Grasp-v1", "--regime", "offline", "--dataset", str(tmp_path)], "not a dataset directory"),
+    ]
+    for args, match in cases:
+        proc = subprocess.run(base + args, capture_output=True, text=True, env=ENV, timeout=300)
+        assert proc.returncode == 2 and match in proc.stderr, proc.stderr[-2000:]
