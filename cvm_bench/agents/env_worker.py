@@ -90,16 +90,20 @@ class PrivateRng:
     """One env's own python ``random``, numpy global and torch CPU generator states.
 
     ``with rng.active():`` swaps them in for the block and back out after, so draws inside
-    the block neither read nor advance the surrounding process's generators.
+    the block neither read nor advance the surrounding process's generators (about 0.3 ms per
+    swap, mostly numpy's state copy). ``dedicated=True`` (a worker process that runs only this
+    env): the process's own generators are seeded once and ``active()`` swaps nothing.
     """
 
-    def __init__(self, seed: int):
-        outer = self._get()
+    def __init__(self, seed: int, dedicated: bool = False):
+        self.dedicated = dedicated
+        outer = None if dedicated else self._get()
         random.seed(seed)
         np.random.seed(seed % 2**32)
         torch.manual_seed(seed)
-        self.state = self._get()
-        self._set(outer)
+        if not dedicated:
+            self.state = self._get()
+            self._set(outer)
 
     @staticmethod
     def _get():
@@ -113,6 +117,9 @@ class PrivateRng:
 
     @contextlib.contextmanager
     def active(self):
+        if self.dedicated:
+            yield
+            return
         outer = self._get()
         self._set(self.state)
         try:
@@ -234,7 +241,7 @@ def make_cpu_env(task: str, obs_mode: str, env_kwargs: dict, run_seed: int, purp
 
     import cvm_bench.tasks  # noqa: F401  registers the CVM-* ids in a spawned worker
 
-    rng = PrivateRng(worker_seed(run_seed, purpose, index))
+    rng = PrivateRng(worker_seed(run_seed, purpose, index), dedicated=worker_process)
     with rng.active():
         env = gym.make(task, num_envs=1, obs_mode=obs_mode, sim_backend="cpu", **env_kwargs)
         env = CPUGymWrapper(wrap_maniskill(env, obs_mode), ignore_terminations=ignore_terminations)

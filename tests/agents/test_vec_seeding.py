@@ -3,11 +3,13 @@ mode, auto-resets included; state_dict/load_state_dict continue bit-exactly; ign
 
 from __future__ import annotations
 
+import random
+
 import numpy as np
 import pytest
 import torch
 
-from cvm_bench.agents.env_worker import episode_seed
+from cvm_bench.agents.env_worker import PrivateRng, episode_seed
 from cvm_bench.agents.envs import VecEnv
 
 HORIZON = 20  # short episodes: the runs below span many auto-resets
@@ -46,6 +48,27 @@ def test_episode_seed_is_a_pure_function_with_distinct_streams():
         episode_seed(0, "test", 0, 0)
     with pytest.raises(ValueError, match="episode=-1"):
         episode_seed(0, "train", 0, -1)
+
+
+def test_private_rng_isolates_the_process_generators():
+    torch.manual_seed(0)
+    np.random.seed(0)
+    random.seed(0)
+    expected = (torch.rand(3), np.random.rand(3), random.random())
+    torch.manual_seed(0)
+    np.random.seed(0)
+    random.seed(0)
+    a, b = PrivateRng(7), PrivateRng(7)
+    with a.active():
+        drawn_a = (torch.rand(2), np.random.rand(2), random.random())
+    with b.active():
+        drawn_b = (torch.rand(2), np.random.rand(2), random.random())
+    # the outer stream is untouched by the envs' draws (and by creating them)
+    got = (torch.rand(3), np.random.rand(3), random.random())
+    assert torch.equal(got[0], expected[0]) and np.array_equal(got[1], expected[1]) and got[2] == expected[2]
+    assert torch.equal(drawn_a[0], drawn_b[0]) and np.array_equal(drawn_a[1], drawn_b[1]) and drawn_a[2] == drawn_b[2]
+    with a.active():  # and each env's own stream continues where it stopped
+        assert not torch.equal(torch.rand(2), drawn_a[0])
 
 
 @pytest.mark.parametrize("num_envs", [2, 4])
@@ -138,3 +161,23 @@ def test_ignore_terminations_keeps_rewards_and_success_but_not_the_ending(vector
     assert not any(r.terminated.any() for r in kept)  # ... unless terminations are ignored:
     assert [bool(r.truncated.all()) for r in kept] == [t % 6 == 5 for t in range(12)]  # time limit only
     torch.testing.assert_close(kept[0].final_obs["state"], cut[0].final_obs["state"], rtol=0, atol=0)
+
+
+@pytest.mark.gpu
+def test_gpu_batch_resets_draw_a_new_seeded_state_per_env_and_episode():
+    kw = dict(num_envs=16, sim_backend="physx_cuda", env_kwargs={"max_episode_steps": 5}, seed=4)
+    firsts = []
+    for _ in range(2):
+        env = VecEnv("PushCube-v1", **kw)
+        assert env.kind == "maniskill"
+        obs = [env.reset()["state"]]
+        for _ in range(15):
+            res = env.step(torch.zeros(16, *env.action_shape, device=env.device))
+            if bool(res.truncated.all()):
+                obs.append(res.obs["state"])
+        assert env.episode_counters.tolist() == [3] * 16
+        env.close()
+        firsts.append(torch.stack(obs).cpu())
+    scene = firsts[0][:, :, 25:35].flatten(0, 1)
+    assert scene.unique(dim=0).shape[0] == scene.shape[0]  # no two (env, episode) starts alike
+    torch.testing.assert_close(firsts[0], firsts[1], atol=1e-4, rtol=0)  # resets are seeded
