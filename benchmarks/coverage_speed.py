@@ -98,7 +98,8 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
     from cvm_bench.coverage import BatchedCoverage, FloorPlan
 
     pool = [FloorPlan.generate(tier, s) for s in range(64)]
-    impls = [("numpy", None), ("torch", "cpu")] + ([("torch", "cuda")] if torch.cuda.is_available() else [])
+    impls = [("numpy", None, False), ("torch", "cpu", False), ("torch+compile", "cpu", True)]
+    impls += [("torch", "cuda", False)] if torch.cuda.is_available() else []
     rows = []
     for n in envs:
         plans = [pool[i % len(pool)] for i in range(n)]
@@ -109,10 +110,12 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
             xy = np.array([p.sample_point(r, rng) for p, r in zip(plans, rooms[k])])
             fl = np.array([p.rooms[r].floor for p, r in zip(plans, rooms[k])])
             poses.append((xy[:, 0], xy[:, 1], rng.uniform(-np.pi, np.pi, n), fl))
-        for impl, device in impls:
-            cov = BatchedCoverage(plans, device=device)
+        for impl, device, compiled in impls:
+            cov = BatchedCoverage(plans, device=device, compile=compiled)
             args = poses if device is None else [tuple(torch.as_tensor(v, device=device) for v in p) for p in poses]
-            cov.reveal_and_scan(*args[0])  # builds scenes / tables
+            t0 = time.perf_counter()
+            cov.reveal_and_scan(*args[0])  # builds scenes / tables (and compiles)
+            first_s = time.perf_counter() - t0
             if device == "cuda":
                 torch.cuda.synchronize()
             t0 = time.perf_counter()
@@ -122,9 +125,10 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
                 torch.cuda.synchronize()
             dt = time.perf_counter() - t0
             rows.append({"impl": impl, "device": device or "host", "num_envs": n, "tier": tier,
-                         "env_steps_per_s": n * calls / dt, "ms_per_call": 1e3 * dt / calls})
-            print(f"coverage alone  {tier}  N={n:5d}  {impl:5s} {device or 'host':4s}  "
-                  f"{rows[-1]['env_steps_per_s']:11.0f} env-steps/s  {rows[-1]['ms_per_call']:8.2f} ms/call", flush=True)
+                         "env_steps_per_s": n * calls / dt, "ms_per_call": 1e3 * dt / calls, "first_call_s": first_s})
+            print(f"coverage alone  {tier}  N={n:5d}  {impl:13s} {device or 'host':4s}  "
+                  f"{rows[-1]['env_steps_per_s']:11.0f} env-steps/s  {rows[-1]['ms_per_call']:8.2f} ms/call  "
+                  f"(first call {first_s:.1f} s)", flush=True)
             del cov
     return rows
 
@@ -143,8 +147,8 @@ def main() -> int:
     alone = coverage_alone([int(v) for v in args.envs.split(",")], args.calls, args.tier, args.seed)
     by = {(r["num_envs"], r["impl"], r["device"]): r["env_steps_per_s"] for r in alone}
     for n in sorted({r["num_envs"] for r in alone}):
-        ratio = by[(n, "torch", "cpu")] / by[(n, "numpy", "host")]
-        print(f"N={n:5d}  torch cpu / numpy: x{ratio:.2f}")
+        print(f"N={n:5d}  vs numpy: torch cpu x{by[(n, 'torch', 'cpu')] / by[(n, 'numpy', 'host')]:.2f}, "
+              f"torch+compile cpu x{by[(n, 'torch+compile', 'cpu')] / by[(n, 'numpy', 'host')]:.2f}")
     rows = []
     if args.nav_steps > 0:
         rows = measure_all(("PickCube-v1", *TIERS), args.nav_steps, args.seed)

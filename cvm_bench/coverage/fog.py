@@ -49,11 +49,16 @@ class BatchedCoverage:
     (N, F, H, W) bool (new arrays; :meth:`revealed_env` / :meth:`unseen_floor_env` for one env).
     Env i uses rows/cols below ``shapes[i]`` and floors below ``num_floors[i]``; its grid origin
     is ``origins[i]`` (see :func:`grid_frame`). Metrics (``fraction``, ``revealed_area_m2``, ...)
-    are (N,) / (N, F) float64 numpy arrays.
+    are (N,) / (N, F) float64 numpy arrays. This numpy/open3d implementation is the reference.
+
+    device: None (this reference), or a torch device: then the constructor returns a
+    :class:`~cvm_bench.coverage.fog_torch.TorchCoverage`, the same API in torch on that device
+    (inputs and outputs are tensors there; no host sync per step on CUDA). compile: with a
+    device, ``torch.compile`` its wall cast (fast on the CPU after a one-off compile).
     """
 
     def __new__(cls, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                max_range: float = 5.0, sensor_height: float = 0.5, device=None):
+                max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False):
         check_size("cell_size", cell_size)
         _check_sensor(fov_deg, max_range)
         if device is None:
@@ -64,10 +69,10 @@ class BatchedCoverage:
         plans = list(plans)
         PlanRaycaster.check_plans(plans, sensor_height)
         return TorchCoverage(plans, cell_size=float(cell_size), fov_deg=float(fov_deg), max_range=float(max_range),
-                             sensor_height=sensor_height, device=device)
+                             sensor_height=sensor_height, device=device, compile=compile)
 
     def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                 max_range: float = 5.0, sensor_height: float = 0.5, device=None):
+                 max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False):
         cell_size = check_size("cell_size", cell_size)
         self.cell_size = float(cell_size)
         self.fov_deg, self.max_range = float(fov_deg), float(max_range)

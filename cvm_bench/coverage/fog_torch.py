@@ -59,6 +59,20 @@ def slab_distances(px: torch.Tensor, py: torch.Tensor, cos: torch.Tensor, sin: t
     return best
 
 
+def _visible_counts(dist: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, hit: torch.Tensor,
+                    steps: int) -> torch.Tensor:
+    """How many entries of each distance-sorted range dist[lo:hi] are <= ``hit`` (all (K,)): a binary
+    search in every range at once, ``steps`` >= log2(longest range + 1) fixed iterations (no host sync)."""
+    top = dist.numel() - 1
+    first = lo
+    for _ in range(steps):
+        mid = (lo + hi) >> 1
+        go = (mid < hi) & (dist.index_select(0, mid.clamp(max=top)) <= hit)
+        lo = torch.where(go, mid + 1, lo)
+        hi = torch.where(go, hi, mid)
+    return lo - first
+
+
 def _slab(tx0, tx1, ty0, ty1):
     """Entry distance (inf: miss) from the slab distances of a box's four sides; consumes its arguments."""
     near = torch.minimum(tx0, tx1)
@@ -81,9 +95,16 @@ class TorchCoverage:
     """
 
     def __init__(self, plans: Sequence, cell_size: float = 0.05, fov_deg: float = 90.0, max_range: float = 5.0,
-                 sensor_height: float = 0.5, device="cpu", dense: bool | None = None):
+                 sensor_height: float = 0.5, device="cpu", dense: bool | None = None, compile: bool = False):
         self.device = torch.device(device)
         self.dense = self.device.type != "cpu" if dense is None else bool(dense)
+        # torch.compile fuses the wall cast and the per-bin counts (fixed shapes per N) into single loops:
+        # ~50x faster on the CPU, after a one-off compile of tens of seconds per N (hence opt-in)
+        self._slab = slab_distances
+        self._counts = _visible_counts
+        if compile:
+            self._slab = torch.compile(slab_distances, dynamic=False)
+            self._counts = torch.compile(_visible_counts, dynamic=False)
         self.cell_size, self.fov_deg, self.max_range = float(cell_size), float(fov_deg), float(max_range)
         self.sensor_height = float(sensor_height)
         self._tables: dict = {}
@@ -171,7 +192,7 @@ class TorchCoverage:
             tab = polar_table(rng, self.cell_size)
             _, _, h, w = self.fog.shape
             dev = self.device
-            off = (tab.di.astype(np.int64) * w + tab.dj).astype(np.int64)
+            off = (tab.di.astype(np.int64) * w + tab.dj).astype(np.int32)  # |offset| < (2 range + 5) * W
             counts = np.diff(tab.group_start)
             groups = np.repeat(np.arange(len(counts)), counts)
             dist = tab.keys - groups * tab.key_stride
@@ -212,7 +233,8 @@ class TorchCoverage:
 
     def _cast(self, xs, ys, fl, cos, sin) -> torch.Tensor:
         """(N, R) float32 wall distances of rays (cos, sin (N, R)) from (xs, ys) on floors fl."""
-        return slab_distances(xs.float(), ys.float(), cos.float(), sin.float(), self.walls[self._arange, fl])
+        return self._slab(xs.float(), ys.float(), cos.float(), sin.float(), self.walls[self._arange, fl],
+                          per_box=None if self._slab is slab_distances else False)
 
     # ------------------------------------------------------------------ reveal
     def reveal(self, x, y, yaw, floor=None, fov_deg: float | None = None, max_range: float | None = None):
@@ -280,7 +302,7 @@ class TorchCoverage:
         base = self._env_base + fl * (h * w) + vf.long().clamp(0, h - 1) * w + uf.long().clamp(0, w - 1)  # (N,)
         group = (sub[:, None] + bins).reshape(-1)  # (N * B,) table group of each (pose, bin)
         start = t["start"][group]
-        counts = self._visible_counts(t, start, t["start"][group + 1], hit.reshape(-1))  # (N * B,)
+        counts = self._counts(t["dist"], start, t["start"][group + 1], hit.reshape(-1), t["search_steps"])  # (N*B,)
         dummy = self._fog_flat.numel() - 1  # one spare cell past the maps: what padded entries point at
         if self.dense:  # fixed shapes (N, B, L): no host sync
             length = t["dense_off"].shape[1]
@@ -293,32 +315,16 @@ class TorchCoverage:
         if self.dense:
             self._fog_flat.index_fill_(0, flat.reshape(-1), 0)
             self._fog_flat[dummy] = 0
-        else:  # most visible cells were seen before: clear only the few new ones
-            self._fog_flat.index_fill_(0, flat[torch.nonzero(state).reshape(-1)], 0)
-        gain = state == 2  # newly seen floor cells
-        if self.dense:
-            new_cells = gain.sum(1)
-        else:  # per env: differences of the running count at each env's last entry
-            ends = torch.cumsum(counts, 0).view(n, nb)[:, -1]
-            run = torch.cat([torch.zeros(1, dtype=torch.int32, device=dev), torch.cumsum(gain, 0, dtype=torch.int32)])
-            at = run[ends]
-            new_cells = (at - torch.cat([torch.zeros(1, dtype=torch.int32, device=dev), at[:-1]])).long()
+            new_cells = (state == 2).sum(1)  # newly seen floor cells
+        else:  # most visible cells were seen before: work on the few new ones only
+            fresh = torch.nonzero(state).reshape(-1)
+            cells = flat.index_select(0, fresh).long()
+            self._fog_flat.index_fill_(0, cells, 0)
+            floor_cells = cells[state.index_select(0, fresh) == 2]
+            env = torch.div(floor_cells, self._env_base[1] if n > 1 else floor_cells.numel() + 1, rounding_mode="floor")
+            new_cells = torch.bincount(env, minlength=n) if n > 1 else floor_cells.numel() * torch.ones(1, dtype=torch.long)
         self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)
         return (new_cells * self.cell_area_m2).float(), scan_hit
-
-    @staticmethod
-    def _visible_counts(t, lo, hi, hit) -> torch.Tensor:
-        """How many cells of each group's distance-sorted list [lo, hi) lie within distance ``hit``:
-        a binary search in every group at once (fixed iterations: no host sync)."""
-        dist = t["dist"]
-        top = dist.numel() - 1
-        first = lo
-        for _ in range(t["search_steps"]):
-            mid = (lo + hi) >> 1
-            go = (mid < hi) & (dist.index_select(0, mid.clamp(max=top)) <= hit)
-            lo = torch.where(go, mid + 1, lo)
-            hi = torch.where(go, hi, mid)
-        return lo - first
 
     def _enumerate(self, t, start, counts, base) -> torch.Tensor:
         """Flat cell indices of entries start[k] .. start[k] + counts[k] - 1 of every (pose, bin) k, shifted by
@@ -334,10 +340,11 @@ class TorchCoverage:
         step[0] = start[0]
         step[ends[:-1]] = (start[1:] - (start[:-1] + counts[:-1] - 1)).to(i32)
         entry = torch.cumsum(step, 0, dtype=i32)
-        jump = torch.zeros(total, dtype=torch.long, device=self.device)
+        wide = torch.long if self._fog_flat.numel() >= 2**31 else i32
+        jump = torch.zeros(total, dtype=wide, device=self.device)
         jump[0] = base[0]
-        jump[ends[:-1]] = base[1:] - base[:-1]
-        return t["off"].index_select(0, entry) + torch.cumsum(jump, 0)
+        jump[ends[:-1]] = (base[1:] - base[:-1]).to(wide)
+        return t["off"].index_select(0, entry) + torch.cumsum(jump, 0, dtype=wide)
 
     # ------------------------------------------------------------------ goal visibility
     def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,
