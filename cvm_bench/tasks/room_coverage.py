@@ -42,7 +42,7 @@ from cvm_bench.tasks.room_scene import (
     build_goal_marker,
     build_plan,
 )
-from cvm_bench.tasks.rover import CAMERA_HEIGHT, MAX_ANGULAR, MAX_LINEAR, ROVER_RADIUS, Rover
+from cvm_bench.tasks.rover import CAMERA_HEIGHT, MAX_ANGULAR, ROVER_RADIUS, Rover
 from cvm_bench.tasks.rover_sensing import CAMERA_FORWARD, ColumnDepth, detect_goal
 
 __all__ = ["RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv", "RoomCoverageHardEnv"]
@@ -95,9 +95,9 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
 
     **Rewards** (``reward_mode``): ``"sparse"`` (default) 1.0 at success, else 0.0;
     ``"dense"``: newly revealed floor area over the area one turn step can reveal
-    (clipped to [0, 1]) plus the step's progress toward the goal (straight-line, over
-    one full-speed step, clipped to [-1, 1]); 3.0 at success; ``"normalized_dense"``:
-    dense / 3; ``"none"``: zeros.
+    (clipped to [0, 1]) plus closeness to the goal, ``1 - tanh(d / max_range)`` of the
+    straight-line distance d while on the goal's floor (ManiSkill's reaching shape); 3.0
+    at success; ``"normalized_dense"``: dense / 3, in [0, 1]; ``"none"``: zeros.
 
     **Actions** (``control_mode``): ``"se2_discrete"`` (default; ``Discrete(7)``: stop,
     forward, backward, turn left, turn right, forward-left, forward-right) or
@@ -313,7 +313,6 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
             pose[env_idx] = torch.stack([start_xy[:, 0], start_xy[:, 1], yaw, start_f.float()], 1)
             self._pose = pose
             self._update_coverage(pose)
-            self._prev_dist = self._goal_distance(pose)
             self._record_pose(pose, env_idx)
 
     def _place_marker(self, goal: torch.Tensor, floor_height: torch.Tensor) -> None:
@@ -329,7 +328,6 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         self._goal = goal.clone()
         self._place_marker(self._goal, self._floor_height)
         self._at_goal_steps = torch.zeros_like(self._at_goal_steps)
-        self._prev_dist = self._goal_distance(self._pose)
         self._goal_obs = self._detect_goal(self._pose)
 
     def _goal_distance(self, pose: torch.Tensor) -> torch.Tensor:
@@ -369,8 +367,6 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         self._update_coverage(pose)
         self._record_pose(pose)
         dist = self._goal_distance(pose)
-        self._progress = self._prev_dist - dist  # for the dense reward
-        self._prev_dist = dist
         near = (dist < self.success_radius) & (pose[:, 3] == self._goal[:, 2])
         self._at_goal_steps = torch.where(near, self._at_goal_steps + 1, torch.zeros_like(self._at_goal_steps))
         self._success_once |= self._at_goal_steps >= self.success_hold_steps
@@ -406,7 +402,6 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
             self._at_goal_steps[rows] = hold
             self._goal = goal
             self._place_marker(goal, self._floor_height)
-        self._prev_dist = self._goal_distance(pose)
         self._scan = self._depth_scan(pose)
         if self._egocentric:
             self._goal_obs = self._detect_goal(pose)
@@ -445,11 +440,12 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         return info["success"].to(torch.float32)
 
     def compute_dense_reward(self, obs, action, info: dict) -> torch.Tensor:
-        """(N,) float32 in [-1, 2], DENSE_SUCCESS_REWARD at success (see the class docstring)."""
+        """(N,) float32 in [0, 2], DENSE_SUCCESS_REWARD at success (see the class docstring): non-negative
+        and largest at success, as ManiSkill's dense rewards are, so normalized_dense lies in [0, 1]."""
         turn_area = 0.5 * self.max_range ** 2 * MAX_ANGULAR / self.control_freq  # one turn step's new sector
         reveal = (self._new_area / turn_area).clamp(0.0, 1.0)
-        progress = (self._progress / (MAX_LINEAR / self.control_freq)).clamp(-1.0, 1.0)
-        reward = reveal + progress
+        near = 1.0 - torch.tanh(info["distance_to_goal"] / self.max_range)  # ManiSkill's reaching shape
+        reward = reveal + torch.where(info["same_floor"], near, torch.zeros_like(near))
         return torch.where(info["success"], torch.full_like(reward, self.DENSE_SUCCESS_REWARD), reward)
 
     def compute_normalized_dense_reward(self, obs, action, info: dict) -> torch.Tensor:

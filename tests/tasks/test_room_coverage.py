@@ -404,6 +404,7 @@ def test_domain_reward_modes_and_float_sparse_reward():
             env.reset(seed=1)
             _teleport(env, 1.5, 2.0, 0.0)
             u.set_goal(torch.tensor([[3.0, 2.0, 0.0]]))  # 1.5 m east, straight ahead
+            env.step(np.array([0.0, 0.0], np.float32))  # reveal the view from here first
             got = []
             for _ in range(3):  # full speed toward the goal: 0.1 m progress per step
                 _, rew, _, _, info = env.step(np.array([1.0, 0.0], np.float32))
@@ -420,7 +421,10 @@ def test_domain_reward_modes_and_float_sparse_reward():
         finally:
             env.close()
     assert rewards["sparse"] == [0.0, 0.0, 0.0, 1.0] and rewards["none"] == [0.0] * 4
-    assert all(0.95 <= r <= 2.0 for r in rewards["dense"][:3]) and rewards["dense"][3] == 3.0  # progress ~1
+    # closeness 1 - tanh(d / 5) at d = 1.4, 1.3, 1.2 m (the turn-free drive reveals little), then success
+    near = [1.0 - math.tanh(d / 5.0) for d in (1.4, 1.3, 1.2)]
+    assert all(n - 0.01 <= r <= n + 0.2 for r, n in zip(rewards["dense"][:3], near)), rewards["dense"]
+    assert rewards["dense"][0] < rewards["dense"][1] < rewards["dense"][2] and rewards["dense"][3] == 3.0
     assert rewards["normalized_dense"] == pytest.approx([r / 3.0 for r in rewards["dense"]], abs=1e-5)
 
 
