@@ -7,8 +7,9 @@
     cov.fraction, cov.revealed_area_m2, cov.total_area_m2
 """
 
+from cvm_bench.coverage.coverage_map import CoverageMap
 from cvm_bench.coverage.floorplan import TIERS, CellClass, Door, FloorPlan, Ramp, Room, TierSpec
-from cvm_bench.coverage.fog import BatchedCoverage, CoverageMap, grid_frame
+from cvm_bench.coverage.fog import BatchedCoverage, grid_frame
 from cvm_bench.coverage.pictures import coverage_image, episode_gif, episode_image
 from cvm_bench.coverage.raycast import PlanRaycaster
 from cvm_bench.coverage.render import save_png

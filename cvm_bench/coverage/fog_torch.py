@@ -11,9 +11,11 @@ without a device, which stays the oracle the tests hold this against), computed 
   CPU the visible prefixes are enumerated exactly (``repeat_interleave``), which reads ~7x fewer
   cells (the CPU has no sync to avoid);
 - marking: the fog is uint8 per cell (2 unseen floor, 1 unseen stairwell, 0 seen or nothing to
-  see); a visible cell's value v is cleared by adding (256 - v) mod 256 with one ``index_put_``
-  (accumulate: padding entries add 0, so no write races), and newly seen floor cells (v = 2)
-  are counted per env with one ``index_add_``.
+  see); the visible cells are cleared with one ``index_fill_`` (padded entries point at one
+  spare cell past the maps) and newly seen floor cells (v = 2) counted per env.
+- ``compile=True``: ``torch.compile`` the wall cast and the per-bin counts (fixed shapes per N);
+  on the CPU these fused loops are ~50x faster than eager torch, after a one-off compile of
+  ~15-50 s per N, so it is opt-in.
 
 Poses must be inside their plan's walls (the room-coverage robot always is): a ray that meets
 no wall sees nothing. On CUDA nothing is checked that would need the values on the host
@@ -29,58 +31,10 @@ import numpy as np
 import torch
 
 from cvm_bench.coverage.grid import polar_table, rasterise, wall_table
+from cvm_bench.coverage.kernels import slab_distances, visible_counts
 from cvm_bench.coverage.parts import CellClass
 
-__all__ = ["TorchCoverage", "slab_distances"]
-
-
-def slab_distances(px: torch.Tensor, py: torch.Tensor, cos: torch.Tensor, sin: torch.Tensor,
-                   boxes: torch.Tensor, per_box: bool | None = None) -> torch.Tensor:
-    """Distance along each ray to the nearest box it meets (inf: none).
-
-    px, py: (N,) ray origins; cos, sin: (N, R) unit directions; boxes: (N, M, 4) [x0, y0, x1, y1]
-    (NaN rows never hit). A ray starting inside a box has distance 0. -> (N, R), same device.
-    per_box: one (N, R) pass per box slot, a running minimum that stays in cache (default on the
-    CPU) instead of one (N, R, M) pass (fewer kernel launches: the default on accelerators).
-    """
-    tiny = 1e-12
-    ic = 1.0 / torch.where(cos.abs() < tiny, torch.full_like(cos, tiny), cos)  # (N, R)
-    is_ = 1.0 / torch.where(sin.abs() < tiny, torch.full_like(sin, tiny), sin)
-    rel = boxes - torch.stack([px, py, px, py], -1)[:, None]  # (N, M, 4) box corners relative to the origin
-    if per_box is None:  # the CPU: one pass per box once an (N, R, M) pass would leave the cache
-        per_box = px.device.type == "cpu" and cos.numel() * boxes.shape[1] > 1 << 17
-    if not per_box:
-        rel, ic, is_ = rel[:, None], ic[..., None], is_[..., None]  # (N, 1, M, 4), (N, R, 1)
-        return _slab(rel[..., 0] * ic, rel[..., 2] * ic, rel[..., 1] * is_, rel[..., 3] * is_).amin(-1)
-    best = torch.full_like(ic, math.inf)
-    for m in range(rel.shape[1]):  # box slots (<= ~30 walls per floor), not envs
-        r = rel[:, m, :, None]  # (N, 4, 1)
-        torch.minimum(best, _slab(r[:, 0] * ic, r[:, 2] * ic, r[:, 1] * is_, r[:, 3] * is_), out=best)
-    return best
-
-
-def _visible_counts(dist: torch.Tensor, lo: torch.Tensor, hi: torch.Tensor, hit: torch.Tensor,
-                    steps: int) -> torch.Tensor:
-    """How many entries of each distance-sorted range dist[lo:hi] are <= ``hit`` (all (K,)): a binary
-    search in every range at once, ``steps`` >= log2(longest range + 1) fixed iterations (no host sync)."""
-    top = dist.numel() - 1
-    first = lo
-    for _ in range(steps):
-        mid = (lo + hi) >> 1
-        go = (mid < hi) & (dist.index_select(0, mid.clamp(max=top)) <= hit)
-        lo = torch.where(go, mid + 1, lo)
-        hi = torch.where(go, hi, mid)
-    return lo - first
-
-
-def _slab(tx0, tx1, ty0, ty1):
-    """Entry distance (inf: miss) from the slab distances of a box's four sides; consumes its arguments."""
-    near = torch.minimum(tx0, tx1)
-    far = torch.maximum(tx0, tx1, out=tx0)
-    torch.minimum(far, torch.maximum(ty0, ty1), out=far)
-    torch.maximum(near, torch.minimum(ty0, ty1, out=ty0), out=near)
-    near.clamp_(min=0.0)  # a ray starting inside a box meets it at 0
-    return torch.where(near <= far, near, math.inf)  # NaN boxes compare False: never hit
+__all__ = ["TorchCoverage"]
 
 
 class TorchCoverage:
@@ -98,16 +52,15 @@ class TorchCoverage:
                  sensor_height: float = 0.5, device="cpu", dense: bool | None = None, compile: bool = False):
         self.device = torch.device(device)
         self.dense = self.device.type != "cpu" if dense is None else bool(dense)
-        # torch.compile fuses the wall cast and the per-bin counts (fixed shapes per N) into single loops:
-        # ~50x faster on the CPU, after a one-off compile of tens of seconds per N (hence opt-in)
         self._slab = slab_distances
-        self._counts = _visible_counts
+        self._counts = visible_counts
         if compile:
             self._slab = torch.compile(slab_distances, dynamic=False)
-            self._counts = torch.compile(_visible_counts, dynamic=False)
+            self._counts = torch.compile(visible_counts, dynamic=False)
         self.cell_size, self.fov_deg, self.max_range = float(cell_size), float(fov_deg), float(max_range)
         self.sensor_height = float(sensor_height)
         self._tables: dict = {}
+        self._constants: dict = {}
         self._raycaster = None
         self.set_plans(plans)
 
@@ -141,7 +94,6 @@ class TorchCoverage:
         self._nf = torch.from_numpy(self.num_floors).to(dev)
         self._env_base = torch.arange(n, device=dev) * (f * h * w)
         self._arange = torch.arange(n, device=dev)
-        self._offsets = {}
         # the maps, plus one spare cell at the end that padded entries of the dense path point at
         self._fog_flat = torch.zeros(n * f * h * w + 1, dtype=torch.uint8, device=dev)
         self.fog = self._fog_flat[:-1].view(n, f, h, w)
@@ -211,6 +163,13 @@ class TorchCoverage:
             self._tables[key] = t
         return t
 
+    def _constant(self, key, make) -> torch.Tensor:
+        """A small numpy constant (``make()``) on the device, copied there once (a copy per step would sync)."""
+        c = self._constants.get(key)
+        if c is None:
+            c = self._constants[key] = torch.as_tensor(make(), device=self.device)
+        return c
+
     # ------------------------------------------------------------------ inputs
     def _pose(self, x, y, yaw, floor):
         n, dev = self.num_envs, self.device
@@ -262,7 +221,7 @@ class TorchCoverage:
             raise ValueError(f"scan needs num_rays >= 1, 0 < fov_deg <= 360, max_range > 0; got "
                              f"{num_rays}, {fov_deg}, {rng}")
         xs, ys, yaws, fl = self._pose(x, y, yaw, floor)
-        off = torch.as_tensor(scan_offsets(num_rays, fov_deg), device=self.device)
+        off = self._constant(("scan", (num_rays, fov_deg)), lambda: scan_offsets(num_rays, fov_deg))
         ang = yaws[:, None] + off[None]
         return self._cast(xs, ys, fl, torch.cos(ang), torch.sin(ang)).clamp(max=rng)
 
@@ -277,14 +236,14 @@ class TorchCoverage:
         t = self._table(rng)
         tab = t["tab"]
         dev, n = self.device, self.num_envs
-        sector = torch.as_tensor(tab.sector(fov), device=dev)
+        sector = self._constant(("sector", fov), lambda: tab.sector(fov))
         centre = torch.remainder(torch.round(yaws / tab.dtheta), tab.num_bins).long()  # (N,)
         bins = centre[:, None] + sector[None]  # in (-num_bins, 2 num_bins): wrap without an integer division
         bins = torch.where(bins < 0, bins + tab.num_bins, torch.where(bins >= tab.num_bins, bins - tab.num_bins, bins))
         nb = bins.shape[1]
         cos, sin = t["cos"][bins], t["sin"][bins]
         if scan is not None:
-            ang = yaws[:, None] + torch.as_tensor(scan_offsets(*scan), device=dev)[None]
+            ang = yaws[:, None] + self._constant(("scan", scan), lambda: scan_offsets(*scan))[None]
             cos, sin = torch.cat([cos, torch.cos(ang)], 1), torch.cat([sin, torch.sin(ang)], 1)
         hit = self._cast(xs, ys, fl, cos, sin)  # (N, B [+ K])
         scan_hit = hit[:, nb:] if scan is not None else None

@@ -95,7 +95,7 @@ def test_from_record_rebuilds_the_map_of_the_replayed_trajectory():
     from cvm_bench.coverage import BatchedCoverage
     b = BatchedCoverage([FloorPlan.single_room(3.0, 3.0), plan])
     b.load_fog_state(1, full.batch.fog_state(0))
-    assert np.array_equal(b.env_map(1).revealed, full.revealed) and b.fraction[1] == pytest.approx(full.fraction)
+    assert np.array_equal(CoverageMap.of_env(b, 1).revealed, full.revealed) and b.fraction[1] == pytest.approx(full.fraction)
     with pytest.raises(ValueError, match="non-finite"):
         CoverageMap.from_record({**rec, "trajectory": [[float("nan"), 0.0, 0.0, 0]]})
 
