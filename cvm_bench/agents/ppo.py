@@ -54,7 +54,7 @@ def derive_seed(*ints: int) -> int:
 class PPOTrainer:
     """Owns the training env, agent, optimiser, intrinsic module and reward normaliser of one run.
 
-    ``env``: a ready ``VecEnv`` (tests pass their own); default ``make_vec_env(cfg)``.
+    ``env``: a ready ``VecEnv`` (tests pass their own); default ``make_vec_env(cfg, purpose="train")``.
     Use ``cvm_bench.agents.rundir.train(cfg, out_dir)`` for a run directory.
     """
 
@@ -109,7 +109,8 @@ class PPOTrainer:
 
         Sums (0-d tensors on the env device): count, return, episode_len, success_once (tasks
         with ``info["success"]``), coverage (room coverage). Episodes still running at step
-        T-1 continue in the next rollout (GAE bootstraps them from V(next_obs[T-1])). The batch's tensors are overwritten by the next ``collect`` (plug-ins copy what they keep).
+        T-1 continue in the next rollout (GAE bootstraps them from V(next_obs[T-1])). The batch's
+        tensors are overwritten by the next ``collect`` (plug-ins copy what they keep).
         """
         b, ep, T = self.batch, self.episode, self.cfg.num_steps
         sums = {k: torch.zeros((), device=self.device) for k in ("count", "return", "episode_len")}
@@ -280,14 +281,16 @@ class PPOTrainer:
         self.agent.train()
         losses = self.update(batch, advantages, returns)
         self.agent.eval()
-        legacy = self.intrinsic.update(seen)  # None by contract; older modules return a dict of floats
+        if self.intrinsic.update(seen) is not None:  # returning floats would be a host sync per iteration
+            raise TypeError(f"intrinsic reward {self.method!r}: update() must return None; "
+                            "report diagnostics through metrics() (0-d tensors)")
         self.iteration = it
         self.env_steps += self.cfg.batch_size
         dt = time.perf_counter() - t0
         self.train_time_s += dt
-        return self._metrics_row(batch, sums, bonus_raw, bonus, losses, legacy or {}, dt)
+        return self._metrics_row(batch, sums, bonus_raw, bonus, losses, dt)
 
-    def _metrics_row(self, batch, sums, bonus_raw, bonus, losses, legacy: dict, dt: float) -> dict[str, Any]:
+    def _metrics_row(self, batch, sums, bonus_raw, bonus, losses, dt: float) -> dict[str, Any]:
         """Every scalar of the iteration in ONE device->host copy; ``intrinsic/k`` for each ``metrics()`` key k."""
         scalars: dict[str, torch.Tensor] = {f"sum/{k}": v for k, v in sums.items()}
         scalars["train/reward_mean"] = batch.rewards.mean()
@@ -299,7 +302,6 @@ class PPOTrainer:
             scalars[f"losses/{k}"] = v.to(self.device, torch.float32)
         names = list(scalars)
         host = dict(zip(names, torch.stack([scalars[k].reshape(()).float() for k in names]).tolist()))
-        host.update({f"intrinsic/{k}": float(v) for k, v in legacy.items()})
 
         row: dict[str, Any] = {"iteration": self.iteration, "env_steps": self.env_steps,
                                "charts/SPS": self.cfg.batch_size / max(dt, 1e-9)}

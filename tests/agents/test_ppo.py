@@ -178,6 +178,18 @@ def test_intrinsic_seam_shapes_order_and_reward_free_learning():
     assert final["success_rate"] == 0.5 and "logdet_growth" not in final and "losses/policy_loss" not in final
 
 
+@register("test-float-update", description="returns floats from update(), which C1 forbids")
+class FloatUpdate(ProbeBonus):
+    def update(self, batch):
+        return {"loss": 1.0}
+
+
+def test_update_returning_floats_is_refused():
+    trainer = PPOTrainer(bandit_cfg(method="test-float-update"), env=BanditVecEnv())
+    with pytest.raises(TypeError, match="update\\(\\) must return None; report diagnostics through metrics"):
+        trainer.iterate()
+
+
 def test_reward_free_follows_bonus_and_ignores_extrinsic_reward():
     # Extrinsic reward pays action 2, the bonus pays action 0: reward-free PPO must pick 0.
     cfg = bandit_cfg(method="test-probe", reward_free=True, normalize_bonus=False)
