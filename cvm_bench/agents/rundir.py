@@ -209,7 +209,7 @@ def _run_loop(trainer: PPOTrainer, evaluator: Evaluator, out: Path, progress: bo
     kept = _read_rows(metrics_path, trainer.iteration)
     atomic_write_text(metrics_path, "".join(line + "\n" for line in kept))
     last_row: dict[str, Any] = json.loads(kept[-1]) if kept else {}
-    horizon = trainer.env.max_episode_steps or max_episode_steps_of(cfg.task, cfg.env_kwargs)
+    horizon = _eval_horizon(cfg, trainer)
     eval_episodes, eval_its = eval_plan(cfg, horizon)
     writer = bar = None
     if cfg.tensorboard:
@@ -260,6 +260,14 @@ def _run_loop(trainer: PPOTrainer, evaluator: Evaluator, out: Path, progress: bo
     final = final_record(cfg, trainer, last_row)
     atomic_write_text(out / "final.json", json.dumps(final, indent=2) + "\n")
     return final
+
+
+def _eval_horizon(cfg: TrainConfig, trainer) -> int | None:
+    """The evaluation envs' time limit (``eval_env_kwargs`` may change it), else the trainer env's."""
+    try:
+        return max_episode_steps_of(cfg.task, {**cfg.env_kwargs, **cfg.eval_env_kwargs}) or trainer.env.max_episode_steps
+    except KeyError:  # a task module not imported in this process (offline runs build no env)
+        return trainer.env.max_episode_steps
 
 
 def _postfix(row: dict[str, Any]) -> dict[str, str]:
