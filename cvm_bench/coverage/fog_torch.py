@@ -8,7 +8,7 @@ without a device, which stays the oracle the tests hold this against), computed 
 - visible cells: the bearing bins and distance-sorted cell lists of :class:`~cvm_bench.coverage.grid.PolarTable`
   (the reference's): a cell of bin b is visible when its distance is at most bin b's wall distance.
   On CUDA every (pose, bin) is padded to the longest list (fixed shapes, no host sync); on the
-  CPU the visible prefixes are enumerated exactly (``repeat_interleave``), which reads ~7x fewer
+  CPU the visible prefixes are enumerated exactly (a running sum of steps), which reads ~7x fewer
   cells (the CPU has no sync to avoid);
 - marking: the fog is uint8 per cell (2 unseen floor, 1 unseen stairwell, 0 seen or nothing to
   see); the visible cells are cleared with one ``index_fill_`` (padded entries point at one
@@ -263,13 +263,14 @@ class TorchCoverage:
         start = t["start"][group]
         counts = self._counts(t["dist"], start, t["start"][group + 1], hit.reshape(-1), t["search_steps"])  # (N*B,)
         dummy = self._fog_flat.numel() - 1  # one spare cell past the maps: what padded entries point at
+        base_k = base[:, None].expand(n, nb).reshape(-1)  # (N * B,) the sensor cell of each (pose, bin)
         if self.dense:  # fixed shapes (N, B, L): no host sync
             length = t["dense_off"].shape[1]
             seen = torch.arange(length, device=dev)[None] < counts[:, None]  # (N * B, L)
-            flat = (base.repeat_interleave(nb)[:, None] + t["dense_off"][group]).masked_fill_(~seen, dummy)
+            flat = (base_k[:, None] + t["dense_off"][group]).masked_fill_(~seen, dummy)
             flat = flat.reshape(n, -1)
         else:  # the visible prefixes, enumerated exactly (their total length is a host number)
-            flat = self._enumerate(t, start, counts, base.repeat_interleave(nb))
+            flat = self._enumerate(t, start, counts, base_k)
         state = self._fog_flat.index_select(0, flat.reshape(-1)).view(flat.shape)  # what each visible cell adds
         if self.dense:
             self._fog_flat.index_fill_(0, flat.reshape(-1), 0)
