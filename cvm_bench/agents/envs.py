@@ -313,13 +313,14 @@ class VecEnv:
             return self._set_spec(to_obs_dict(obs, self.device))
         self._episode[:] = episode
         obs = self.reset()
-        if self._actions is not None and actions is not None:
-            for a in actions[0] if self.num_envs == 1 else []:  # CPU ManiSkill batch: one env
-                res = self.step(a.unsqueeze(0).to(self.device))
-                if bool((res.terminated | res.truncated).any()):
-                    raise RuntimeError("VecEnv.load_state_dict: a replayed action ended the episode; "
-                                       "the state was saved by a different env configuration")
-                obs = res.obs
+        if self._actions is None or actions is None:  # GPU batch, or a state saved on the GPU
+            return obs
+        for a in actions[0]:  # the CPU ManiSkill batch holds one env
+            res = self.step(a.unsqueeze(0).to(self.device))
+            if bool((res.terminated | res.truncated).any()):
+                raise RuntimeError("VecEnv.load_state_dict: a replayed action ended the episode; "
+                                   "the state was saved by a different env configuration")
+            obs = res.obs
         return obs
 
     # ------------------------------------------------------------------------------ step
