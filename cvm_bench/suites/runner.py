@@ -269,7 +269,7 @@ def run_suite(suite: Suite, out: str | Path, ray_address: str | None = None, max
     if check_registries:  # every run's config, before anything is written
         suite.validate()
     check_existing(suite, out)
-    if not ray_address and not force:
+    if not ray_address and not force and not dry_run:  # a dry run validates and lists; it runs nothing
         check_cpu_sized(suite, cuda_device_count())
     specs = suite.runs()
     states = {s.run_id: _run_state(out / s.run_id) for s in specs}

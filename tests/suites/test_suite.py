@@ -105,7 +105,8 @@ def test_run_command_reports_a_malformed_suite_file(tmp_path, capsys):
 
 def test_builtin_suites_name_only_registered_tasks_and_methods():
     for name in builtin_suites():
-        load_suite(name).check_registries()  # raises SuiteError naming the unknown task or method
+        # every run's TrainConfig, and its kwargs against the real method classes and task constructors
+        load_suite(name).validate()
     with pytest.raises(SuiteError, match="unknown task 'A-v1'"):
         parse_suite(GOOD, "x.toml").check_registries()
     typo = parse_suite(GOOD.replace('tasks = ["A-v1", "B-v1"]', 'tasks = ["PushCube-v1"]')
@@ -125,6 +126,12 @@ def test_dry_run_lists_every_run_and_trains_nothing(tmp_path, capsys):
     assert summary["pending"] == ["PushCube-v1__ppo__s3", "PushCube-v1__rnd__s3", "PushCube-v1__ppo__s4",
                                   "PushCube-v1__rnd__s4"]
     assert err.count("pending") == 4 and not (tmp_path / "out").exists()
+
+
+def test_dry_run_of_a_gpu_suite_validates_and_lists_on_any_machine(tmp_path, capsys):
+    assert main(["run", "generalization", "--out", str(tmp_path / "g"), "--dry-run"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1])["runs"] == 240
+    assert not (tmp_path / "g").exists()
 
 
 def test_gpu_sized_suite_is_refused_on_a_cpu_machine(tmp_path, capsys):
