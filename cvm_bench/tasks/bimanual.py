@@ -425,5 +425,9 @@ class BimanualPepperEnv(BaseEnv):
         """(N,) in [0, 1]: 1 - tanh(5 * distance from a TCP position (N, 3) to the pepper)."""
         return 1 - torch.tanh(5 * torch.linalg.norm(self.pepper.pose.p - tcp_p, dim=1))
 
+    def compute_sparse_reward(self, obs: Any, action: torch.Tensor, info: dict):
+        """(N,) float32: 1.0 on success, else 0.0 (ManiSkill's default would return the bool success)."""
+        return info["success"].float()
+
     def compute_normalized_dense_reward(self, obs: Any, action: torch.Tensor, info: dict):
         return self.compute_dense_reward(obs=obs, action=action, info=info) / self.MAX_DENSE_REWARD

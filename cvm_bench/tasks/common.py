@@ -16,7 +16,7 @@ import torch
 from gymnasium import spaces
 from transforms3d.euler import euler2quat
 
-__all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_robot_uids"]
+__all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_array_action", "check_robot_uids"]
 
 # ----------------------------------------------------------------- arm base poses
 ARM_BASE_Y = 0.75
@@ -74,7 +74,11 @@ def _as_tensor(value: Any) -> torch.Tensor:
     return torch.as_tensor(np.asarray(value))
 
 
-def _check_leaf(name: str, value: Any, space: spaces.Space, num_envs: int) -> None:
+def check_array_action(name: str, value: Any, space: spaces.Space, num_envs: int) -> None:
+    """ValueError unless ``value`` is one valid action of a Box or Discrete ``space`` (see check_action).
+
+    ``name`` starts the message (e.g. ``"GraspEnv action for 'panda_wristcam-0'"``).
+    """
     try:
         a = _as_tensor(value)
     except (TypeError, ValueError) as e:
@@ -143,11 +147,11 @@ def check_action(env: Any, action: Any) -> None:
         if set(action) != set(space.keys()):
             raise ValueError(f"{task} action keys {sorted(action)} != robot uids {sorted(space.keys())}")
         for uid, sub in space.items():
-            _check_leaf(f"{task} action for {uid!r}", action[uid], sub, num_envs)
+            check_array_action(f"{task} action for {uid!r}", action[uid], sub, num_envs)
         return
     if isinstance(action, dict):
         raise ValueError(f"{task} takes an array action for {_describe(space)}, got a dict with keys {sorted(action)}")
-    _check_leaf(f"{task} action", action, space, num_envs)
+    check_array_action(f"{task} action", action, space, num_envs)
 
 
 def _check_finite(name: str, value: Any) -> None:
