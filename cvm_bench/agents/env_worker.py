@@ -239,7 +239,9 @@ def make_cpu_env(task: str, obs_mode: str, env_kwargs: dict, run_seed: int, purp
         die_with_parent()
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 
-    import cvm_bench.tasks  # noqa: F401  registers the CVM-* ids in a spawned worker
+    from cvm_bench.tasks import load_task_modules
+
+    load_task_modules()  # a spawned worker: register the CVM-* ids and ManiSkill's built-ins
 
     rng = PrivateRng(worker_seed(run_seed, purpose, index), dedicated=worker_process)
     with rng.active():
