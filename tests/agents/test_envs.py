@@ -3,6 +3,8 @@
 from __future__ import annotations
 
 import json
+import os
+import signal
 import subprocess
 import sys
 import time
@@ -154,4 +156,7 @@ def test_async_workers_die_with_a_sigkilled_trainer(tmp_path):
     deadline = time.monotonic() + 10
     while any(_alive(p) for p in pids) and time.monotonic() < deadline:
         time.sleep(0.1)
-    assert not any(_alive(p) for p in pids), f"workers {pids} outlived their trainer"
+    survivors = [p for p in pids if _alive(p)]
+    for p in survivors:  # do not leave them replaying for minutes after a failure
+        os.kill(p, signal.SIGKILL)
+    assert not survivors, f"workers {survivors} outlived their trainer"
