@@ -5,7 +5,10 @@ room-coverage task: fog-of-war reveal plus a 32-ray depth scan) at N = 1, 64, 51
 for the numpy/open3d reference and the torch path (``device="cpu"`` with torch and open3d on
 one thread; ``device="cuda"`` too when a GPU is present), side by side in one run. The plans
 are a pool of 64 generated layouts (env i gets layout i % 64); every call gets new random
-poses, as a moving robot would. Reported: env-steps/s = N * calls / wall seconds.
+poses, as a moving robot would. Reported: env-steps/s = N * calls / seconds, where seconds are
+this process's CPU time on the host paths (process_time: on a shared, busy machine, waiting for
+a core does not count; one thread, so CPU time is the time a free core would take) and wall
+time with a synchronize on CUDA.
 
 Part 2, the share of a full CPU navigation step: every room-coverage task next to ManiSkill's
 PickCube-v1 in this one process (one env each, state observations, random actions, a reset
@@ -118,12 +121,13 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
             first_s = time.perf_counter() - t0
             if device == "cuda":
                 torch.cuda.synchronize()
-            t0 = time.perf_counter()
+            clock = time.perf_counter if device == "cuda" else time.process_time
+            t0 = clock()
             for k in range(1, calls + 1):
                 cov.reveal_and_scan(*args[k])
             if device == "cuda":
                 torch.cuda.synchronize()
-            dt = time.perf_counter() - t0
+            dt = clock() - t0
             rows.append({"impl": impl, "device": device or "host", "num_envs": n, "tier": tier,
                          "env_steps_per_s": n * calls / dt, "ms_per_call": 1e3 * dt / calls, "first_call_s": first_s})
             print(f"coverage alone  {tier}  N={n:5d}  {impl:13s} {device or 'host':4s}  "
