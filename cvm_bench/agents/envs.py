@@ -347,18 +347,28 @@ class VecEnv:
         env_idx = torch.nonzero(done).flatten()
         idx = env_idx.cpu().numpy()
         self._episode[idx] += 1
-        if self.num_envs == 1:
+        if self.num_envs == 1:  # CPU sim: the plain seeded reset, exactly as reset() does it
             obs, _ = self.env.reset(seed=self._seeds(idx))
             return obs
-        # GPU partial reset: ManiSkill seeds a seeded reset's torch draws with the FIRST env's seed for
-        # the whole batch, so a seeded partial reset would repeat draws; set each env's episode seed and
-        # numpy episode RNG ourselves and seed torch from all the resetting envs' seeds.
-        from mani_skill.utils.randomization.batched_rng import BatchedRNG
+        return self._partial_reset(env_idx, idx)
+
+    def _partial_reset(self, env_idx: torch.Tensor, idx: np.ndarray):
+        """Reset envs ``idx`` of a ManiSkill batch to their episodes' seeds; returns the batch's obs.
+
+        ManiSkill seeds a seeded reset's torch draws with the FIRST env's seed for the whole batch,
+        so seeded partial resets would repeat draws. Here each env's episode seed and numpy episode
+        RNG (``_episode_seed``, ``_batched_episode_rng``, and ``_episode_rng``, env 0's) are set directly and torch is seeded from
+        all the resetting envs' seeds (``batch_seed``); the reset itself is unseeded (``seed=None``
+        keeps ManiSkill's main RNG and these episode RNGs). Best effort on GPU: batched torch draws
+        still depend on which envs reset together.
+        """
+        from mani_skill.envs.utils.randomization.batched_rng import BatchedRNG
 
         base = self.env.base_env
-        seeds = np.asarray(self._seeds(idx), dtype=np.int64)
+        seeds = episode_seed(self.seed, self.purpose, idx, self._episode[idx])
         base._episode_seed[idx] = seeds
         base._batched_episode_rng[idx] = BatchedRNG.from_seeds(seeds, backend=base._batched_rng_backend)
+        base._episode_rng = base._batched_episode_rng[0]  # as ManiSkill keeps it (older tasks draw from it)
         devices = [self.env.device] if torch.device(self.env.device).type == "cuda" else []
         with torch.random.fork_rng(devices=devices):
             torch.manual_seed(batch_seed(seeds))

@@ -163,6 +163,21 @@ def test_ignore_terminations_keeps_rewards_and_success_but_not_the_ending(vector
     torch.testing.assert_close(kept[0].final_obs["state"], cut[0].final_obs["state"], rtol=0, atol=0)
 
 
+def test_batch_partial_reset_path_is_seeded_per_env_on_the_cpu_sim():
+    # the GPU batch's per-env partial reset, run on a one-env CPU batch: the same (env, episode)
+    # always starts the same way, another episode starts differently
+    env = VecEnv("PushCube-v1", num_envs=1, env_kwargs={"max_episode_steps": 5}, seed=8)
+    env.reset()
+    idx, starts = np.array([0]), []
+    for k in (3, 4, 3):
+        env._episode[:] = k
+        starts.append(torch.as_tensor(env._partial_reset(torch.tensor([0]), idx)).clone())
+        assert env.env.base_env._episode_seed[0] == episode_seed(8, "train", 0, k)
+        env.step(torch.rand(1, 8))  # the sim moves on between resets
+    env.close()
+    assert torch.equal(starts[0], starts[2]) and not torch.equal(starts[0], starts[1])
+
+
 @pytest.mark.gpu
 def test_gpu_batch_resets_draw_a_new_seeded_state_per_env_and_episode():
     kw = dict(num_envs=16, sim_backend="physx_cuda", env_kwargs={"max_episode_steps": 5}, seed=4)
