@@ -37,6 +37,7 @@ class _Timed:
 
     def __init__(self, task: str, seed: int):
         import gymnasium as gym
+        import mani_skill.envs  # noqa: F401  (registers PickCube-v1)
 
         import cvm_bench.tasks  # noqa: F401  (registers the CVM-* tasks)
 
@@ -140,7 +141,7 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
 def main() -> int:
     p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     p.add_argument("--calls", type=int, default=20, help="reveal_and_scan calls per (N, implementation)")
-    p.add_argument("--envs", default="1,64,512,4096", help="comma-separated numbers of envs")
+    p.add_argument("--envs", default="1,64,512,4096", help="comma-separated numbers of envs ('' skips part 1)")
     p.add_argument("--tier", default="1F6R-easy")
     p.add_argument("--threads", type=int, default=1, help="CPU threads of torch and open3d")
     p.add_argument("--nav-steps", type=int, default=2000, help="steps per task of part 2 (0: skip it)")
@@ -148,7 +149,7 @@ def main() -> int:
     p.add_argument("--json", action="store_true", help="print one JSON object on the last line")
     args = p.parse_args()
     _threads(args.threads)
-    alone = coverage_alone([int(v) for v in args.envs.split(",")], args.calls, args.tier, args.seed)
+    alone = coverage_alone([int(v) for v in args.envs.split(",") if v.strip()], args.calls, args.tier, args.seed)
     by = {(r["num_envs"], r["impl"], r["device"]): r["env_steps_per_s"] for r in alone}
     for n in sorted({r["num_envs"] for r in alone}):
         print(f"N={n:5d}  vs numpy: torch cpu x{by[(n, 'torch', 'cpu')] / by[(n, 'numpy', 'host')]:.2f}, "
