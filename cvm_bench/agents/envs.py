@@ -298,6 +298,8 @@ class VecEnv:
         env restarts its current episode k_i from its seeded reset (the actions of an unfinished
         episode are not kept; GPU resets of a whole batch also draw torch randomness batch-wise).
         """
+        if not isinstance(state, dict) or "episode" not in state:
+            raise ValueError(f"VecEnv.load_state_dict: expected the dict of VecEnv.state_dict(), got {type(state).__name__}")
         for key in ("task", "num_envs", "seed", "purpose"):
             if state.get(key) != getattr(self, key):
                 raise ValueError(f"VecEnv.load_state_dict: state has {key}={state.get(key)!r}, this env has "
