@@ -6,8 +6,11 @@ counts; walls, floor slabs and ramps are PhysX static boxes built from the plan,
 and the goal is a red post (visual only: the rover drives through it).
 A fog-of-war map (:class:`cvm_bench.coverage.BatchedCoverage`, paper eq. 28)
 records the floor the robot's 90-degree, 5 m sensor has seen; ``info`` reports
-it every step. The observation modes, reward modes and layouts are documented on
-:class:`RoomCoverageEnv`; the protocol behind them is in docs/protocol.md.
+it every step; ``coverage_device`` picks its implementation ("auto": the torch path on the
+env device with the GPU sim, the numpy/open3d reference with the CPU sim; None: the
+reference; a device string: the torch path there). The observation modes, reward modes
+and layouts are documented on :class:`RoomCoverageEnv`; the protocol behind them is in
+docs/protocol.md.
 
 Episode records: ``env.unwrapped.last_episode_records()`` returns per env the
 record of its last finished episode (see docs/architecture.md): plan,
@@ -43,7 +46,7 @@ from cvm_bench.tasks.room_scene import (
     build_plan,
 )
 from cvm_bench.tasks.rover import CAMERA_HEIGHT, MAX_ANGULAR, ROVER_RADIUS, Rover
-from cvm_bench.tasks.rover_sensing import CAMERA_FORWARD, ColumnDepth, detect_goal
+from cvm_bench.tasks.rover_sensing import CAMERA_FORWARD, ColumnDepth
 
 __all__ = ["RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv", "RoomCoverageHardEnv"]
 
@@ -135,6 +138,7 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         depth_far: float = 10.0,
         success_radius: float = 0.5,
         success_hold_steps: int = 5,
+        coverage_device: str | None = "auto",
         **kwargs,
     ):
         robot_uids = check_robot_uids(type(self).__name__, robot_uids, self.SUPPORTED_ROBOTS)
@@ -168,6 +172,9 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
             raise ValueError(f"need scan_rays >= 1, success_hold_steps >= 1, image_size >= 8; got "
                              f"{scan_rays}, {success_hold_steps}, {image_size}")
         self.layout_seed = layout_seed
+        if coverage_device not in ("auto", None) and not isinstance(coverage_device, str):
+            raise ValueError(f"coverage_device must be 'auto', None or a torch device string, got {coverage_device!r}")
+        self._coverage_device = coverage_device
         # ManiSkill's guard of privileged extras: only the state modes see the ground truth
         self._egocentric = "state" not in str(kwargs.get("obs_mode") or self.SUPPORTED_OBS_MODES[0])
         self.cell_size, self.fov_deg, self.max_range = float(cell_size), float(fov_deg), float(max_range)
@@ -243,8 +250,13 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
             build_plan(self.scene, i, plan)
         self._goal_marker = build_goal_marker(self.scene)
         if self._coverage is None:
+            # "auto": the torch path on the env device with the GPU sim (no host sync per step), the
+            # numpy/open3d reference with the CPU sim (fastest for one env there)
+            dev = self._coverage_device
+            if dev == "auto":
+                dev = self.device if self.gpu_sim_enabled else None
             self._coverage = BatchedCoverage(plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
-                                             max_range=self.max_range)
+                                             max_range=self.max_range, device=dev)
         else:
             self._coverage.set_plans(plans)
         self._build_spawn_tables(plans)
@@ -335,10 +347,18 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         return torch.linalg.norm(pose[:, :2] - self._goal[:, :2], dim=1)
 
     def _detect_goal(self, pose: torch.Tensor) -> torch.Tensor:
-        """(N, 3) float32 goal detection (seen, bearing, distance) on the env device, see :func:`detect_goal`."""
-        out = detect_goal(self._coverage.raycaster, pose.detach().cpu().numpy(), self._goal.detach().cpu().numpy(),
-                          Rover.camera_fov_deg, self.max_range, CAMERA_FORWARD)
-        return torch.from_numpy(out).to(self.device)
+        """(N, 3) float32 on the env device: seen flag, bearing (rad, left positive) and distance (m) of the
+        goal from the camera; seen while it is on the robot's floor, inside the camera's horizontal FOV,
+        within ``max_range`` and no wall is nearer along the ray (the coverage maps' batched
+        ``goal_visible``: on the device with the torch path); zeros when not seen."""
+        c, s = torch.cos(pose[:, 2]), torch.sin(pose[:, 2])
+        cx, cy = pose[:, 0] + CAMERA_FORWARD * c, pose[:, 1] + CAMERA_FORWARD * s
+        seen, bearing, dist = self._coverage.goal_visible(
+            self._goal[:, 0], self._goal[:, 1], self._goal[:, 2].long(), cx, cy, pose[:, 2], pose[:, 3].long(),
+            fov_deg=Rover.camera_fov_deg, max_range=self.max_range)
+        seen, bearing, dist = (torch.as_tensor(v, device=self.device) for v in (seen, bearing, dist))
+        out = torch.stack([torch.ones_like(dist), bearing.float(), dist.float()], 1)
+        return torch.where(seen.reshape(-1, 1), out, torch.zeros_like(out))
 
     def _pose_floor(self) -> torch.Tensor:
         """(N, 4) float32 on the env device: x, y, yaw, floor (the nearest floor to the body's height)."""
@@ -430,8 +450,8 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
             success=self._at_goal_steps >= self.success_hold_steps,
             distance_to_goal=self._goal_distance(pose),
             same_floor=pose[:, 3] == self._goal[:, 2],
-            coverage=torch.from_numpy(self._coverage.fraction.astype(np.float32)).to(dev),
-            revealed_area_m2=torch.from_numpy(self._coverage.revealed_area_m2.astype(np.float32)).to(dev),
+            coverage=torch.as_tensor(self._coverage.fraction, dtype=torch.float32, device=dev),
+            revealed_area_m2=torch.as_tensor(self._coverage.revealed_area_m2, dtype=torch.float32, device=dev),
         )
 
     # ------------------------------------------------------------------ rewards
@@ -522,7 +542,8 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
 
     @property
     def coverage_map(self) -> BatchedCoverage:
-        """The live fog-of-war maps of the N envs (numpy, host memory)."""
+        """The live fog-of-war maps of the N envs: the numpy reference in host memory (CPU sim default), or
+        the torch path on ``coverage_device`` (GPU sim default)."""
         return self._coverage
 
     @property

@@ -9,7 +9,6 @@ env's running episode into ``_last`` when the env is reset, and turns those into
 
 from __future__ import annotations
 
-import numpy as np
 import torch
 
 from cvm_bench.tasks import task_id_of
@@ -72,8 +71,8 @@ class EpisodeRecords:
             env_idx, device=self.device).long()
         keep = self._traj_len[idx] > 1
         dev = self.device
-        cov = torch.from_numpy(self._coverage.fraction.astype(np.float32)).to(dev)
-        area = torch.from_numpy(self._coverage.revealed_area_m2.astype(np.float32)).to(dev)
+        cov = torch.as_tensor(self._coverage.fraction, dtype=torch.float32, device=dev)  # numpy or torch path
+        area = torch.as_tensor(self._coverage.revealed_area_m2, dtype=torch.float32, device=dev)
         last = self._last
 
         def put(name, value):

@@ -1,7 +1,7 @@
-"""What the rover's own sensors give in the egocentric obs modes: depth images by columns, goal detection.
+"""Depth images of the rover's forward camera by columns (the egocentric depth obs modes).
 
-Both work on host numpy arrays next to the plan raycaster (:class:`cvm_bench.coverage.PlanRaycaster`,
-open3d); :class:`cvm_bench.tasks.room_coverage.RoomCoverageEnv` calls them once per control step.
+Works on host numpy arrays next to the plan raycaster (:class:`cvm_bench.coverage.PlanRaycaster`,
+open3d); :class:`cvm_bench.tasks.room_coverage.RoomCoverageEnv` calls it once per control step.
 """
 
 from __future__ import annotations
@@ -12,7 +12,7 @@ import numpy as np
 
 from cvm_bench.coverage.floorplan import FloorPlan
 
-__all__ = ["CAMERA_FORWARD", "ColumnDepth", "detect_goal", "full_height_walls"]
+__all__ = ["CAMERA_FORWARD", "ColumnDepth", "full_height_walls"]
 
 CAMERA_FORWARD = 0.17
 """The forward camera's offset ahead of the body centre (m; camera_link in rover.urdf)."""
@@ -60,26 +60,3 @@ class ColumnDepth:
         depth = np.where(t_floor < t_wall, t_floor, wall)
         depth = np.where(np.isfinite(depth) & (depth <= self.depth_far), depth, 0.0)
         return depth.astype(np.float32).reshape(-1, self.size, self.size)
-
-
-def detect_goal(raycaster, pose: np.ndarray, goal: np.ndarray, fov_deg: float, max_range: float,
-                camera_forward: float = CAMERA_FORWARD) -> np.ndarray:
-    """Egocentric goal detection from the camera, ``camera_forward`` m ahead of the body centre.
-
-    pose: (N, 4) x, y, yaw, floor of the body; goal: (N, 3) x, y, floor -> (N, 3) float32 seen flag,
-    bearing (rad, left positive) and distance (m) from the camera. Seen while the goal is on the
-    robot's floor, inside the camera's horizontal FOV, within ``max_range`` and no wall is nearer
-    along the horizontal ray to it; all zeros when not seen.
-    """
-    p, g = np.asarray(pose, np.float64), np.asarray(goal, np.float64)
-    c, s = np.cos(p[:, 2]), np.sin(p[:, 2])
-    cx, cy = p[:, 0] + camera_forward * c, p[:, 1] + camera_forward * s
-    dx, dy = g[:, 0] - cx, g[:, 1] - cy
-    dist = np.hypot(dx, dy)
-    bearing = np.arctan2(-s * dx + c * dy, c * dx + s * dy)
-    floor = p[:, 3].astype(np.int64)
-    wall = raycaster.horizontal(cx, cy, floor, (p[:, 2] + bearing)[:, None])[:, 0]
-    seen = ((floor == g[:, 2].astype(np.int64)) & (np.abs(bearing) <= math.radians(fov_deg) / 2)
-            & (dist <= max_range) & (wall >= dist))
-    out = np.stack([np.ones_like(dist), bearing, dist], 1)
-    return np.where(seen[:, None], out, 0.0).astype(np.float32)

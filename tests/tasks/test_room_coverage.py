@@ -505,3 +505,29 @@ def test_bad_robot_and_bad_actions_named():
         env.step(np.array([3]))
     finally:
         env.close()
+
+
+def test_torch_coverage_path_matches_the_reference_in_the_env():
+    """coverage_device="cpu" runs the coverage helper's torch path inside the env (GPU sim's default)."""
+    from cvm_bench.coverage.fog import BatchedCoverage
+
+    runs = []
+    for dev in (None, "cpu"):
+        env = _make(layout_seed=2, obs_mode="depth", image_size=16, coverage_device=dev, max_episode_steps=80)
+        try:
+            u = env.unwrapped
+            assert isinstance(u.coverage_map, BatchedCoverage) == (dev is None)
+            env.reset(seed=4)
+            rng = np.random.default_rng(0)
+            cov, seen = [], []
+            for a in rng.integers(0, 7, 60):
+                obs, _, _, _, info = env.step(np.array([a]))
+                cov.append(float(info["coverage"][0]))
+                seen.append(obs["extra"]["goal_seen"].clone())
+            runs.append((np.array(cov), torch.cat(seen), u.agent.base_pose().clone()))
+        finally:
+            env.close()
+    (c0, s0, p0), (c1, s1, p1) = runs
+    assert torch.equal(p0, p1)  # coverage never feeds back into the dynamics
+    assert np.abs(c0 - c1).max() <= 0.005 and c0[-1] > c0[0]
+    assert torch.equal(s0, s1)
