@@ -142,9 +142,9 @@ def die_with_parent() -> None:
     try:
         libc = ctypes.CDLL(None, use_errno=True)
         if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:  # 1 = PR_SET_PDEATHSIG
-            warnings.warn(f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(ctypes.get_errno())}")
+            warnings.warn(f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(ctypes.get_errno())}", stacklevel=2)
     except (OSError, AttributeError) as e:
-        warnings.warn(f"prctl(PR_SET_PDEATHSIG) unavailable: {e}")
+        warnings.warn(f"prctl(PR_SET_PDEATHSIG) unavailable: {e}", stacklevel=2)
         return
     if os.getppid() != parent.pid:  # the parent died before prctl took effect
         os._exit(1)

@@ -35,7 +35,14 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from cvm_bench.agents.env_worker import PURPOSES, SeededEpisodes, batch_seed, episode_seed, make_cpu_env, wrap_maniskill
+from cvm_bench.agents.env_worker import (
+    PURPOSES,
+    SeededEpisodes,
+    batch_seed,
+    episode_seed,
+    make_cpu_env,
+    wrap_maniskill,
+)
 from cvm_bench.agents.types import EnvSpec, Obs
 
 __all__ = ["OBS_KEYS", "StepResult", "VecEnv", "check_task", "episode_seed", "make_vec_env", "to_obs_dict",
@@ -187,7 +194,7 @@ class VecEnv:
         else:
             self.kind = "maniskill"
         if self.sim_backend != "cpu" and vector != "auto":
-            warnings.warn(f"vector={vector!r} applies to the CPU sim only; {self.sim_backend} runs one batch")
+            warnings.warn(f"vector={vector!r} applies to the CPU sim only; {self.sim_backend} runs one batch", stacklevel=2)
 
         if self.kind == "maniskill":
             from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv

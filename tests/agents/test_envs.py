@@ -13,8 +13,8 @@ import pytest
 import torch
 
 from cvm_bench.agents.envs import VecEnv, check_task, to_obs_dict
-from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.networks import ActorCritic
+from cvm_bench.agents.types import EnvSpec
 
 # PushCube-v1 state: qpos (9), qvel (9), tcp pose (7), goal position (3), cube pose (7). With zero
 # actions the cube does not move and the goal is fixed within an episode: both change only on reset.
