@@ -18,7 +18,8 @@ reward scale; the paper states lambda_BC but not the Q scale), else 1.
 
 Image observations go through ``networks.ObsEncoder`` (the online conv encoder); it is trained
 by the critic loss and the actor reads its detached features (DrQ's convention). State
-vectors are standardised with the dataset's mean and std. All tensors live on one device;
+vectors are standardised with the dataset's mean and std (dims the dataset never varies are
+zeroed, see ``_input_scale``). All tensors live on one device;
 an update makes no host sync except the optional ``metrics`` read-out.
 """
 
@@ -93,6 +94,15 @@ class SACConfig:
 PRESETS = {"navigation": dict(hidden=(256, 256)), "manipulation": dict(hidden=(256, 256, 256))}
 
 
+def _input_scale(std: torch.Tensor, floor: float = 1e-2) -> torch.Tensor:
+    """Divisor of each standardised state dim: its dataset std (at least ``floor``), or +inf (the input is
+    always 0) where the dataset never varies it. A constant dim carries nothing to learn from, and
+    dividing the first off-data jitter by a ~0 std (e.g. the idle arm's velocities) sends the policy
+    far out of distribution at once."""
+    std = std.float()
+    return torch.where(std > 1e-6, std.clamp_min(floor), torch.full_like(std, math.inf)).clone()
+
+
 def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for h in hidden:
@@ -132,7 +142,7 @@ class SACBC(nn.Module):
             0.98 * math.log(A) if self.discrete else -float(A))
         D = spec.obs_shapes["state"][0] if "state" in spec.obs_shapes else 0
         self.register_buffer("state_mean", torch.zeros(D) if state_mean is None else state_mean.float().clone())
-        self.register_buffer("state_std", torch.ones(D) if state_std is None else state_std.float().clamp_min(1e-3).clone())
+        self.register_buffer("state_std", torch.ones(D) if state_std is None else _input_scale(state_std))
         if not self.discrete:
             low = torch.as_tensor(action_low, dtype=torch.float32).reshape(-1)
             high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
