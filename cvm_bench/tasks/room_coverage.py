@@ -498,7 +498,7 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
     def _raycast_depth(self) -> torch.Tensor:
         """(N, S, S, 1) int16 z-depth in mm of the forward camera against the plan meshes (0 beyond
         ``depth_far``): by columns on single-floor plans without ramps, else one ray per pixel."""
-        p = self.agent.base_pose()
+        p = self.agent.base_pose().cpu()  # the open3d raycasts run on the host (a sync on the GPU sim)
         x = p[:, 0] + CAMERA_FORWARD * torch.cos(p[:, 3])
         y = p[:, 1] + CAMERA_FORWARD * torch.sin(p[:, 3])
         if self._column_depth.exact:
