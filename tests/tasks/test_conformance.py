@@ -6,11 +6,14 @@ control modes, flat and dict state round trips, reconfiguration, time limits, re
 modes, gymnasium vector envs, ``RecordEpisode`` (through ``cvm_bench.tasks.wrappers.BoxActionWrapper``)
 read back with ManiSkill's trajectory utilities, and a clear error for an unsupported robot.
 
-Cost: CPU rendering of the bimanual scene's three cameras is about a second per frame here, so the
-visual obs modes take one reset and two steps each, and the full list of visual modes runs on
-CVM-Grasp-v1 only (the three manipulation tasks share one observation implementation); the others
-run rgb, the paper's mode. Likewise the render modes (all three on CVM-Grasp-v1, "all" = both
-pictures on the other two) and the async vector env (once per action space kind: Dict, Discrete).
+Cost: every env that renders (a visual obs mode, a render mode, a video) sets up SAPIEN's renderer,
+seconds of CPU each with lavapipe. The tasks of a family share one implementation (the bimanual
+scene; the rover and its plan-built scene), so the rendering checks run in full on one task per
+family, ``FULL`` (CVM-Grasp-v1, CVM-RoomCoverage-Easy-v1), and reduced on the others: the paper's
+obs mode (manipulation ``rgb``) or the non-rendering ones (navigation ``depth`` is raycast), render
+mode ``"all"`` (it draws both the rgb_array and the sensors picture), a video for one task with
+clutter; the async vector env runs once per action space kind (Dict, Discrete). Everything that does
+not render runs on all six ids.
 """
 
 from __future__ import annotations
@@ -44,11 +47,15 @@ def _make(task: str, **kw):
     return gym.make(task, **kw)
 
 
+FULL = ("CVM-Grasp-v1", "CVM-RoomCoverage-Easy-v1")  # one task per family gets every rendering check
+
+
 def _obs_modes(task: str) -> list[str]:
     if _is_nav(task):
-        return list(REGISTERED_ENVS[task].cls.SUPPORTED_OBS_MODES)
+        modes = list(REGISTERED_ENVS[task].cls.SUPPORTED_OBS_MODES)
+        return modes if task in FULL else [m for m in modes if m in ("state", "state_dict", "none", "depth")]
     # sensor_data = rgb + depth + segmentation + position, so rgbd and any texture mix are covered by it
-    visual = ["rgb", "depth", "sensor_data", "pointcloud"] if task == "CVM-Grasp-v1" else ["rgb"]
+    visual = ["rgb", "depth", "sensor_data", "pointcloud"] if task in FULL else ["rgb"]
     return ["state", "state_dict", "none", *visual]
 
 
@@ -265,7 +272,7 @@ def test_default_time_limit_is_the_registered_one(task):
 # ---------------------------------------------------------------------- render modes
 def _render_modes(task: str) -> list[str]:
     # "all" draws both the rgb_array and the sensors picture; the bimanual scenes share one renderer setup
-    return ["all"] if task in ("CVM-Handover-v1", "CVM-TargetedHandover-v1") else ["rgb_array", "sensors", "all"]
+    return ["rgb_array", "sensors", "all"] if task in FULL else ["all"]
 
 
 @pytest.mark.parametrize("task,render_mode", [(t, m) for t in TASKS for m in _render_modes(t)])
@@ -311,7 +318,7 @@ def test_gymnasium_vector_envs(task, kind):
 
 
 # ---------------------------------------------------------------- RecordEpisode
-@pytest.mark.parametrize("task", TASKS)
+@pytest.mark.parametrize("task", [*FULL, "CVM-TargetedHandover-v1"])  # Dict, Discrete, Dict with clutter
 def test_record_episode_video_and_trajectory(task, tmp_path):
     from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
     from mani_skill.utils.io_utils import load_json
