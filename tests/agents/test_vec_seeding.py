@@ -178,6 +178,26 @@ def test_batch_partial_reset_path_is_seeded_per_env_on_the_cpu_sim():
     assert torch.equal(starts[0], starts[2]) and not torch.equal(starts[0], starts[1])
 
 
+@pytest.mark.parametrize("task, vector, num_envs", [
+    ("CVM-RoomCoverage-Easy-v1", "auto", 1), ("CVM-Grasp-v1", "auto", 1), ("PushCube-v1", "sync", 2),
+])
+def test_envs_never_draw_from_the_callers_generators(task, vector, num_envs):
+    # evaluation envs live in the trainer's process: their resets and steps must not move its streams
+    env = VecEnv(task, num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 4}, seed=1)
+    random.seed(1)
+    np.random.seed(1)
+    torch.manual_seed(1)
+    before = (random.getstate(), np.random.get_state()[1].copy(), torch.get_rng_state().clone())
+    env.reset()
+    for _ in range(9):  # two auto-resets
+        env.step(torch.zeros(num_envs, dtype=torch.long) if env.discrete else torch.zeros(num_envs, *env.action_shape))
+    counters = env.episode_counters
+    env.close()
+    assert counters.tolist() == [2] * num_envs
+    assert random.getstate() == before[0] and np.array_equal(np.random.get_state()[1], before[1])
+    assert torch.equal(torch.get_rng_state(), before[2])
+
+
 @pytest.mark.gpu
 def test_gpu_batch_resets_draw_a_new_seeded_state_per_env_and_episode():
     kw = dict(num_envs=16, sim_backend="physx_cuda", env_kwargs={"max_episode_steps": 5}, seed=4)
