@@ -109,10 +109,11 @@ def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
     ("sync", 2, "CVM-RoomCoverage-Easy-v1"),
 ])
 def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task):
-    env_kwargs = {"max_episode_steps": HORIZON}
-    if "RoomCoverage" in task:
-        env_kwargs.update(layout_seed=0, reward_mode="dense")
-    kw = dict(num_envs=num_envs, vector=vector, env_kwargs=env_kwargs, seed=5)
+    env_kwargs, obs_mode = {"max_episode_steps": HORIZON}, "state"
+    if "RoomCoverage" in task:  # egocentric depth: dict observations come back from the workers
+        env_kwargs.update(layout_seed=0, reward_mode="dense", image_size=32)
+        obs_mode = "depth"
+    kw = dict(num_envs=num_envs, vector=vector, obs_mode=obs_mode, env_kwargs=env_kwargs, seed=5)
     env = VecEnv(task, **kw)
     acts = _actions(env, 2 * HORIZON + 40, 1)
     cut = HORIZON + 7  # mid-episode, after an auto-reset
@@ -124,7 +125,8 @@ def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task)
     env.close()
     fresh = VecEnv(task, **kw)
     obs = fresh.load_state_dict(state)
-    assert fresh.spec is not None and obs["state"].shape == (num_envs, *fresh.spec.obs_shapes["state"])
+    assert fresh.spec is not None and set(obs) == set(fresh.spec.obs_shapes)
+    assert all(v.shape == (num_envs, *fresh.spec.obs_shapes[k]) for k, v in obs.items())
     again = _play(fresh, acts[cut:])
     fresh.close()
     assert _same(rest, again)
