@@ -218,17 +218,25 @@ def collect(
     obs_mode: str = "state",
     env_kwargs: dict | None = None,
     progress: bool = True,
+    episode_seeds: list[int] | None = None,
 ) -> dict:
     """Roll out the solver of ``task`` for ``episodes`` episodes into ``out_dir``; returns the card.
 
     episodes: default the paper's count (:data:`DEFAULT_EPISODES`). out_dir: default
     :func:`default_dataset_dir`. Episode i uses seed ``seed + i``. ``env_kwargs`` are added to
     the solver's own ``gym.make`` kwargs (e.g. ``max_episode_steps``, ``camera_size``).
+    ``episode_seeds``: explicit reset seeds, one per episode, instead of ``seed + i`` (e.g. demos of
+    exactly the episodes an evaluation plays).
     Re-running with the same arguments continues after the episodes already written (and
     returns at once when the dataset is complete); other arguments over an existing dataset
     raise ValueError. Bad input raises ValueError naming the bad value: unknown task, a task
     without a solver, episodes < 1, an unwritable directory.
     """
+    if episode_seeds is not None:
+        episode_seeds = [int(x) for x in episode_seeds]
+        episodes = len(episode_seeds) if episodes is None else episodes
+        if episodes != len(episode_seeds):
+            raise ValueError(f"episodes={episodes} but {len(episode_seeds)} episode_seeds given")
     episodes = default_episodes(task) if episodes is None else episodes
     _check_inputs(task, episodes, obs_mode, action_noise, seed)
     extra = dict(env_kwargs or {})
@@ -239,7 +247,7 @@ def collect(
     solve_episode, solver_kwargs = get_solver(task)
     make_kwargs = {**solver_kwargs, **extra, "obs_mode": obs_mode, "sim_backend": "cpu"}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
-              "obs_mode": obs_mode, "env_kwargs": make_kwargs, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
+              "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
     manifest = out / "collect.json"
     if manifest.exists():
         old = json.loads(manifest.read_text())
@@ -253,7 +261,9 @@ def collect(
     shards.mkdir(exist_ok=True)
     done = min(_finished_shards(shards), episodes)
     if done < episodes:
-        _roll_out(task, solve_episode, make_kwargs, shards, range(done, episodes), seed, action_noise, obs_mode, progress)
+        seeds = episode_seeds or [seed + i for i in range(episodes)]
+        _roll_out(task, solve_episode, make_kwargs, shards, range(done, episodes), seeds, seed, action_noise,
+                  obs_mode, progress)
     card_path = out / CARD_NAME
     if card_path.exists():
         card = json.loads(card_path.read_text())
@@ -262,8 +272,8 @@ def collect(
     return _assemble(out, params, episodes)
 
 
-def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seed: int, noise: float,
-              obs_mode: str, progress: bool) -> None:
+def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seeds: list[int], seed: int,
+              noise: float, obs_mode: str, progress: bool) -> None:
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import gymnasium as gym
     from tqdm import tqdm
@@ -280,9 +290,9 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seed: 
         for i in bar:
             rng = np.random.default_rng([seed, i, 7919])
             rec = _Recorder(env, noise, rng)
-            result = solve_episode(rec, seed + i)
+            result = solve_episode(rec, seeds[i])
             arrays = rec.episode()
-            meta = {"episode_id": i, "episode_seed": seed + i, "action_space": _space_info(rec.space),
+            meta = {"episode_id": i, "episode_seed": seeds[i], "action_space": _space_info(rec.space),
                     "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()}}
             _write_npz(shards / f"ep_{i:06d}.npz", arrays, meta)
     finally:
@@ -334,7 +344,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
     size = sum((out / n).stat().st_size for n in (H5_NAME, JSON_NAME)) / 2**20
     card = {
         "format": FORMAT, "version": VERSION, "task": params["task"], "solver": params["solver"],
-        "episodes": episodes, "seeds": [params["seed"], params["seed"] + episodes - 1],
+        "episodes": episodes, "seeds": params["episode_seeds"] or [params["seed"], params["seed"] + episodes - 1],
         "action_noise": params["action_noise"], "obs_mode": params["obs_mode"], "env_kwargs": params["env_kwargs"],
         "action_space": action_space, "num_actions": action_space.get("num_actions"), "transitions": steps, "success_rate": sum(successes) / episodes,
         "coverage": (sum(coverages) / len(coverages)) if coverages else None, "size_mb": round(size, 3),
