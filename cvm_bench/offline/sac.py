@@ -61,8 +61,13 @@ class SACConfig:
     """lambda_BC."""
     q_normalize: bool = True
     """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
+    critic_target: str = "policy"
+    """``policy``: V'(s') under the current policy (SAC, the tables). ``dataset``: Q'(s', a'_data) of the
+    dataset's next action (in-sample, SARSA-style: never queries actions off the data; not the paper's)."""
 
     def __post_init__(self) -> None:
+        if self.critic_target not in ("policy", "dataset"):
+            raise ValueError(f"SACConfig.critic_target={self.critic_target!r}; valid values: policy, dataset")
         if self.algo not in ALGOS:
             raise ValueError(f"SACConfig.algo={self.algo!r}; valid values: {', '.join(ALGOS)}")
         for name in ("batch_size", "num_q"):
@@ -203,7 +208,7 @@ class SACBC(nn.Module):
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor | Obs], generator: torch.Generator) -> dict[str, torch.Tensor]:
         """One gradient update on a minibatch: obs, next_obs (dicts of (B, ...)), actions, rewards (B,),
-        terminated (B,) bool. Returns detached 0-d loss tensors (no host sync)."""
+        terminated (B,) bool [, next_actions (B, ...) for ``critic_target="dataset"``]. Returns detached 0-d loss tensors (no host sync)."""
         cfg = self.cfg
         obs, next_obs, act = batch["obs"], batch["next_obs"], batch["actions"]
         alpha = self.log_alpha.exp().detach()
@@ -213,7 +218,14 @@ class SACBC(nn.Module):
             with torch.no_grad():
                 nfeat_pi = self.features(next_obs)
                 nfeat_t = self.features(next_obs, target=True)
-                if self.discrete:
+                if cfg.critic_target == "dataset":
+                    na = batch["next_actions"]
+                    if self.discrete:
+                        vn = self._q(self.target_critics, nfeat_t, None).min(0).values.gather(
+                            -1, na.long().reshape(-1, 1)).squeeze(-1)
+                    else:
+                        vn = self._q(self.target_critics, nfeat_t, self.to_norm(na)).min(0).values
+                elif self.discrete:
                     nprobs, nlogp = self._policy(nfeat_pi)
                     qn = self._q(self.target_critics, nfeat_t, None).min(0).values
                     vn = (nprobs * (qn - alpha * nlogp)).sum(-1)

@@ -42,7 +42,6 @@ from cvm_bench.offline import data as offline_data
 from cvm_bench.offline.sac import SACBC, SACConfig
 
 BONUS_UPDATES = 500  # module.update calls on the dataset before scoring (offline_kwargs["bonus_updates"])
-OWN_KEYS = ("bonus_updates", "dataset_episodes")  # offline_kwargs that are not SACConfig fields
 # env_kwargs of the dataset that the evaluation env must share (the action / observation spaces)
 _ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
 
@@ -226,6 +225,10 @@ class OfflineTrainer:
             idx = torch.randint(0, d.num_transitions, (B,), device=self.device, generator=self.generator)
             mb = {"obs": d.obs(idx), "next_obs": d.obs(idx, next_=True), "actions": d.actions[idx],
                   "rewards": self._rewards[idx], "terminated": d.terminated[idx]}
+            if self.sac_cfg.critic_target == "dataset":  # a_{t+1} of the same trajectory (a_t at its end)
+                nxt = (idx + 1).clamp(max=d.num_transitions - 1)
+                same = d.traj_id[nxt] == d.traj_id[idx]
+                mb["next_actions"] = d.actions[torch.where(same, nxt, idx)]
             for k, v in self.learner.update(mb, self.generator).items():
                 sums[k] = sums.get(k, 0.0) + v
         dt = time.perf_counter() - t0
