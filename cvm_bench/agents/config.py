@@ -189,19 +189,22 @@ class TrainConfig:
 
     def __post_init__(self) -> None:
         check_field_types(self.to_dict())  # types first: the range checks below compare numbers
+        # field -> (valid?, the valid range in words)
         checks = {
-            "total_steps": self.total_steps > 0, "num_envs": self.num_envs > 0, "num_steps": self.num_steps > 0,
-            "update_epochs": self.update_epochs > 0, "num_minibatches": self.num_minibatches > 0,
-            "min_minibatch_size": self.min_minibatch_size > 0,
-            "eval_episodes": self.eval_episodes is None or self.eval_episodes >= 0,
-            "eval_every": self.eval_every >= 0, "checkpoint_every": self.checkpoint_every >= 0,
-            "keep_checkpoints": self.keep_checkpoints >= 1, "torch_threads": self.torch_threads >= 0, "hidden_layers": self.hidden_layers >= 1,
-            "gamma": 0.0 <= self.gamma <= 1.0, "gae_lambda": 0.0 <= self.gae_lambda <= 1.0,
-            "int_gamma": 0.0 <= self.int_gamma <= 1.0,
+            "total_steps": (self.total_steps > 0, ">= 1"), "num_envs": (self.num_envs > 0, ">= 1"),
+            "num_steps": (self.num_steps > 0, ">= 1"), "update_epochs": (self.update_epochs > 0, ">= 1"),
+            "num_minibatches": (self.num_minibatches > 0, ">= 1"),
+            "min_minibatch_size": (self.min_minibatch_size > 0, ">= 1"),
+            "eval_episodes": (self.eval_episodes is None or self.eval_episodes >= 0, ">= 0, or null (automatic)"),
+            "eval_every": (self.eval_every >= 0, ">= 0"), "checkpoint_every": (self.checkpoint_every >= 0, ">= 0"),
+            "keep_checkpoints": (self.keep_checkpoints >= 1, ">= 1"), "torch_threads": (self.torch_threads >= 0, ">= 0"),
+            "hidden_layers": (self.hidden_layers >= 1, ">= 1"),
+            "gamma": (0.0 <= self.gamma <= 1.0, "in [0, 1]"), "gae_lambda": (0.0 <= self.gae_lambda <= 1.0, "in [0, 1]"),
+            "int_gamma": (0.0 <= self.int_gamma <= 1.0, "in [0, 1]"),
         }
-        for name, ok in checks.items():
+        for name, (ok, valid) in checks.items():
             if not ok:
-                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is out of range")
+                raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is out of range; valid: {valid}")
         choices = {
             "preset": ("auto", *PRESETS), "obs_mode": ("state", "rgb", "depth", "rgbd"),
             "sim_backend": ("auto", "cpu", "physx_cpu", "gpu", "physx_cuda", "cuda"),

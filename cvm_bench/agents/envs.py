@@ -196,29 +196,35 @@ class VecEnv:
         if self.sim_backend != "cpu" and vector != "auto":
             warnings.warn(f"vector={vector!r} applies to the CPU sim only; {self.sim_backend} runs one batch", stacklevel=2)
 
-        if self.kind == "maniskill":
-            from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
+        # ManiSkill refuses a bad obs/reward/control mode with AssertionError or NotImplementedError
+        # (raised again in the parent by the async workers): one named error at this boundary.
+        try:
+            if self.kind == "maniskill":
+                from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-            env = gym.make(task, num_envs=self.num_envs, obs_mode=obs_mode, sim_backend=self.sim_backend, **env_kwargs)
-            # resets are ours (seeded per env, see _reset_done); the wrapper only zeroes terminations
-            self.env = ManiSkillVectorEnv(wrap_maniskill(env, obs_mode), auto_reset=False,
-                                          ignore_terminations=self.ignore_terminations)
-            env_device = torch.device(self.env.device)
-            single_action_space = self.env.single_action_space
-            self._episode = np.zeros(self.num_envs, dtype=np.int64)  # k_i: the episode env i plays
-            # CPU sim: actions since each episode's reset, for state_dict (GPU: not kept, see load_state_dict)
-            self._actions: list[list[torch.Tensor]] | None = [[] for _ in range(self.num_envs)] \
-                if self.sim_backend == "cpu" else None
-        else:
-            fns = [functools.partial(make_cpu_env, task, obs_mode, env_kwargs, self.seed, purpose, i,
-                                     self.ignore_terminations, self.kind == "async") for i in range(self.num_envs)]
-            mode = gym.vector.AutoresetMode.SAME_STEP  # gymnasium calls reset(): SeededEpisodes seeds it
-            if self.kind == "async":
-                self.env = gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
+                env = gym.make(task, num_envs=self.num_envs, obs_mode=obs_mode, sim_backend=self.sim_backend, **env_kwargs)
+                # resets are ours (seeded per env, see _reset_done); the wrapper only zeroes terminations
+                self.env = ManiSkillVectorEnv(wrap_maniskill(env, obs_mode), auto_reset=False,
+                                              ignore_terminations=self.ignore_terminations)
+                env_device = torch.device(self.env.device)
+                single_action_space = self.env.single_action_space
+                self._episode = np.zeros(self.num_envs, dtype=np.int64)  # k_i: the episode env i plays
+                # CPU sim: actions since each episode's reset, for state_dict (GPU: not kept, see load_state_dict)
+                self._actions: list[list[torch.Tensor]] | None = [[] for _ in range(self.num_envs)] \
+                    if self.sim_backend == "cpu" else None
             else:
-                self.env = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
-            env_device = torch.device("cpu")
-            single_action_space = self.env.single_action_space
+                fns = [functools.partial(make_cpu_env, task, obs_mode, env_kwargs, self.seed, purpose, i,
+                                         self.ignore_terminations, self.kind == "async") for i in range(self.num_envs)]
+                mode = gym.vector.AutoresetMode.SAME_STEP  # gymnasium calls reset(): SeededEpisodes seeds it
+                if self.kind == "async":
+                    self.env = gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
+                else:
+                    self.env = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+                env_device = torch.device("cpu")
+                single_action_space = self.env.single_action_space
+        except (AssertionError, NotImplementedError) as e:
+            raise ValueError(f"task {task!r} cannot be built with obs_mode={obs_mode!r}, "
+                             f"env_kwargs={env_kwargs!r}: {e}") from None
         self.device = env_device if device == "auto" else torch.device(device)
 
         if isinstance(single_action_space, gym.spaces.Discrete):

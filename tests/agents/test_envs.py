@@ -74,6 +74,14 @@ def test_unknown_task_names_valid_ones():
         check_task("PickCub-v1")
 
 
+@pytest.mark.parametrize("bad", [{"reward_mode": "bogus"}, {"control_mode": "bogus"}])
+def test_bad_mode_in_env_kwargs_is_a_named_error(bad):
+    # ManiSkill raises NotImplementedError / AssertionError for these; the VecEnv boundary names them
+    key, value = next(iter(bad.items()))
+    with pytest.raises(ValueError, match=f"CVM-RoomCoverage-Easy-v1.*{key}.*{value}"):
+        VecEnv("CVM-RoomCoverage-Easy-v1", num_envs=1, env_kwargs={"layout_seed": 0, **bad})
+
+
 def test_obs_dict_conversion_and_image_networks():
     assert set(to_obs_dict(torch.zeros(3, 5), torch.device("cpu"))) == {"state"}
     flat = to_obs_dict({"agent": {"qpos": torch.zeros(3, 2)}, "extra": {"goal": torch.zeros(3, 3)}}, torch.device("cpu"))

@@ -14,12 +14,7 @@ STATE_SPEC = EnvSpec(obs_shapes={"state": (6,)}, action_shape=(2,), num_actions=
 TINY = EnvSpec({"state": (5,), "rgb": (16, 16, 3), "depth": (16, 16, 1)}, (2,), None, 2)
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def image_obs(spec, b=3, seed=0):

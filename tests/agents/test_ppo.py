@@ -73,13 +73,7 @@ class BanditVecEnv:
         pass
 
 
-@pytest.fixture(autouse=True)
-def one_torch_thread():
-    """Tiny nets on a shared 2-core CPU: one thread is ~10x faster than two oversubscribed ones."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")  # tiny nets: one thread is ~10x faster here
 
 
 def bandit_cfg(**kw):

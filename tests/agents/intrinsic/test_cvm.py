@@ -19,13 +19,7 @@ from cvm_bench.agents.types import RolloutBatch
 F64 = torch.float64
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    # Tiny matrices: intra-op threads only add synchronisation (badly so on a loaded CI box).
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def reference_ema(U: torch.Tensor, beta: float, ridge: float, exact: bool = False):
