@@ -152,7 +152,12 @@ def test_architecture_layout_matches_the_tree():
     assert not unnamed, f"modules missing from docs/architecture.md's layout: {unnamed}"
 
 
+# The team's own design notes live outside the repository; users never have them. Built from
+# parts so that this guard does not itself name the path it forbids.
+_OUTSIDE = ("/".join(("..", "shared")), "/".join(("shared", "DESIGN.md")))
+
+
 def test_docs_do_not_point_outside_the_project():
     for p in [ROOT / "README.md", *ROOT.glob("docs/*.md"), *PKG.rglob("*.py")]:
         text = p.read_text()
-        assert "../shared" not in text and "shared/DESIGN.md" not in text, p
+        assert not any(s in text for s in _OUTSIDE), p
