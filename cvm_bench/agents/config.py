@@ -366,8 +366,7 @@ def check_kwargs(cfg: TrainConfig) -> None:
     the key and listing the valid ones."""
     from cvm_bench.agents.intrinsic import registry
 
-    registry.check_name(cfg.method)
-    cls, _, _ = registry._REGISTRY[cfg.method]
+    cls = registry.method_class(cfg.method)
     params, var_kw = _init_parameters(cls)
     params.pop("spec", None)
     for k, v in cfg.method_kwargs.items():

@@ -52,6 +52,12 @@ def names() -> list[str]:
     return sorted(_REGISTRY)
 
 
+def method_class(name: str) -> type:
+    """The class registered under ``name`` (for signature checks, without building it)."""
+    check_name(name)
+    return _REGISTRY[name][0]
+
+
 def describe(name: str) -> dict[str, Any]:
     """The defaults and one-line description of a registered method."""
     check_name(name)
