@@ -102,7 +102,8 @@ class TrainConfig:
     ``auto``: the cached solver dataset of (task, obs_mode, env_kwargs), collected on first use."""
     offline_kwargs: dict = field(default_factory=dict)
     """Offline regime: overrides of the SAC+BC preset (``cvm_bench.offline.sac.SACConfig``, e.g.
-    ``algo="bc"``) and of the bonus fit (``bonus_updates``)."""
+    ``algo="bc"``), of the bonus fit (``bonus_updates``) and, with ``dataset="auto"``, of the collected
+    dataset (``dataset_episodes``: default the paper's count; ``dataset_noise``: solver action noise, 0)."""
 
     # --- environment -----------------------------------------------------------------
     env_kwargs: dict = field(default_factory=dict)

@@ -24,6 +24,7 @@ Every file goes through :mod:`cvm_bench.io` (atomic writes).
 
 from __future__ import annotations
 
+import fcntl
 import io
 import json
 import os
@@ -248,6 +249,16 @@ def collect(
     make_kwargs = {**solver_kwargs, **extra, "obs_mode": obs_mode, "sim_backend": "cpu"}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
               "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
+    # one collector per directory: runs of a suite that start together on one uncollected "auto"
+    # dataset wait here for the first, then find it complete
+    with open(out / ".collect.lock", "a") as lock:
+        fcntl.flock(lock, fcntl.LOCK_EX)
+        return _collect_locked(out, params, task, episodes, episode_seeds, seed, action_noise, obs_mode,
+                               solve_episode, make_kwargs, progress)
+
+
+def _collect_locked(out: Path, params: dict, task: str, episodes: int, episode_seeds, seed: int,
+                    action_noise: float, obs_mode: str, solve_episode, make_kwargs: dict, progress: bool) -> dict:
     manifest = out / "collect.json"
     if manifest.exists():
         old = json.loads(manifest.read_text())

@@ -10,8 +10,11 @@ copies; the temperature alpha is tuned automatically towards the tables' target 
 
 Discrete: expectations are exact sums over the categorical's actions; BC is the
 cross-entropy of the dataset action. Continuous: one reparameterised tanh-Gaussian sample;
-BC is the squared error of the squashed mean action against the dataset action (both in the
-[-1, 1] normalised Box). ``q_scale`` = mean |min Q| of the batch (detached) when
+BC is the negative log-likelihood of the dataset action (normalised to [-1, 1] by the policy's
+action bounds) under the tanh-Gaussian, whose pull grows as the policy narrows around the data.
+(A squared error on the squashed mean loses to the entropy term, whose tanh correction pulls every
+mean towards the centre of the bounds: on CVM-Grasp-v1 that form reached 0-45% success where the
+likelihood reaches ~50%; see docs/protocol.md.) ``q_scale`` = mean |min Q| of the batch (detached) when
 ``q_normalize`` (TD3+BC's normalisation, which makes lambda_BC = 1 meaningful whatever the
 reward scale; the paper states lambda_BC but not the Q scale), else 1.
 ``algo="bc"`` trains the same actor on the BC term only: the behaviour-cloning baseline.
@@ -174,7 +177,8 @@ class SACBC(nn.Module):
         return q if self.discrete else q.squeeze(-1)
 
     def _policy(self, feat: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False):
-        """Discrete: (probs, log_probs) (B, A). Continuous: (a_norm (B, A) in (-1, 1), log_prob (B,), mean_norm)."""
+        """Discrete: (probs, log_probs) (B, A). Continuous: (a_norm (B, A) in (-1, 1), log_prob (B,), tanh(mean),
+        mean, log_std), the last two of the pre-squash Gaussian."""
         out = self.actor(feat)
         if self.discrete:
             logp = F.log_softmax(out, dim=-1)
@@ -188,7 +192,7 @@ class SACBC(nn.Module):
         # log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter in a numerically stable form
         logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return a, logp, torch.tanh(mean)
+        return a, logp, torch.tanh(mean), mean, log_std
 
     def to_norm(self, action: torch.Tensor) -> torch.Tensor:
         return ((action.float() - self.act_center) / self.act_half).clamp(-1.0, 1.0)
@@ -202,7 +206,7 @@ class SACBC(nn.Module):
             if deterministic:
                 return probs.argmax(-1)
             return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
-        a, _, mean = self._policy(feat, generator, deterministic)
+        a, _, mean, _, _ = self._policy(feat, generator, deterministic)
         return self.act_center + self.act_half * (mean if deterministic else a)
 
     # ------------------------------------------------------------------ update
@@ -230,7 +234,7 @@ class SACBC(nn.Module):
                     qn = self._q(self.target_critics, nfeat_t, None).min(0).values
                     vn = (nprobs * (qn - alpha * nlogp)).sum(-1)
                 else:
-                    na, nlogp, _ = self._policy(nfeat_pi, generator)
+                    na, nlogp, *_ = self._policy(nfeat_pi, generator)
                     vn = self._q(self.target_critics, nfeat_t, na).min(0).values - alpha * nlogp
                 y = batch["rewards"] + cfg.gamma * (~batch["terminated"]).float() * vn
             if self.discrete:
@@ -249,8 +253,11 @@ class SACBC(nn.Module):
             bc = F.nll_loss(logp, act.long().reshape(-1))
             entropy = -(probs * logp).sum(-1)
         else:
-            a, logp, mean = self._policy(afeat, generator)
-            bc = (mean - self.to_norm(act)).pow(2).sum(-1).mean()
+            a, logp, _, mu, log_std = self._policy(afeat, generator)
+            # negative log-likelihood of the dataset action under the tanh-Gaussian (its constant
+            # change-of-variables term dropped); clamped off +-1 so atanh stays finite
+            u = torch.atanh(self.to_norm(act).clamp(-1 + 1e-3, 1 - 1e-3))
+            bc = (0.5 * ((u - mu) / log_std.exp()).pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
             entropy = -logp
         actor_loss = cfg.bc_weight * bc
         if cfg.algo == "sac_bc":

@@ -57,9 +57,10 @@ def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
     return {"task": card["task"], "obs_mode": card["obs_mode"], "env_kwargs": env_kwargs}
 
 
-def resolve_dataset(cfg: TrainConfig, episodes: int | None = None) -> Path:
+def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float = 0.0) -> Path:
     """The dataset directory of ``cfg``: ``cfg.dataset``, or for ``dataset="auto"`` the cache entry of
-    (task, obs_mode, env_kwargs), collected first (``episodes``: default the paper's count) when absent.
+    (task, obs_mode, action noise, env_kwargs), collected first (``episodes``: default the paper's count;
+    ``noise``: the solver's action noise, see ``datasets.collect``) when absent.
 
     ``auto`` is what the suites use: datasets are built once per machine, then read from the cache.
     """
@@ -70,10 +71,11 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None) -> Path:
 
     _, solver_kwargs = get_solver(cfg.task)
     extra = {k: v for k, v in cfg.env_kwargs.items() if solver_kwargs.get(k) != v}
-    out = default_dataset_dir(cfg.task, cfg.obs_mode, 0.0, 0, extra)
+    out = default_dataset_dir(cfg.task, cfg.obs_mode, noise, 0, extra)
     if episodes is not None:
         out = out.with_name(out.name + f"__{int(episodes)}ep")
-    collect(cfg.task, episodes=episodes, out_dir=out, obs_mode=cfg.obs_mode, env_kwargs=extra, progress=False)
+    collect(cfg.task, episodes=episodes, out_dir=out, obs_mode=cfg.obs_mode, action_noise=noise, env_kwargs=extra,
+            progress=False)
     return out
 
 
@@ -126,7 +128,8 @@ class OfflineTrainer:
         self.cfg = cfg
         self.device = torch.device("cpu" if cfg.device == "auto" else cfg.device)
         kwargs = dict(cfg.offline_kwargs)
-        self.dataset_dir = resolve_dataset(cfg, kwargs.pop("dataset_episodes", None))
+        self.dataset_dir = resolve_dataset(cfg, kwargs.pop("dataset_episodes", None),
+                                           kwargs.pop("dataset_noise", 0.0))
         self.data = offline_data.load(self.dataset_dir, self.device)
         _check_matches(cfg, self.dataset_dir)
         self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))

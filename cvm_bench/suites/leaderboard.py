@@ -237,12 +237,14 @@ def throughput_table_from_runs(groups: list[Group], suite: str, reward_free: boo
                       Cell(Stat(mean=100.0 * (b.mean - c.mean) / b.mean, std=None, n=c.n), spread=None)]
         rows.append(Row(method=g.label, cells=cells))
     rows.sort(key=lambda r: (r.method != base.label, -(r.cells[0].stat.mean if r.cells[0].stat else 0)))
+    offline = any(g.regime == "offline" for g in groups)
+    unit, plain = ("gradient updates", "SAC+BC without a bonus") if offline else ("env steps", "plain PPO")
     return Table(
         key=f"throughput-runs-{suite}-{task}".replace("(", "").replace(")", ""),
         title=f"Throughput on {short_task(task)}{_suite_title(suite, reward_free, groups)}",
-        caption=("Table 4-style from the training runs: env steps/s, mean ± std over seeds; overhead vs the "
-                 "`ppo` (plain PPO) runs. Runs that shared a machine unevenly distort the wall-clock figures"
-                 + ("; the CPU columns (env steps per CPU second of each run's process tree, evaluation "
+        caption=(f"Table 4-style from the training runs: {unit}/s, mean ± std over seeds; overhead vs the "
+                 f"`ppo` ({plain}) runs. Runs that shared a machine unevenly distort the wall-clock figures"
+                 + (f"; the CPU columns ({unit} per CPU second of each run's process tree, evaluation "
                     "included) barely move with other load" if with_cpu else "")
                  + ". `cvm-bench throughput` measures one method at a time."),
         columns=["steps/s", "Overhead vs ppo"] + (["steps per CPU s", "CPU overhead"] if with_cpu else []),

@@ -13,15 +13,15 @@ from cvm_bench.agents.rundir import train
 from cvm_bench.offline.datasets import collect
 from cvm_bench.offline.train import offline_defaults
 
-SEED, EPISODES, UPDATES = 0, 4, 1600
+SEED, EPISODES, UPDATES, NOISE, REPEATS = 0, 4, 3000, 0.01, 8
 
 
 @pytest.fixture(scope="module")
 def eval_demos(tmp_path_factory):
     out = tmp_path_factory.mktemp("ds") / "grasp-eval-seeds"
-    seeds = [episode_seed(SEED, "eval", 0, k) for k in range(EPISODES)]
-    card = collect("CVM-Grasp-v1", out_dir=out, episode_seeds=seeds, progress=False)
-    assert card["success_rate"] == 1.0 and card["seeds"] == seeds
+    seeds = [episode_seed(SEED, "eval", 0, k) for k in range(EPISODES)] * REPEATS
+    card = collect("CVM-Grasp-v1", out_dir=out, episode_seeds=seeds, action_noise=NOISE, progress=False)
+    assert card["success_rate"] >= 0.9 and card["seeds"] == seeds
     return out
 
 
@@ -36,5 +36,6 @@ def _success(dataset, algo, out):
 def test_sac_bc_at_least_bc(eval_demos, tmp_path):
     bc = _success(eval_demos, "bc", tmp_path / "bc")
     sac = _success(eval_demos, "sac_bc", tmp_path / "sac")
+    print(f"success: BC {bc}, SAC+BC {sac}")
     assert bc > 0, "behaviour cloning reproduces none of the demonstrated episodes"
     assert sac >= bc, f"SAC+BC {sac} < BC {bc}"
