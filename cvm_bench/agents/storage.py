@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import torch
 
+
 def compute_gae(
     rewards: torch.Tensor,
     values: torch.Tensor,

@@ -7,12 +7,12 @@ import torch
 
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import StepResult
-from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.evaluation import Evaluator
 from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.evaluation import Evaluator
 from cvm_bench.agents.ppo import PPOTrainer, check_method
 from cvm_bench.agents.rundir import final_record, load_checkpoint, save_checkpoint
+from cvm_bench.agents.types import EnvSpec
 
 
 class BanditVecEnv:

@@ -3,8 +3,8 @@
 import pytest
 import torch
 
-from cvm_bench.agents.types import RolloutBatch
 from cvm_bench.agents.storage import compute_gae, flatten_time
+from cvm_bench.agents.types import RolloutBatch
 
 
 def reference_gae(rewards, values, next_values, terminated, truncated, gamma, lam):

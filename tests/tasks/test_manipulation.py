@@ -12,8 +12,8 @@ import pytest
 import torch
 
 import cvm_bench  # noqa: F401  (registers the task ids)
-from cvm_bench.tasks import task_ids
 from cvm_bench.tasks import objects as objs
+from cvm_bench.tasks import task_ids
 from cvm_bench.tasks.solutions import get_solver
 
 TASK_IDS = task_ids()  # from ManiSkill's registry

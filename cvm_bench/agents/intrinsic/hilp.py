@@ -32,10 +32,16 @@ import math
 
 import torch
 
-from cvm_bench.agents.intrinsic.base import LatentSchedule, TrainedReward, check_positive, mask_after_end, require_latents
+from cvm_bench.agents.intrinsic.base import (
+    LatentSchedule,
+    TrainedReward,
+    check_positive,
+    mask_after_end,
+    require_latents,
+)
+from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.networks import encode_chunked, make_phi
 from cvm_bench.agents.storage import flatten_time
-from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 

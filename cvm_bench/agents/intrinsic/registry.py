@@ -12,8 +12,8 @@ import pkgutil
 from collections.abc import Callable
 from typing import Any
 
-from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.base import IntrinsicReward
+from cvm_bench.agents.types import EnvSpec
 
 _REGISTRY: dict[str, tuple[Callable[..., IntrinsicReward], dict[str, Any], str]] = {}
 _LOADED = False

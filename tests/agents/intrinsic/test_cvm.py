@@ -10,11 +10,10 @@ import torch
 
 from cvm_bench.agents.intrinsic import make
 from cvm_bench.agents.intrinsic import names as registry_names
-from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.covariance import CVMBonus
 from cvm_bench.agents.intrinsic.cvm import CVM
 from cvm_bench.agents.intrinsic.encoders import BehavioralEncoder, DynamicsEncoder, TemporalDistanceEncoder
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 F64 = torch.float64
 

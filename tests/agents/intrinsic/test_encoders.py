@@ -5,13 +5,13 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cvm_bench.agents.types import EnvSpec
 from cvm_bench.agents.intrinsic.encoders import (
     BehavioralEncoder,
     DriftProbe,
     DynamicsEncoder,
     TemporalDistanceEncoder,
 )
+from cvm_bench.agents.types import EnvSpec
 
 STATE_SPEC = EnvSpec(obs_shapes={"state": (6,)}, action_shape=(2,), num_actions=None, num_envs=4)
 
