@@ -64,7 +64,11 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float 
 
     ``auto`` is what the suites use: datasets are built once per machine, then read from the cache.
     """
-    if cfg.dataset != "auto":
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0.0 <= noise <= 1.0:
+        raise ValueError(f"offline_kwargs dataset_noise must be a number in [0, 1], got {noise!r}")
+    if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
+        raise ValueError(f"offline_kwargs dataset_episodes must be an integer >= 1, got {episodes!r}")
+    if cfg.dataset != "auto":  # an explicit dataset: the two keys above only say how "auto" collects
         return Path(cfg.dataset)
     from cvm_bench.offline.datasets import collect, default_dataset_dir
     from cvm_bench.tasks.solutions import get_solver
