@@ -13,8 +13,8 @@ cross-entropy of the dataset action. Continuous: one reparameterised tanh-Gaussi
 BC is the negative log-likelihood of the dataset action (normalised to [-1, 1] by the policy's
 action bounds) under the tanh-Gaussian, whose pull grows as the policy narrows around the data.
 (A squared error on the squashed mean loses to the entropy term, whose tanh correction pulls every
-mean towards the centre of the bounds: on CVM-Grasp-v1 that form reached 0-45% success where the
-likelihood reaches ~50%; see docs/protocol.md.) ``q_scale`` = mean |min Q| of the batch (detached) when
+mean towards the centre of the bounds: on CVM-Grasp-v1 that form reached 0% success (45% at lambda_BC = 10)
+where the likelihood reaches 52-64%; see docs/protocol.md.) ``q_scale`` = mean |min Q| of the batch (detached) when
 ``q_normalize`` (TD3+BC's normalisation, which makes lambda_BC = 1 meaningful whatever the
 reward scale; the paper states lambda_BC but not the Q scale), else 1.
 ``algo="bc"`` trains the same actor on the BC term only: the behaviour-cloning baseline.
