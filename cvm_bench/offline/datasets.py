@@ -24,6 +24,7 @@ Every file goes through :mod:`cvm_bench.io` (atomic writes).
 
 from __future__ import annotations
 
+import contextlib
 import fcntl
 import io
 import json
@@ -76,6 +77,18 @@ def default_dataset_dir(task: str, obs_mode: str = "state", action_noise: float 
     return datasets_root() / name
 
 
+def check_episodes(episodes: Any, name: str = "episodes") -> None:
+    """ValueError naming ``name`` unless ``episodes`` is an int >= 1."""
+    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
+        raise ValueError(f"{name} must be an int >= 1, got {episodes!r}")
+
+
+def check_noise(noise: Any, name: str = "action_noise") -> None:
+    """ValueError naming ``name`` unless ``noise`` is a number in [0, 1]."""
+    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0.0 <= noise <= 1.0:
+        raise ValueError(f"{name} must be a number in [0, 1], got {noise!r}")
+
+
 def _check_inputs(task: str, episodes: Any, obs_mode: str, action_noise: Any, seed: Any) -> None:
     import gymnasium as gym
 
@@ -87,12 +100,10 @@ def _check_inputs(task: str, episodes: Any, obs_mode: str, action_noise: Any, se
     from cvm_bench.tasks.solutions import get_solver
 
     get_solver(task)  # ValueError "no solver for task ..." listing the tasks that have one
-    if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
-        raise ValueError(f"episodes must be an int >= 1, got {episodes!r}")
+    check_episodes(episodes)
     if obs_mode not in OBS_MODES:
         raise ValueError(f"obs_mode={obs_mode!r}; valid values: {', '.join(OBS_MODES)}")
-    if isinstance(action_noise, bool) or not isinstance(action_noise, (int, float)) or not 0.0 <= action_noise <= 1.0:
-        raise ValueError(f"action_noise must be a number in [0, 1], got {action_noise!r}")
+    check_noise(action_noise)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an int >= 0, got {seed!r}")
 
@@ -249,16 +260,24 @@ def collect(
     make_kwargs = {**solver_kwargs, **extra, "obs_mode": obs_mode, "sim_backend": "cpu"}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
               "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
-    # one collector per directory: runs of a suite that start together on one uncollected "auto"
-    # dataset wait here for the first, then find it complete
+    with _one_collector(out):
+        return _collect_into(out, params, episodes, solve_episode, progress)
+
+
+@contextlib.contextmanager
+def _one_collector(out: Path):
+    """Hold the directory's lock: runs of a suite that start together on one uncollected "auto"
+    dataset wait here for the first, then find it complete."""
     with open(out / ".collect.lock", "a") as lock:
         fcntl.flock(lock, fcntl.LOCK_EX)
-        return _collect_locked(out, params, task, episodes, episode_seeds, seed, action_noise, obs_mode,
-                               solve_episode, make_kwargs, progress)
+        yield
 
 
-def _collect_locked(out: Path, params: dict, task: str, episodes: int, episode_seeds, seed: int,
-                    action_noise: float, obs_mode: str, solve_episode, make_kwargs: dict, progress: bool) -> dict:
+def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progress: bool) -> dict:
+    """The rest of :func:`collect`, under the lock: check/write the manifest, roll out the missing
+    episodes, assemble."""
+    task, seed, action_noise = params["task"], params["seed"], params["action_noise"]
+    episode_seeds, obs_mode, make_kwargs = params["episode_seeds"], params["obs_mode"], params["env_kwargs"]
     manifest = out / "collect.json"
     if manifest.exists():
         old = json.loads(manifest.read_text())

@@ -64,13 +64,8 @@ class SACConfig:
     """lambda_BC."""
     q_normalize: bool = True
     """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
-    critic_target: str = "policy"
-    """``policy``: V'(s') under the current policy (SAC, the tables). ``dataset``: Q'(s', a'_data) of the
-    dataset's next action (in-sample, SARSA-style: never queries actions off the data; not the paper's)."""
 
     def __post_init__(self) -> None:
-        if self.critic_target not in ("policy", "dataset"):
-            raise ValueError(f"SACConfig.critic_target={self.critic_target!r}; valid values: policy, dataset")
         if self.algo not in ALGOS:
             raise ValueError(f"SACConfig.algo={self.algo!r}; valid values: {', '.join(ALGOS)}")
         for name in ("batch_size", "num_q"):
@@ -177,8 +172,8 @@ class SACBC(nn.Module):
         return q if self.discrete else q.squeeze(-1)
 
     def _policy(self, feat: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False):
-        """Discrete: (probs, log_probs) (B, A). Continuous: (a_norm (B, A) in (-1, 1), log_prob (B,), tanh(mean),
-        mean, log_std), the last two of the pre-squash Gaussian."""
+        """Discrete: (probs, log_probs) (B, A). Continuous: (a_norm (B, A) in (-1, 1), log_prob (B,), mean,
+        log_std), the last two of the pre-squash Gaussian (tanh(mean) is the deterministic action)."""
         out = self.actor(feat)
         if self.discrete:
             logp = F.log_softmax(out, dim=-1)
@@ -192,7 +187,7 @@ class SACBC(nn.Module):
         # log N(u; mean, std) - sum log(1 - tanh(u)^2), the latter in a numerically stable form
         logp = (-0.5 * eps.pow(2) - log_std - 0.5 * math.log(2 * math.pi)).sum(-1)
         logp = logp - (2 * (math.log(2) - u - F.softplus(-2 * u))).sum(-1)
-        return a, logp, torch.tanh(mean), mean, log_std
+        return a, logp, mean, log_std
 
     def to_norm(self, action: torch.Tensor) -> torch.Tensor:
         return ((action.float() - self.act_center) / self.act_half).clamp(-1.0, 1.0)
@@ -206,13 +201,13 @@ class SACBC(nn.Module):
             if deterministic:
                 return probs.argmax(-1)
             return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
-        a, _, mean, _, _ = self._policy(feat, generator, deterministic)
-        return self.act_center + self.act_half * (mean if deterministic else a)
+        a, _, mean, _ = self._policy(feat, generator, deterministic)
+        return self.act_center + self.act_half * (torch.tanh(mean) if deterministic else a)
 
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor | Obs], generator: torch.Generator) -> dict[str, torch.Tensor]:
         """One gradient update on a minibatch: obs, next_obs (dicts of (B, ...)), actions, rewards (B,),
-        terminated (B,) bool [, next_actions (B, ...) for ``critic_target="dataset"``]. Returns detached 0-d loss tensors (no host sync)."""
+        terminated (B,) bool. Returns detached 0-d loss tensors (no host sync)."""
         cfg = self.cfg
         obs, next_obs, act = batch["obs"], batch["next_obs"], batch["actions"]
         alpha = self.log_alpha.exp().detach()
@@ -222,19 +217,12 @@ class SACBC(nn.Module):
             with torch.no_grad():
                 nfeat_pi = self.features(next_obs)
                 nfeat_t = self.features(next_obs, target=True)
-                if cfg.critic_target == "dataset":
-                    na = batch["next_actions"]
-                    if self.discrete:
-                        vn = self._q(self.target_critics, nfeat_t, None).min(0).values.gather(
-                            -1, na.long().reshape(-1, 1)).squeeze(-1)
-                    else:
-                        vn = self._q(self.target_critics, nfeat_t, self.to_norm(na)).min(0).values
-                elif self.discrete:
+                if self.discrete:
                     nprobs, nlogp = self._policy(nfeat_pi)
                     qn = self._q(self.target_critics, nfeat_t, None).min(0).values
                     vn = (nprobs * (qn - alpha * nlogp)).sum(-1)
                 else:
-                    na, nlogp, *_ = self._policy(nfeat_pi, generator)
+                    na, nlogp, _, _ = self._policy(nfeat_pi, generator)
                     vn = self._q(self.target_critics, nfeat_t, na).min(0).values - alpha * nlogp
                 y = batch["rewards"] + cfg.gamma * (~batch["terminated"]).float() * vn
             if self.discrete:
@@ -253,7 +241,7 @@ class SACBC(nn.Module):
             bc = F.nll_loss(logp, act.long().reshape(-1))
             entropy = -(probs * logp).sum(-1)
         else:
-            a, logp, _, mu, log_std = self._policy(afeat, generator)
+            a, logp, mu, log_std = self._policy(afeat, generator)
             # negative log-likelihood of the dataset action under the tanh-Gaussian (its constant
             # change-of-variables term dropped); clamped off +-1 so atanh stays finite
             u = torch.atanh(self.to_norm(act).clamp(-1 + 1e-3, 1 - 1e-3))

@@ -64,13 +64,13 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float 
 
     ``auto`` is what the suites use: datasets are built once per machine, then read from the cache.
     """
-    if isinstance(noise, bool) or not isinstance(noise, (int, float)) or not 0.0 <= noise <= 1.0:
-        raise ValueError(f"offline_kwargs dataset_noise must be a number in [0, 1], got {noise!r}")
-    if episodes is not None and (isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1):
-        raise ValueError(f"offline_kwargs dataset_episodes must be an integer >= 1, got {episodes!r}")
+    from cvm_bench.offline.datasets import check_episodes, check_noise, collect, default_dataset_dir
+
+    check_noise(noise, "offline_kwargs dataset_noise")
+    if episodes is not None:
+        check_episodes(episodes, "offline_kwargs dataset_episodes")
     if cfg.dataset != "auto":  # an explicit dataset: the two keys above only say how "auto" collects
         return Path(cfg.dataset)
-    from cvm_bench.offline.datasets import collect, default_dataset_dir
     from cvm_bench.tasks.solutions import get_solver
 
     _, solver_kwargs = get_solver(cfg.task)
@@ -232,10 +232,6 @@ class OfflineTrainer:
             idx = torch.randint(0, d.num_transitions, (B,), device=self.device, generator=self.generator)
             mb = {"obs": d.obs(idx), "next_obs": d.obs(idx, next_=True), "actions": d.actions[idx],
                   "rewards": self._rewards[idx], "terminated": d.terminated[idx]}
-            if self.sac_cfg.critic_target == "dataset":  # a_{t+1} of the same trajectory (a_t at its end)
-                nxt = (idx + 1).clamp(max=d.num_transitions - 1)
-                same = d.traj_id[nxt] == d.traj_id[idx]
-                mb["next_actions"] = d.actions[torch.where(same, nxt, idx)]
             for k, v in self.learner.update(mb, self.generator).items():
                 sums[k] = sums.get(k, 0.0) + v
         dt = time.perf_counter() - t0

@@ -119,10 +119,15 @@ def _rank(rows: list[Row], n_cols: int) -> list[Row]:
     return rows
 
 
+def _offline(groups: list[Group]) -> bool:
+    """Whether the groups are offline-regime runs (the leaderboard never pools regimes)."""
+    return any(g.regime == "offline" for g in groups)
+
+
 def _suite_title(suite: str, reward_free: bool, groups: list[Group] = ()) -> str:
     where = "" if suite == ADHOC_SUITE else f"suite {suite!r}"
     regime = "reward-free" if reward_free else ""
-    offline = "offline regime (SAC+BC on demonstrations)" if any(g.regime == "offline" for g in groups) else ""
+    offline = "offline regime (SAC+BC on demonstrations)" if _offline(groups) else ""
     parts = [p for p in (where, offline, regime) if p]
     return f" ({', '.join(parts)})" if parts else ""
 
@@ -143,7 +148,7 @@ def success_table(groups: list[Group], suite: str, reward_free: bool) -> Table:
     _bold_best(rows, len(tasks) + 1)
     which = "Table 3" if suite == "ablations" else "Table 2"
     budget = sorted({g.runs[0].config.get("total_steps") for g in groups})
-    unit = "gradient updates" if any(g.regime == "offline" for g in groups) else "env steps"
+    unit = "gradient updates" if _offline(groups) else "env steps"
     return Table(
         key=f"success-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
         title=f"Success rate{_suite_title(suite, reward_free, groups)}",
@@ -237,8 +242,7 @@ def throughput_table_from_runs(groups: list[Group], suite: str, reward_free: boo
                       Cell(Stat(mean=100.0 * (b.mean - c.mean) / b.mean, std=None, n=c.n), spread=None)]
         rows.append(Row(method=g.label, cells=cells))
     rows.sort(key=lambda r: (r.method != base.label, -(r.cells[0].stat.mean if r.cells[0].stat else 0)))
-    offline = any(g.regime == "offline" for g in groups)
-    unit, plain = ("gradient updates", "SAC+BC without a bonus") if offline else ("env steps", "plain PPO")
+    unit, plain = ("gradient updates", "SAC+BC without a bonus") if _offline(groups) else ("env steps", "plain PPO")
     return Table(
         key=f"throughput-runs-{suite}-{task}".replace("(", "").replace(")", ""),
         title=f"Throughput on {short_task(task)}{_suite_title(suite, reward_free, groups)}",
