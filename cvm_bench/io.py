@@ -19,6 +19,13 @@ from pathlib import Path
 from typing import IO, Any
 
 
+def cache_dir() -> Path:
+    """Root of cvm-bench's caches (meshes, datasets, compiled kernels): ``$CVM_BENCH_CACHE`` or
+    ``~/.cache/cvm_bench``."""
+    root = os.environ.get("CVM_BENCH_CACHE")
+    return Path(root).expanduser() if root else Path.home() / ".cache" / "cvm_bench"
+
+
 def atomic_write(path: str | Path, write: Callable[[IO[bytes]], Any]) -> None:
     """Call ``write(f)`` on a binary temp file next to ``path``, then rename it to ``path``.
 

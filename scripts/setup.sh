@@ -26,6 +26,18 @@ fi
 "$PYTHON" -c 'import sys; assert sys.version_info >= (3, 10), sys.version' \
   || { echo "setup: cvm-bench needs Python >= 3.10, found $("$PYTHON" --version)" >&2; exit 1; }
 
+# 1b. a C compiler: the coverage maps' C kernels (cvm_bench/coverage/native.py) are compiled on first
+# use; without one coverage still works, several times slower
+if ! command -v "${CC:-cc}" >/dev/null 2>&1; then
+  cmd="apt-get update && apt-get install -y --no-install-recommends gcc libc6-dev"
+  if [ "$(id -u)" -eq 0 ]; then
+    DEBIAN_FRONTEND=noninteractive bash -c "$cmd" >/dev/null
+  else
+    echo "setup: warning: no C compiler (the coverage kernels fall back to numpy, several times slower). Run:" >&2
+    echo "  sudo $cmd" >&2
+  fi
+fi
+
 # 2. a CPU Vulkan driver new enough for SAPIEN (no-op with a usable one)
 bash scripts/setup_vulkan.sh
 

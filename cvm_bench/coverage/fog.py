@@ -17,7 +17,8 @@ Both areas count the same cells (class FLOOR of the plan, rasterised at
 decreases: revealing only sets cells.
 
 :class:`BatchedCoverage` keeps N maps (one plan per env) as padded numpy arrays
-and updates all of them per call with vectorised numpy (no loop over envs);
+and updates all of them per call with vectorised numpy (no loop over envs), the
+per-cell marking in one C pass when :mod:`~cvm_bench.coverage.native` can be built;
 :class:`~cvm_bench.coverage.coverage_map.CoverageMap` is the single-plan form, and
 ``BatchedCoverage(..., device=...)`` the torch path (:mod:`fog_torch`).
 """
@@ -26,16 +27,40 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from dataclasses import dataclass
 
 import numpy as np
 
 from cvm_bench.coverage.arrays import like_input, to_numpy
 from cvm_bench.coverage.floorplan import CellClass, FloorPlan
 from cvm_bench.coverage.geometry import check_size
-from cvm_bench.coverage.grid import grid_frame, polar_table, rasterise
+from cvm_bench.coverage.grid import PolarTable, grid_frame, polar_table, rasterise
+from cvm_bench.coverage.native import load as load_native
 from cvm_bench.coverage.raycast import PlanRaycaster, scan_offsets
 
 __all__ = ["BatchedCoverage", "check_sensor", "grid_frame"]
+
+
+@dataclass
+class _Rays:
+    """One wall cast of P poses: what locates their visible cells in a :class:`PolarTable`.
+
+    group, hit: (P, B) table group (sub-position, bin) and float32 wall distance of every bearing bin;
+    scan_hit: (P, K) float32 wall distances of the scan rays, or None; base: (P,) flat index of each
+    sensor's cell; ci, cj, h, w: (P,) that cell and the grid size; check: whether visible cells must be
+    checked against the grid (a sensor off its grid, or a ray that met no wall)."""
+
+    tab: PolarTable
+    rng: float
+    group: np.ndarray
+    hit: np.ndarray
+    scan_hit: np.ndarray | None
+    base: np.ndarray
+    ci: np.ndarray
+    cj: np.ndarray
+    h: np.ndarray
+    w: np.ndarray
+    check: bool
 
 
 class BatchedCoverage:
@@ -59,7 +84,8 @@ class BatchedCoverage:
     """
 
     def __new__(cls, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False):
+                max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False,
+                native: bool = True):
         check_size("cell_size", cell_size)
         check_sensor(fov_deg, max_range)
         if device is None:
@@ -70,11 +96,13 @@ class BatchedCoverage:
         plans = list(plans)
         PlanRaycaster.check_plans(plans, sensor_height)
         return TorchCoverage(plans, cell_size=float(cell_size), fov_deg=float(fov_deg), max_range=float(max_range),
-                             sensor_height=sensor_height, device=device, compile=compile)
+                             sensor_height=sensor_height, device=device, compile=compile, native=native)
 
     def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                 max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False):
+                 max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False,
+                 native: bool = True):
         cell_size = check_size("cell_size", cell_size)
+        self._native = load_native() if native else None
         self.cell_size = float(cell_size)
         self.fov_deg, self.max_range = float(fov_deg), float(max_range)
         self.raycaster = PlanRaycaster(plans, sensor_height=sensor_height)
@@ -187,8 +215,8 @@ class BatchedCoverage:
         """
         n = self.num_envs
         fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
-        env, flat = self._visible(None, x, y, yaw, fl, fov_deg, max_range)
-        return like_input(self._mark(env, flat, fl), x)  # a pose sees each cell at most once
+        r = self._rays(None, x, y, yaw, fl, fov_deg, max_range)
+        return like_input(self._mark(r, fl), x)
 
     def reveal_and_scan(self, x, y, yaw, floor=None, num_rays: int = 32, scan_fov_deg: float = 360.0,
                         scan_max_range: float | None = None):
@@ -203,19 +231,22 @@ class BatchedCoverage:
                              f"{num_rays}, {scan_fov_deg}, {rng}")
         n = self.num_envs
         fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
-        env, flat, scan = self._visible(None, x, y, yaw, fl, None, None,
-                                        scan_offsets=scan_offsets(num_rays, scan_fov_deg))
-        new_area = self._mark(env, flat, fl)
-        return like_input(new_area, x), like_input(np.minimum(scan, rng).astype(np.float32), x)
+        r = self._rays(None, x, y, yaw, fl, None, None, scan_offsets=scan_offsets(num_rays, scan_fov_deg))
+        new_area = self._mark(r, fl)
+        return like_input(new_area, x), like_input(np.minimum(r.scan_hit, rng).astype(np.float32), x)
 
-    def _mark(self, env: np.ndarray, flat: np.ndarray, fl: np.ndarray) -> np.ndarray:
-        """Reveal cells ``flat`` seen by env ``env`` (distinct per env) -> (N,) float32 new floor m^2."""
+    def _mark(self, r: _Rays, fl: np.ndarray) -> np.ndarray:
+        """Reveal the cells seen from the poses of :meth:`_rays` (pose i in env i) -> (N,) float32 new floor m^2."""
         n = self.num_envs
-        state = self._fresh_flat[flat]
-        fresh = np.flatnonzero(state)  # most visible cells were seen before: work on the few new ones
-        self._fresh_flat[flat[fresh]] = 0
-        gain = fresh[state[fresh] == 2]  # newly seen floor cells
-        new_cells = np.bincount(env[gain], minlength=n)
+        if self._native is not None:
+            new_cells = self._reveal_native(r)
+        else:
+            env, flat = self._enumerate(r)  # a pose sees each cell at most once
+            state = self._fresh_flat[flat]
+            fresh = np.flatnonzero(state)  # most visible cells were seen before: work on the few new ones
+            self._fresh_flat[flat[fresh]] = 0
+            gain = fresh[state[fresh] == 2]  # newly seen floor cells
+            new_cells = np.bincount(env[gain], minlength=n)
         self.revealed_cells[np.arange(n), fl] += new_cells
         return (new_cells * self.cell_area_m2).astype(np.float32)
 
@@ -235,7 +266,11 @@ class BatchedCoverage:
         fmax = self._fresh.shape[1]
         for s in range(0, len(envs), chunk):
             sl = slice(s, s + chunk)
-            _, flat = self._visible(envs[sl], xs[sl], ys[sl], yaws[sl], fl[sl], fov_deg, max_range)
+            r = self._rays(envs[sl], xs[sl], ys[sl], yaws[sl], fl[sl], fov_deg, max_range)
+            if self._native is not None:
+                np.add.at(self.revealed_cells, (envs[sl], fl[sl]), self._reveal_native(r))
+                continue
+            _, flat = self._enumerate(r)
             cells = np.unique(flat[self._fresh_flat[flat] == 2])
             self._fresh_flat[flat] = 0
             np.add.at(self.revealed_cells, (cells // fhw, (cells // hw) % fmax), 1)
@@ -249,15 +284,13 @@ class BatchedCoverage:
         (N, F, H, W) arrays)."""
         n = self.num_envs
         fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
-        return self._visible(None, x, y, yaw, fl, fov_deg, max_range)
+        return self._enumerate(self._rays(None, x, y, yaw, fl, fov_deg, max_range))
 
-    def _visible(self, envs, x, y, yaw, fl, fov_deg, max_range, scan_offsets=None):
-        """Cells seen from P poses (in the field of view, in range, not behind a wall, on the grid).
+    def _rays(self, envs, x, y, yaw, fl, fov_deg, max_range, scan_offsets=None) -> _Rays:
+        """The wall cast of P poses and what locates their visible cells in the polar table (see _Rays).
 
         envs: (P,) int64 env of each pose, or None for pose i in env i (P = N, the per-step path).
-        scan_offsets: optional (K,) ray offsets from the heading (radians) cast in the same call.
-        Returns (pose (V,) int64 index into the poses, flat (V,) int64 index into ``revealed``[, (P, K)
-        float32 wall distances of the scan rays])."""
+        scan_offsets: optional (K,) ray offsets from the heading (radians) cast in the same call."""
         fov = math.radians(self.fov_deg if fov_deg is None else fov_deg)
         rng = self.max_range if max_range is None else float(max_range)
         if fov_deg is not None or max_range is not None:
@@ -295,9 +328,19 @@ class BatchedCoverage:
         q = tab.SUB
         # quarter-cell sub-position of the sensor (u - floor(u) is exact and < 1)
         sub = ((v - vf) * q).astype(np.int64) * (q * tab.num_bins) + ((u - uf) * q).astype(np.int64) * tab.num_bins
-        group = sub[:, None] + bins  # (P, B) table group of each ray
-        start = tab.group_start[group]
-        stop = np.searchsorted(tab.keys, group * tab.key_stride + np.minimum(hit, rng), side="right")
+        ci, cj = vf.astype(np.int64), uf.astype(np.int64)
+        _, hw, wmax = self._strides
+        # every visible cell lies between its sensor and a wall of the plan, inside the grid, when the sensor
+        # is inside its grid and every ray hit a wall; otherwise each cell is checked
+        inside = bool(np.isfinite(hit).all() and u.min() >= 0 and v.min() >= 0 and (u < w).all() and (v < h).all())
+        return _Rays(tab=tab, rng=rng, group=sub[:, None] + bins, hit=hit, scan_hit=scan_hit,
+                     base=env_base + fl * hw + ci * wmax + cj, ci=ci, cj=cj, h=h, w=w, check=not inside)
+
+    def _enumerate(self, r: _Rays) -> tuple[np.ndarray, np.ndarray]:
+        """(pose (V,), flat (V,)) of the visible cells of :meth:`_rays`' poses, by numpy passes."""
+        tab, p, nb = r.tab, r.group.shape[0], r.group.shape[1]
+        start = tab.group_start[r.group]
+        stop = np.searchsorted(tab.keys, r.group * tab.key_stride + np.minimum(r.hit, r.rng), side="right")
         counts = (stop - start).ravel()
         # enumerate the visible prefix (cells start .. stop-1 of the table) of every (pose, bin) with one
         # cumsum: steps of 1 inside a run, a jump to the next run's start at each run boundary
@@ -307,31 +350,49 @@ class BatchedCoverage:
         total = int(ends[-1]) if len(ends) else 0
         if total == 0:
             empty = np.zeros(0, np.int64)
-            return (empty, empty) if scan_hit is None else (empty, empty, scan_hit)
+            return empty, empty
         step = np.ones(total, dtype=np.int64)
         step[0] = start[0]
         step[ends[:-1]] = start[1:] - (start[:-1] + counts[:-1] - 1)
         cell = np.cumsum(step)
-        _, hw, wmax = self._strides
-        offsets = self._cell_offsets.get(id(tab))
-        if offsets is None:
-            offsets = self._cell_offsets[id(tab)] = (tab.di * wmax + tab.dj).astype(np.int32)  # half the bytes
-        ci, cj = vf.astype(np.int64), uf.astype(np.int64)
-        base = env_base + fl * hw + ci * wmax + cj  # (P,) flat index of each sensor's cell
+        offsets = self._offsets(tab)
         if p == 1:
             pose = np.zeros(total, dtype=np.int64)
-            flat = offsets[cell] + base[0]
+            flat = offsets[cell] + r.base[0]
         else:
             pose = np.repeat(np.arange(p), np.bincount(keep // nb, weights=counts, minlength=p).astype(np.int64))
-            flat = base[pose] + offsets[cell]
-        # every visible cell lies between its sensor and a wall of the plan, inside the grid, when the sensor
-        # is inside its grid and every ray hit a wall; otherwise check each cell
-        if not (np.isfinite(hit).all() and u.min() >= 0 and v.min() >= 0 and (u < w).all() and (v < h).all()):
-            ii = ci[pose] + tab.di[cell]
-            jj = cj[pose] + tab.dj[cell]
-            ok = (ii >= 0) & (ii < h[pose]) & (jj >= 0) & (jj < w[pose])
+            flat = r.base[pose] + offsets[cell]
+        if r.check:
+            ii = r.ci[pose] + tab.di[cell]
+            jj = r.cj[pose] + tab.dj[cell]
+            ok = (ii >= 0) & (ii < r.h[pose]) & (jj >= 0) & (jj < r.w[pose])
             pose, flat = pose[ok], flat[ok]
-        return (pose, flat) if scan_hit is None else (pose, flat, scan_hit)
+        return pose, flat
+
+    def _offsets(self, tab) -> np.ndarray:
+        """(E,) int32 flat offset of every polar-table entry from its sensor's cell in the padded maps."""
+        offsets = self._cell_offsets.get(id(tab))
+        if offsets is None:
+            wmax = self._strides[2]
+            offsets = self._cell_offsets[id(tab)] = (tab.di * wmax + tab.dj).astype(np.int32)  # half the bytes
+        return offsets
+
+    def _reveal_native(self, r: _Rays) -> np.ndarray:
+        """Mark the cells :meth:`_rays`' poses see as seen, in one C pass -> (P,) int64 newly seen floor cells
+        of each pose (poses in order: a cell two poses see counts for the first). The same cells as
+        :meth:`_enumerate` (the same sort keys and comparison)."""
+        p = r.group.shape[0]
+        new = np.zeros(p, dtype=np.int64)
+        tab = r.tab
+        arrays = [np.ascontiguousarray(r.group, np.int64), np.ascontiguousarray(r.hit, np.float32),
+                  np.ascontiguousarray(r.base, np.int64)]
+        checks = [tab.di, tab.dj] + [np.ascontiguousarray(a, np.int64) for a in (r.ci, r.cj, r.h, r.w)]
+        ptr = [a.ctypes.data for a in arrays]
+        chk = [a.ctypes.data for a in checks] if r.check else [None] * 6
+        self._native.reveal_bins(p, r.group.shape[1], ptr[0], ptr[1], r.rng, tab.key_stride, tab.keys.ctypes.data,
+                                 None, tab.group_start.ctypes.data, self._offsets(tab).ctypes.data, ptr[2], *chk,
+                                 self._fresh_flat.ctypes.data, new.ctypes.data)
+        return new
 
     def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,
                      max_range: float | None = None):

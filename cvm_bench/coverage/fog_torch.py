@@ -32,6 +32,7 @@ import torch
 
 from cvm_bench.coverage.grid import polar_table, rasterise, wall_table
 from cvm_bench.coverage.kernels import slab_distances, visible_counts
+from cvm_bench.coverage.native import load as load_native
 from cvm_bench.coverage.parts import CellClass
 
 __all__ = ["TorchCoverage"]
@@ -45,13 +46,18 @@ class TorchCoverage:
     ``fog`` (N, F, H, W) uint8, ``total_cells`` / ``revealed_cells`` (N, F) int64. Host
     metadata (numpy): ``origins`` (N, 2), ``shapes`` (N, 2), ``num_floors`` (N,). Metrics are
     float32 tensors on ``device``. dense: pad every bin to its longest cell list (default: on
-    non-CPU devices; the CPU default enumerates the visible cells exactly).
+    non-CPU devices; the CPU default enumerates the visible cells exactly). native: on the CPU (not
+    dense), the wall cast and the cell marking in one C pass each (:mod:`~cvm_bench.coverage.native`,
+    the same float32 operations: the same cells and distances) when it can be built; False: torch only.
     """
 
     def __init__(self, plans: Sequence, cell_size: float = 0.05, fov_deg: float = 90.0, max_range: float = 5.0,
-                 sensor_height: float = 0.5, device="cpu", dense: bool | None = None, compile: bool = False):
+                 sensor_height: float = 0.5, device="cpu", dense: bool | None = None, compile: bool = False,
+                 native: bool = True):
         self.device = torch.device(device)
         self.dense = self.device.type != "cpu" if dense is None else bool(dense)
+        # the C kernels work on host memory: on the CPU they replace the cast and the exact enumeration
+        self._native = load_native() if native and self.device.type == "cpu" else None
         self._slab = slab_distances
         self._counts = visible_counts
         if compile:
@@ -192,6 +198,16 @@ class TorchCoverage:
 
     def _cast(self, xs, ys, fl, cos, sin) -> torch.Tensor:
         """(N, R) float32 wall distances of rays (cos, sin (N, R)) from (xs, ys) on floors fl."""
+        if self._native is not None:
+            boxes = self.walls[self._arange, fl].contiguous()
+            px, py = xs.float().contiguous(), ys.float().contiguous()
+            cos, sin = cos.float().contiguous(), sin.float().contiguous()
+            out = torch.empty_like(cos)
+            n, r = cos.shape
+            work = torch.empty(2 * r, dtype=torch.float32)
+            self._native.slab_cast(n, r, boxes.shape[1], px.data_ptr(), py.data_ptr(), cos.data_ptr(), sin.data_ptr(),
+                                   boxes.data_ptr(), out.data_ptr(), work.data_ptr())
+            return out
         return self._slab(xs.float(), ys.float(), cos.float(), sin.float(), self.walls[self._arange, fl],
                           per_box=None if self._slab is slab_distances else False)
 
@@ -260,6 +276,15 @@ class TorchCoverage:
         _, f, h, w = self.fog.shape
         base = self._env_base + fl * (h * w) + vf.long().clamp(0, h - 1) * w + uf.long().clamp(0, w - 1)  # (N,)
         group = (sub[:, None] + bins).reshape(-1)  # (N * B,) table group of each (pose, bin)
+        if self._native is not None and not self.dense:  # one C pass: binary search (dist <= hit), clear, count
+            new_cells = torch.zeros(n, dtype=torch.long)
+            group, hit = group.contiguous(), hit.float().contiguous()
+            base = base.contiguous()
+            self._native.reveal_bins(n, nb, group.data_ptr(), hit.data_ptr(), rng, tab.key_stride, None,
+                                     t["dist"].data_ptr(), t["start"].data_ptr(), t["off"].data_ptr(), base.data_ptr(),
+                                     *([None] * 6), self._fog_flat.data_ptr(), new_cells.data_ptr())
+            self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)
+            return (new_cells * self.cell_area_m2).float(), scan_hit
         start = t["start"][group]
         counts = self._counts(t["dist"], start, t["start"][group + 1], hit.reshape(-1), t["search_steps"])  # (N*B,)
         dummy = self._fog_flat.numel() - 1  # one spare cell past the maps: what padded entries point at

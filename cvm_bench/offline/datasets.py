@@ -61,7 +61,7 @@ def default_episodes(task: str) -> int:
 
 def datasets_root() -> Path:
     """``$CVM_BENCH_CACHE/datasets`` (``~/.cache/cvm_bench/datasets`` when unset)."""
-    from cvm_bench.tasks.objects import cache_dir
+    from cvm_bench.io import cache_dir
 
     return cache_dir() / "datasets"
 

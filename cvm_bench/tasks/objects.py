@@ -17,14 +17,13 @@ Object frame conventions (all lengths in metres):
 from __future__ import annotations
 
 import json
-import os
 from dataclasses import dataclass, field
 from pathlib import Path
 
 import numpy as np
 import trimesh
 
-from cvm_bench.io import atomic_write, atomic_write_text
+from cvm_bench.io import atomic_write, atomic_write_text, cache_dir
 
 CACHE_VERSION = "v1"
 DISTRACTOR_KINDS = ("box", "cylinder", "sphere", "capsule", "hull")
@@ -42,12 +41,6 @@ DISTRACTOR_PALETTE = (
 )
 _SALT_PEPPER = 0x5E77E2
 _SALT_DISTRACTOR = 0xD157AC
-
-
-def cache_dir() -> Path:
-    """Root of the mesh cache: ``$CVM_BENCH_CACHE`` or ``~/.cache/cvm_bench``."""
-    root = os.environ.get("CVM_BENCH_CACHE")
-    return Path(root).expanduser() if root else Path.home() / ".cache" / "cvm_bench"
 
 
 @dataclass(frozen=True)

@@ -1,0 +1,193 @@
+"""Native CPU kernels of the coverage maps: the per-cell loops in C, compiled once, loaded with ctypes.
+
+The coverage paths' numpy and torch code marks ~1,800 cells per pose with a dozen full-array
+passes (enumerate, gather, test, scatter, count). On the CPU that caps coverage near 15k
+env-steps/s at 512 envs. The two loops here do the same work in one pass each:
+
+- ``reveal_bins``: for every (pose, bearing bin), the visible prefix of the bin's distance-sorted
+  cell list (a binary search against the bin's wall distance), each of those cells cleared in the
+  fog and the newly seen floor cells (fog value 2) counted per pose. The comparison is each path's
+  own: the numpy reference's sort keys (``group * key_stride + min(hit, range)``, float64, as its
+  ``searchsorted``) or the torch path's float32 ``dist <= hit``; so a path gives the same cells,
+  bit for bit, with or without this module (tests/coverage/test_native.py holds them together).
+- ``slab_cast``: the torch path's 2-D ray-vs-box wall cast (kernels.slab_distances), the same
+  float32 operations in the same order.
+
+The source is compiled on first use with the system C compiler (``$CC``, else ``cc``; plain C99,
+no -march flags, so the library runs on any CPU of the architecture) into
+``$CVM_BENCH_CACHE/native`` (default ``~/.cache/cvm_bench``), named by a hash of the source and
+the platform; a second process reuses it. Without a compiler, or with ``CVM_BENCH_NATIVE=0``,
+:func:`load` returns None and the coverage paths run their numpy / torch code (a warning says
+why, once). Nothing is downloaded.
+"""
+
+from __future__ import annotations
+
+import ctypes
+import hashlib
+import os
+import platform
+import shutil
+import subprocess
+import sys
+import tempfile
+import warnings
+from pathlib import Path
+
+__all__ = ["SOURCE", "library_path", "load"]
+
+SOURCE = r"""
+#include <stdint.h>
+#include <math.h>
+
+/* For every (pose p, bin k) of P x B: the entries e in [start[g], start[g + 1]) of table group
+   g = group[p * B + k] that are visible (key mode, keys != 0: keys[e] <= g * stride + min(hit, rng)
+   in double; float mode: dist[e] <= hit), i.e. a prefix found by binary search. Each visible cell
+   base[p] + off[e] (skipped when di != 0 and it falls outside rows [0, h[p]) x cols [0, w[p]) of
+   cell (ci[p], cj[p]) + (di[e], dj[e])) is cleared in fog; new_cells[p] counts those that were 2. */
+void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, double rng, double stride,
+                 const double *keys, const float *dist, const int64_t *start, const int32_t *off,
+                 const int64_t *base, const int32_t *di, const int32_t *dj, const int64_t *ci,
+                 const int64_t *cj, const int64_t *h, const int64_t *w, uint8_t *fog, int64_t *new_cells)
+{
+    const float rngf = (float)rng;
+    for (int64_t p = 0; p < P; ++p) {
+        int64_t fresh = 0;
+        const int64_t b0 = base[p];
+        for (int64_t k = 0; k < B; ++k) {
+            const int64_t g = group[p * B + k];
+            int64_t lo = start[g], hi = start[g + 1];
+            const int64_t first = lo;
+            const float hf = hit[p * B + k];
+            if (keys) {
+                const float hc = hf > rngf ? rngf : hf;
+                const double target = (double)g * stride + (double)hc;
+                while (lo < hi) {
+                    const int64_t mid = lo + ((hi - lo) >> 1);
+                    if (keys[mid] <= target) lo = mid + 1; else hi = mid;
+                }
+            } else {
+                while (lo < hi) {
+                    const int64_t mid = lo + ((hi - lo) >> 1);
+                    if (dist[mid] <= hf) lo = mid + 1; else hi = mid;
+                }
+            }
+            if (di) {
+                for (int64_t e = first; e < lo; ++e) {
+                    const int64_t ii = ci[p] + di[e], jj = cj[p] + dj[e];
+                    if (ii < 0 || ii >= h[p] || jj < 0 || jj >= w[p]) continue;
+                    const int64_t c = b0 + off[e];
+                    const uint8_t v = fog[c];
+                    fog[c] = 0;
+                    fresh += (v == 2);
+                }
+            } else {
+                for (int64_t e = first; e < lo; ++e) {
+                    const int64_t c = b0 + off[e];
+                    const uint8_t v = fog[c];
+                    fog[c] = 0;
+                    fresh += (v == 2);
+                }
+            }
+        }
+        new_cells[p] += fresh;
+    }
+}
+
+/* Distance along each of P x R rays (origin (px[p], py[p]), direction (cs, sn)[p * R + r]) to the
+   nearest of the M boxes [x0, y0, x1, y1] of boxes[p] (NaN rows never hit; inf: none), 0 when the
+   ray starts inside a box: kernels.slab_distances, float32, the same operations in the same order.
+   work: 2 R floats. The inner loop runs over rays, so the compiler vectorises it. */
+void slab_cast(int64_t P, int64_t R, int64_t M, const float *px, const float *py, const float *cs,
+               const float *sn, const float *boxes, float *out, float *work)
+{
+    const float tiny = 1e-12f;
+    float *ic = work, *is = work + R;
+    for (int64_t p = 0; p < P; ++p) {
+        const float *c = cs + p * R, *s = sn + p * R, *bx = boxes + p * M * 4;
+        float *o = out + p * R;
+        for (int64_t r = 0; r < R; ++r) {
+            ic[r] = 1.0f / (fabsf(c[r]) < tiny ? tiny : c[r]);
+            is[r] = 1.0f / (fabsf(s[r]) < tiny ? tiny : s[r]);
+            o[r] = INFINITY;
+        }
+        for (int64_t m = 0; m < M; ++m) {
+            const float *b = bx + 4 * m;
+            if (isnan(b[0]) || isnan(b[1]) || isnan(b[2]) || isnan(b[3])) continue;
+            const float x0 = b[0] - px[p], x1 = b[2] - px[p], y0 = b[1] - py[p], y1 = b[3] - py[p];
+            for (int64_t r = 0; r < R; ++r) {
+                const float tx0 = x0 * ic[r], tx1 = x1 * ic[r], ty0 = y0 * is[r], ty1 = y1 * is[r];
+                float near = tx0 < tx1 ? tx0 : tx1, far = tx0 > tx1 ? tx0 : tx1;
+                const float ymax = ty0 > ty1 ? ty0 : ty1, ymin = ty0 < ty1 ? ty0 : ty1;
+                far = ymax < far ? ymax : far;
+                near = ymin > near ? ymin : near;
+                near = near < 0.0f ? 0.0f : near;
+                const float d = near <= far ? near : INFINITY;
+                o[r] = d < o[r] ? d : o[r];
+            }
+        }
+    }
+}
+"""
+
+_P = ctypes.c_void_p
+_I = ctypes.c_int64
+_D = ctypes.c_double
+_SIGNATURES = {
+    "reveal_bins": [_I, _I, _P, _P, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P],
+    "slab_cast": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P],
+}
+
+_state: dict = {}
+
+
+def _cache_root() -> Path:
+    from cvm_bench.io import cache_dir
+
+    return cache_dir() / "native"
+
+
+def library_path() -> Path:
+    """Where the compiled library of this source and platform lives (it may not exist yet)."""
+    tag = hashlib.sha256(f"{SOURCE}|{sys.platform}|{platform.machine()}".encode()).hexdigest()[:16]
+    suffix = ".dll" if sys.platform == "win32" else ".so"
+    return _cache_root() / f"coverage_{tag}{suffix}"
+
+
+def _compile(path: Path) -> None:
+    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    if not cc:
+        raise RuntimeError("no C compiler found (set $CC, or install one, e.g. `apt-get install gcc`)")
+    path.parent.mkdir(parents=True, exist_ok=True)
+    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
+        src, out = Path(tmp) / "coverage.c", Path(tmp) / path.name
+        src.write_text(SOURCE)
+        cmd = [cc, "-O3", "-std=c99", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
+        res = subprocess.run(cmd, capture_output=True, text=True)
+        if res.returncode != 0:
+            raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr.strip()[:500]}")
+        os.replace(out, path)  # atomic: another process sees no library or the whole one
+
+
+def load():
+    """The ctypes library of the kernels, compiled on first use; None when disabled
+    (``CVM_BENCH_NATIVE=0``) or when it cannot be built (a warning says why, once per process)."""
+    if os.environ.get("CVM_BENCH_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
+        return None
+    if "lib" in _state:
+        return _state["lib"]
+    lib = None
+    try:
+        path = library_path()
+        if not path.exists():
+            _compile(path)
+        lib = ctypes.CDLL(str(path))
+        for name, args in _SIGNATURES.items():
+            fn = getattr(lib, name)
+            fn.argtypes, fn.restype = args, None
+    except (OSError, RuntimeError) as e:
+        warnings.warn(f"cvm_bench.coverage.native: the C kernels are not available ({e}); coverage runs "
+                      f"its numpy / torch code, several times slower", RuntimeWarning, stacklevel=2)
+        lib = None
+    _state["lib"] = lib
+    return lib

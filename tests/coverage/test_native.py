@@ -1,0 +1,118 @@
+"""The C kernels of cvm_bench.coverage.native give each coverage path the same cells, areas and
+distances, bit for bit, as that path's own numpy / torch code; and a machine without them still works."""
+
+import math
+
+import numpy as np
+import pytest
+import torch
+
+from cvm_bench.coverage import TIERS, BatchedCoverage, FloorPlan, native
+from cvm_bench.coverage.kernels import slab_distances
+
+N_ENVS, N_STEPS = 24, 12
+
+
+def random_poses(plans, rng, outside: int = 0):
+    rooms = [int(rng.choice(p.room_indices(kind=None))) for p in plans]
+    pts = np.array([p.sample_point(r, rng, margin=0.05) for p, r in zip(plans, rooms)])
+    floor = np.array([p.rooms[r].floor for p, r in zip(plans, rooms)])
+    yaw = rng.uniform(-math.pi, math.pi, len(plans))
+    yaw[:3] = (0.0, math.pi / 2, -math.pi)  # axis-aligned rays: a cosine or sine of exactly zero
+    if outside:  # sensors off their grid or outside the walls: the per-cell bounds checks
+        x0, y0, x1, y1 = plans[0].bounds()
+        pts[-outside:] = rng.uniform((x0 - 3, y0 - 3), (x1 + 3, y1 + 3), (outside, 2))
+    return pts[:, 0], pts[:, 1], yaw, floor
+
+
+def test_the_kernels_build_here():
+    assert native.load() is not None, ("the C kernels did not build: install a C compiler (scripts/setup.sh "
+                                       "does on Debian/Ubuntu) or set $CC")
+
+
+@pytest.mark.parametrize("tier", list(TIERS))
+def test_reference_gives_the_same_cells_with_and_without_the_kernels(tier):
+    plans = [FloorPlan.generate(tier, s) for s in range(N_ENVS)]
+    fast, slow = BatchedCoverage(plans), BatchedCoverage(plans, native=False)
+    assert fast._native is not None and slow._native is None
+    rng = np.random.default_rng(1)
+    for step in range(N_STEPS):
+        pose = random_poses(plans, rng, outside=2 if step % 3 == 0 else 0)
+        a, sa = fast.reveal_and_scan(*pose, num_rays=16)
+        b, sb = slow.reveal_and_scan(*pose, num_rays=16)
+        np.testing.assert_array_equal(a, b)
+        np.testing.assert_array_equal(sa, sb)
+    np.testing.assert_array_equal(fast.revealed, slow.revealed)
+    np.testing.assert_array_equal(fast.revealed_cells, slow.revealed_cells)
+    assert 0.05 < fast.fraction.mean() < 1.0
+    for i in (0, N_ENVS - 1):
+        np.testing.assert_array_equal(fast.fog_state(i), slow.fog_state(i))
+    # several poses of one env in one call (a replayed trajectory): a cell two poses see counts once
+    fast.reset()
+    slow.reset()
+    pts = random_poses(plans, rng)
+    envs = np.repeat(np.arange(4), 6)
+    xs, ys = np.repeat(pts[0][:4], 6) + rng.normal(0, 0.05, 24), np.repeat(pts[1][:4], 6) + rng.normal(0, 0.05, 24)
+    args = (envs, xs, ys, rng.uniform(-math.pi, math.pi, 24), np.repeat(pts[3][:4], 6))
+    np.testing.assert_array_equal(fast.reveal_poses(*args, chunk=7), slow.reveal_poses(*args, chunk=7))
+    np.testing.assert_array_equal(fast.revealed, slow.revealed)
+    assert fast.revealed_area_m2[:4].min() > 0
+
+
+@pytest.mark.parametrize("tier", ["1F6R-easy", "2F18R-hard"])
+def test_torch_path_gives_the_same_cells_with_and_without_the_kernels(tier):
+    plans = [FloorPlan.generate(tier, s) for s in range(N_ENVS)]
+    fast = BatchedCoverage(plans, device="cpu")
+    slow = BatchedCoverage(plans, device="cpu", native=False)
+    assert fast._native is not None and slow._native is None
+    rng = np.random.default_rng(2)
+    for _ in range(N_STEPS):
+        pose = [torch.as_tensor(v) for v in random_poses(plans, rng)]
+        a, sa = fast.reveal_and_scan(*pose, num_rays=16)
+        b, sb = slow.reveal_and_scan(*pose, num_rays=16)
+        torch.testing.assert_close(a, b, rtol=0, atol=0)
+        torch.testing.assert_close(sa, sb, rtol=0, atol=0)
+        va = fast.goal_visible(pose[0] + 0.7, pose[1] - 0.4, pose[3], *pose)
+        vb = slow.goal_visible(pose[0] + 0.7, pose[1] - 0.4, pose[3], *pose)
+        for u, v in zip(va, vb):
+            torch.testing.assert_close(u, v, rtol=0, atol=0)
+    assert torch.equal(fast.fog, slow.fog) and torch.equal(fast.revealed_cells, slow.revealed_cells)
+    assert 0.05 < float(fast.fraction.mean()) < 1.0
+
+
+def test_slab_cast_is_the_torch_kernel_bit_for_bit():
+    lib = native.load()
+    g = torch.Generator().manual_seed(3)
+    n, r, m = 40, 33, 9
+    px, py = torch.rand(n, generator=g) * 10, torch.rand(n, generator=g) * 10
+    ang = torch.rand(n, r, generator=g) * 2 * math.pi
+    ang[:, :4] = torch.tensor([0.0, math.pi / 2, math.pi, -math.pi / 2])
+    cos, sin = torch.cos(ang), torch.sin(ang)
+    cos[:, 1], sin[:, 0] = 0.0, 0.0  # exactly axis-aligned
+    lo = torch.rand(n, m, 2, generator=g) * 10
+    boxes = torch.cat([lo, lo + torch.rand(n, m, 2, generator=g) * 2 + 0.01], -1)
+    boxes[:, -2:] = math.nan  # padding rows of floors with fewer walls
+    boxes[0, 0] = torch.tensor([float(px[0]) - 1, float(py[0]) - 1, float(px[0]) + 1, float(py[0]) + 1])  # inside
+    out, work = torch.empty(n, r), torch.empty(2 * r)
+    lib.slab_cast(n, r, m, px.data_ptr(), py.data_ptr(), cos.contiguous().data_ptr(), sin.contiguous().data_ptr(),
+                  boxes.contiguous().data_ptr(), out.data_ptr(), work.data_ptr())
+    for per_box in (False, True):
+        torch.testing.assert_close(out, slab_distances(px, py, cos, sin, boxes, per_box=per_box), rtol=0, atol=0)
+    assert (out[0] == 0).all() and torch.isinf(out).any() and torch.isfinite(out).any()
+
+
+def test_without_the_kernels_coverage_still_works(monkeypatch, tmp_path):
+    monkeypatch.setenv("CVM_BENCH_NATIVE", "0")
+    assert native.load() is None
+    plan = [FloorPlan.generate("1F6R-easy", 0)]
+    assert BatchedCoverage(plan)._native is None and BatchedCoverage(plan, device="cpu")._native is None
+    # no compiler: one warning naming why, then the numpy / torch code
+    monkeypatch.setenv("CVM_BENCH_NATIVE", "1")
+    monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path))
+    monkeypatch.setenv("CC", str(tmp_path / "no-such-cc"))
+    monkeypatch.setattr(native, "_state", {})
+    with pytest.warns(RuntimeWarning, match="no-such-cc|not available"):
+        assert native.load() is None
+    cov = BatchedCoverage(plan)
+    x, y = plan[0].sample_point(0, np.random.default_rng(0))
+    assert cov.reveal([x], [y], [0.0])[0] > 0 and not list(tmp_path.glob("native/*.so"))
