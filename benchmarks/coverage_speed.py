@@ -3,7 +3,8 @@
 Part 1, coverage alone: ``BatchedCoverage.reveal_and_scan`` (the per-step call of the
 room-coverage task: fog-of-war reveal plus a 32-ray depth scan) at N = 1, 64, 512, 4096 envs
 for the numpy/open3d reference and the torch path (``device="cpu"`` with torch and open3d on
-one thread; ``device="cuda"`` too when a GPU is present), side by side in one run. The plans
+one thread; ``device="cuda"`` too when a GPU is present), each with and without the C kernels
+of ``cvm_bench.coverage.native`` ("+C": the same cells, bit for bit), side by side in one run. The plans
 are a pool of 64 generated layouts (env i gets layout i % 64); every call gets new random
 poses, as a moving robot would. Reported: env-steps/s = N * calls / seconds, where seconds are
 this process's CPU time on the host paths (process_time: on a shared, busy machine, waiting for
@@ -102,8 +103,10 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
     from cvm_bench.coverage import BatchedCoverage, FloorPlan
 
     pool = [FloorPlan.generate(tier, s) for s in range(64)]
-    impls = [("numpy", None, False), ("torch", "cpu", False), ("torch+compile", "cpu", True)]
-    impls += [("torch", "cuda", False)] if torch.cuda.is_available() else []
+    # (name, device, torch.compile, C kernels): "+C" rows use cvm_bench.coverage.native (same cells)
+    impls = [("numpy+C", None, False, True), ("numpy", None, False, False), ("torch+C", "cpu", False, True),
+             ("torch", "cpu", False, False), ("torch+compile", "cpu", True, False)]
+    impls += [("torch", "cuda", False, False)] if torch.cuda.is_available() else []
     rows = []
     for n in envs:
         plans = [pool[i % len(pool)] for i in range(n)]
@@ -114,8 +117,11 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
             xy = np.array([p.sample_point(r, rng) for p, r in zip(plans, rooms[k])])
             fl = np.array([p.rooms[r].floor for p, r in zip(plans, rooms[k])])
             poses.append((xy[:, 0], xy[:, 1], rng.uniform(-np.pi, np.pi, n), fl))
-        for impl, device, compiled in impls:
-            cov = BatchedCoverage(plans, device=device, compile=compiled)
+        for impl, device, compiled, kernels in impls:
+            cov = BatchedCoverage(plans, device=device, compile=compiled, native=kernels)
+            if kernels and cov._native is None:
+                print(f"coverage alone  N={n:5d}  {impl:13s} skipped: the C kernels are not available", flush=True)
+                continue
             args = poses if device is None else [tuple(torch.as_tensor(v, device=device) for v in p) for p in poses]
             t0 = time.perf_counter()
             cov.reveal_and_scan(*args[0])  # builds scenes / tables (and compiles)
@@ -152,8 +158,10 @@ def main() -> int:
     alone = coverage_alone([int(v) for v in args.envs.split(",") if v.strip()], args.calls, args.tier, args.seed)
     by = {(r["num_envs"], r["impl"], r["device"]): r["env_steps_per_s"] for r in alone}
     for n in sorted({r["num_envs"] for r in alone}):
-        print(f"N={n:5d}  vs numpy: torch cpu x{by[(n, 'torch', 'cpu')] / by[(n, 'numpy', 'host')]:.2f}, "
-              f"torch+compile cpu x{by[(n, 'torch+compile', 'cpu')] / by[(n, 'numpy', 'host')]:.2f}")
+        ref = by[(n, "numpy", "host")]
+        ratios = ", ".join(f"{impl} {dev} x{v / ref:.2f}" for (m, impl, dev), v in by.items()
+                           if m == n and (impl, dev) != ("numpy", "host"))
+        print(f"N={n:5d}  vs numpy (no C kernels): {ratios}")
     rows = []
     if args.nav_steps > 0:
         rows = measure_all(("PickCube-v1", *TIERS), args.nav_steps, args.seed)

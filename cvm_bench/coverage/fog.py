@@ -45,10 +45,10 @@ __all__ = ["BatchedCoverage", "check_sensor", "grid_frame"]
 class _Rays:
     """One wall cast of P poses: what locates their visible cells in a :class:`PolarTable`.
 
-    group, hit: (P, B) table group (sub-position, bin) and float32 wall distance of every bearing bin;
-    scan_hit: (P, K) float32 wall distances of the scan rays, or None; base: (P,) flat index of each
-    sensor's cell; ci, cj, h, w: (P,) that cell and the grid size; check: whether visible cells must be
-    checked against the grid (a sensor off its grid, or a ray that met no wall)."""
+    group, hit: (P, B) table group (sub-position, bin) and float32 wall distance of every bearing bin
+    (hit may be a view with a longer row); scan_hit: (P, K) float32 wall distances of the scan rays, or
+    None; base: (P,) flat index of each sensor's cell; ci, cj, h, w: (P,) that cell and the grid size;
+    addr: the addresses of group, base, ci, cj, h, w when the C kernel made them (None: take them)."""
 
     tab: PolarTable
     rng: float
@@ -60,7 +60,7 @@ class _Rays:
     cj: np.ndarray
     h: np.ndarray
     w: np.ndarray
-    check: bool
+    addr: tuple | None = None
 
 
 class BatchedCoverage:
@@ -124,6 +124,7 @@ class BatchedCoverage:
         _, fmax, hmax, wmax = self._fresh.shape
         self._strides = (fmax * hmax * wmax, hmax * wmax, wmax)
         self._cell_offsets: dict = {}
+        self._pointers: dict = {}
         self._ox, self._oy = self.origins[:, 0].copy(), self.origins[:, 1].copy()  # (N,) grid origins
         self._h, self._w = self.shapes[:, 0].copy(), self.shapes[:, 1].copy()  # (N,) grid sizes
         self._env_base = np.arange(n, dtype=np.int64) * self._strides[0]  # (N,) flat index of each env's map
@@ -305,12 +306,6 @@ class BatchedCoverage:
         if not np.isfinite(xs + ys + yaws).all():
             raise ValueError("reveal got a non-finite x, y or yaw")
         tab = polar_table(rng, self.cell_size)
-        bins = tab.sector_bins(yaws, fov)  # (P, B) in [0, num_bins)
-        nb = bins.shape[1]
-        cos, sin = tab.cos[bins], tab.sin[bins]
-        if scan_offsets is not None:
-            ang = yaws[:, None] + scan_offsets[None]
-            cos, sin = np.concatenate([cos, np.cos(ang)], 1), np.concatenate([sin, np.sin(ang)], 1)
         if envs is None:
             z = self.raycaster.ray_z(fl)
             ox, oy, h, w = self._ox, self._oy, self._h, self._w
@@ -319,22 +314,50 @@ class BatchedCoverage:
             z = self.raycaster.sensor_z(fl, envs)
             ox, oy, h, w = self._ox[envs], self._oy[envs], self._h[envs], self._w[envs]
             env_base = self._env_base[envs]
+        k = 0 if scan_offsets is None else len(scan_offsets)
+        if k:
+            ang = yaws[:, None] + scan_offsets[None]
+            scan_dir = np.empty((2, p, k))  # cos, sin of the scan rays
+            np.cos(ang, out=scan_dir[0])
+            np.sin(ang, out=scan_dir[1])
+        _, hw, wmax = self._strides
+        inv_cell = 1.0 / self.cell_size
+        sector = tab.sector(fov)
+        nb = len(sector)
+        if self._native is not None and max(np.abs(xs).max(), np.abs(ys).max(), np.abs(yaws).max()) < 1e9:
+            # the geometry below in one C pass (the same double operations), straight into the rays; the
+            # per-call arrays are packed so that few addresses are taken (each costs more than the C work)
+            geo = np.stack([xs, ys, yaws, z])  # (4, P) float64
+            ints = np.empty((3 + nb, p), np.int64)  # base, ci, cj, then group (P, B)
+            rays = np.empty((p, nb + k, 6), np.float32)
+            fl = np.ascontiguousarray(fl, np.int64)
+            g, it = geo.ctypes.data, ints.ctypes.data
+            st = self._static_pointers(envs, ox, oy, env_base, h, w)
+            self._native.polar_rays(p, nb, k, g, g + 8 * p, g + 16 * p, g + 24 * p, st[0], st[1], st[2],
+                                    fl.ctypes.data, hw, wmax, inv_cell, tab.SUB, tab.num_bins, tab.dtheta,
+                                    *self._table_pointers(tab, fov), *((None, None) if k == 0 else
+                                                                      (scan_dir.ctypes.data, scan_dir.ctypes.data + 8 * p * k)),
+                                    rays.ctypes.data, it + 24 * p, it, it + 8 * p, it + 16 * p)
+            hit = self.raycaster.cast(rays)
+            return _Rays(tab=tab, rng=rng, group=ints[3:].reshape(p, nb), hit=hit[:, :nb],
+                         scan_hit=hit[:, nb:] if k else None, base=ints[0], ci=ints[1], cj=ints[2], h=h, w=w,
+                         addr=(it + 24 * p, it, it + 8 * p, it + 16 * p, st[3], st[4]))
+        bins = tab.sector_bins(yaws, fov)  # (P, B) in [0, num_bins)
+        cos, sin = tab.cos[bins], tab.sin[bins]
+        if k:
+            cos, sin = np.concatenate([cos, scan_dir[0]], 1), np.concatenate([sin, scan_dir[1]], 1)
         hit = self.raycaster.cast_horizontal(xs, ys, z, cos, sin)  # (P, B [+ K]): one cast for all
         scan_hit = hit[:, nb:] if scan_offsets is not None else None
         hit = hit[:, :nb]
-        u = (xs - ox) * (1.0 / self.cell_size)  # position in cells
-        v = (ys - oy) * (1.0 / self.cell_size)
+        u = (xs - ox) * inv_cell  # position in cells
+        v = (ys - oy) * inv_cell
         uf, vf = np.floor(u), np.floor(v)
         q = tab.SUB
         # quarter-cell sub-position of the sensor (u - floor(u) is exact and < 1)
         sub = ((v - vf) * q).astype(np.int64) * (q * tab.num_bins) + ((u - uf) * q).astype(np.int64) * tab.num_bins
         ci, cj = vf.astype(np.int64), uf.astype(np.int64)
-        _, hw, wmax = self._strides
-        # every visible cell lies between its sensor and a wall of the plan, inside the grid, when the sensor
-        # is inside its grid and every ray hit a wall; otherwise each cell is checked
-        inside = bool(np.isfinite(hit).all() and u.min() >= 0 and v.min() >= 0 and (u < w).all() and (v < h).all())
         return _Rays(tab=tab, rng=rng, group=sub[:, None] + bins, hit=hit, scan_hit=scan_hit,
-                     base=env_base + fl * hw + ci * wmax + cj, ci=ci, cj=cj, h=h, w=w, check=not inside)
+                     base=env_base + fl * hw + ci * wmax + cj, ci=ci, cj=cj, h=h, w=w)
 
     def _enumerate(self, r: _Rays) -> tuple[np.ndarray, np.ndarray]:
         """(pose (V,), flat (V,)) of the visible cells of :meth:`_rays`' poses, by numpy passes."""
@@ -362,7 +385,10 @@ class BatchedCoverage:
         else:
             pose = np.repeat(np.arange(p), np.bincount(keep // nb, weights=counts, minlength=p).astype(np.int64))
             flat = r.base[pose] + offsets[cell]
-        if r.check:
+        # every visible cell lies between its sensor and a wall of the plan, inside the grid, when the sensor
+        # is inside its grid and every ray hit a wall; otherwise check each cell
+        if not (np.isfinite(r.hit).all() and (r.ci >= 0).all() and (r.cj >= 0).all() and (r.ci < r.h).all()
+                and (r.cj < r.w).all()):
             ii = r.ci[pose] + tab.di[cell]
             jj = r.cj[pose] + tab.dj[cell]
             ok = (ii >= 0) & (ii < r.h[pose]) & (jj >= 0) & (jj < r.w[pose])
@@ -371,11 +397,11 @@ class BatchedCoverage:
 
     def _offsets(self, tab) -> np.ndarray:
         """(E,) int32 flat offset of every polar-table entry from its sensor's cell in the padded maps."""
-        offsets = self._cell_offsets.get(id(tab))
-        if offsets is None:
+        got = self._cell_offsets.get(id(tab))
+        if got is None or got[0] is not tab:  # the table is kept with its offsets: its id stays its own
             wmax = self._strides[2]
-            offsets = self._cell_offsets[id(tab)] = (tab.di * wmax + tab.dj).astype(np.int32)  # half the bytes
-        return offsets
+            got = self._cell_offsets[id(tab)] = (tab, (tab.di * wmax + tab.dj).astype(np.int32))  # half the bytes
+        return got[1]
 
     def _reveal_native(self, r: _Rays) -> np.ndarray:
         """Mark the cells :meth:`_rays`' poses see as seen, in one C pass -> (P,) int64 newly seen floor cells
@@ -383,16 +409,47 @@ class BatchedCoverage:
         :meth:`_enumerate` (the same sort keys and comparison)."""
         p = r.group.shape[0]
         new = np.zeros(p, dtype=np.int64)
-        tab = r.tab
-        arrays = [np.ascontiguousarray(r.group, np.int64), np.ascontiguousarray(r.hit, np.float32),
-                  np.ascontiguousarray(r.base, np.int64)]
-        checks = [tab.di, tab.dj] + [np.ascontiguousarray(a, np.int64) for a in (r.ci, r.cj, r.h, r.w)]
-        ptr = [a.ctypes.data for a in arrays]
-        chk = [a.ctypes.data for a in checks] if r.check else [None] * 6
-        self._native.reveal_bins(p, r.group.shape[1], ptr[0], ptr[1], r.rng, tab.key_stride, tab.keys.ctypes.data,
-                                 None, tab.group_start.ctypes.data, self._offsets(tab).ctypes.data, ptr[2], *chk,
-                                 self._fresh_flat.ctypes.data, new.ctypes.data)
+        ptr = self._native_pointers(r.tab)
+        hit = r.hit
+        if hit.dtype != np.float32 or hit.strides[1] != 4:
+            hit = np.ascontiguousarray(hit, dtype=np.float32)
+        addr = r.addr or tuple(np.ascontiguousarray(a, np.int64).ctypes.data
+                               for a in (r.group, r.base, r.ci, r.cj, r.h, r.w))
+        self._native.reveal_bins(p, r.group.shape[1], addr[0], hit.ctypes.data, hit.strides[0] // 4, r.rng,
+                                 r.tab.key_stride, ptr[0], None, ptr[1], ptr[2], addr[1], ptr[3], ptr[4], *addr[2:],
+                                 ptr[5], new.ctypes.data)
         return new
+
+    def _native_pointers(self, tab) -> tuple:
+        """Addresses of the arrays the C kernel reads every call (the table's, the fog's), taken once."""
+        key = (id(tab), self._fresh_flat.ctypes.data)
+        got = self._pointers.get(key)
+        if got is None or got[0] is not tab:
+            arrays = (tab.keys, tab.group_start, self._offsets(tab), tab.di, tab.dj)
+            assert all(a.flags.c_contiguous for a in arrays)
+            got = self._pointers[key] = (tab, *(a.ctypes.data for a in arrays), self._fresh_flat.ctypes.data)
+        return got[1:]
+
+    def _table_pointers(self, tab, fov: float) -> tuple:
+        """Addresses of a field of view's bin offsets and the table's bin directions, taken once."""
+        got = self._pointers.get(("fov", id(tab), fov))
+        if got is None or got[0] is not tab:
+            arrays = (tab.sector(fov), tab.cos, tab.sin)
+            got = self._pointers[("fov", id(tab), fov)] = (tab, *(a.ctypes.data for a in arrays))
+        return got[1:]
+
+    def _static_pointers(self, envs, *arrays) -> tuple:
+        """Addresses of the per-env arrays (origins, bases, grid sizes): taken once for the per-step
+        path (envs None: this object's own arrays, alive as long as it is)."""
+        if envs is None and "static" in self._pointers:
+            return self._pointers["static"][1]
+        arrays = tuple(np.ascontiguousarray(a) for a in arrays)
+        got = tuple(a.ctypes.data for a in arrays)
+        if envs is None:
+            self._pointers["static"] = (arrays, got)
+        else:  # keep the arrays alive until the kernel ran: in the returned rays
+            self._pointers["poses"] = (arrays, got)
+        return got
 
     def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,
                      max_range: float | None = None):

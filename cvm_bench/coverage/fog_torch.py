@@ -237,7 +237,7 @@ class TorchCoverage:
             raise ValueError(f"scan needs num_rays >= 1, 0 < fov_deg <= 360, max_range > 0; got "
                              f"{num_rays}, {fov_deg}, {rng}")
         xs, ys, yaws, fl = self._pose(x, y, yaw, floor)
-        off = self._constant(("scan", (num_rays, fov_deg)), lambda: scan_offsets(num_rays, fov_deg))
+        off = self._constant(("scan", (num_rays, fov_deg)), lambda: scan_offsets(num_rays, fov_deg).copy())
         ang = yaws[:, None] + off[None]
         return self._cast(xs, ys, fl, torch.cos(ang), torch.sin(ang)).clamp(max=rng)
 
@@ -259,7 +259,7 @@ class TorchCoverage:
         nb = bins.shape[1]
         cos, sin = t["cos"][bins], t["sin"][bins]
         if scan is not None:
-            ang = yaws[:, None] + self._constant(("scan", scan), lambda: scan_offsets(*scan))[None]
+            ang = yaws[:, None] + self._constant(("scan", scan), lambda: scan_offsets(*scan).copy())[None]
             cos, sin = torch.cat([cos, torch.cos(ang)], 1), torch.cat([sin, torch.sin(ang)], 1)
         hit = self._cast(xs, ys, fl, cos, sin)  # (N, B [+ K])
         scan_hit = hit[:, nb:] if scan is not None else None
@@ -280,7 +280,7 @@ class TorchCoverage:
             new_cells = torch.zeros(n, dtype=torch.long)
             group, hit = group.contiguous(), hit.float().contiguous()
             base = base.contiguous()
-            self._native.reveal_bins(n, nb, group.data_ptr(), hit.data_ptr(), rng, tab.key_stride, None,
+            self._native.reveal_bins(n, nb, group.data_ptr(), hit.data_ptr(), nb, rng, tab.key_stride, None,
                                      t["dist"].data_ptr(), t["start"].data_ptr(), t["off"].data_ptr(), base.data_ptr(),
                                      *([None] * 6), self._fog_flat.data_ptr(), new_cells.data_ptr())
             self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)

@@ -42,11 +42,13 @@ SOURCE = r"""
 
 /* For every (pose p, bin k) of P x B: the entries e in [start[g], start[g + 1]) of table group
    g = group[p * B + k] that are visible (key mode, keys != 0: keys[e] <= g * stride + min(hit, rng)
-   in double; float mode: dist[e] <= hit), i.e. a prefix found by binary search. Each visible cell
-   base[p] + off[e] (skipped when di != 0 and it falls outside rows [0, h[p]) x cols [0, w[p]) of
-   cell (ci[p], cj[p]) + (di[e], dj[e])) is cleared in fog; new_cells[p] counts those that were 2. */
-void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, double rng, double stride,
-                 const double *keys, const float *dist, const int64_t *start, const int32_t *off,
+   in double; float mode: dist[e] <= hit), i.e. a prefix found by binary search; hit[p * hs + k] (hs:
+   the row stride of hit). Each visible cell base[p] + off[e] is cleared in fog; new_cells[p] counts
+   those that were 2. With di != 0, the cells of a pose whose sensor cell (ci[p], cj[p]) is off its grid
+   (rows [0, h[p]), cols [0, w[p])) or one of whose hits is not finite are checked one by one, and
+   those off the grid skipped (the cells of any other pose lie between the sensor and a wall). */
+void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, int64_t hs, double rng,
+                 double stride, const double *keys, const float *dist, const int64_t *start, const int32_t *off,
                  const int64_t *base, const int32_t *di, const int32_t *dj, const int64_t *ci,
                  const int64_t *cj, const int64_t *h, const int64_t *w, uint8_t *fog, int64_t *new_cells)
 {
@@ -54,11 +56,16 @@ void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, d
     for (int64_t p = 0; p < P; ++p) {
         int64_t fresh = 0;
         const int64_t b0 = base[p];
+        int check = 0;
+        if (di) {
+            check = ci[p] < 0 || ci[p] >= h[p] || cj[p] < 0 || cj[p] >= w[p];
+            for (int64_t k = 0; k < B && !check; ++k) check = !isfinite(hit[p * hs + k]);
+        }
         for (int64_t k = 0; k < B; ++k) {
             const int64_t g = group[p * B + k];
             int64_t lo = start[g], hi = start[g + 1];
             const int64_t first = lo;
-            const float hf = hit[p * B + k];
+            const float hf = hit[p * hs + k];
             if (keys) {
                 const float hc = hf > rngf ? rngf : hf;
                 const double target = (double)g * stride + (double)hc;
@@ -72,7 +79,7 @@ void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, d
                     if (dist[mid] <= hf) lo = mid + 1; else hi = mid;
                 }
             }
-            if (di) {
+            if (check) {
                 for (int64_t e = first; e < lo; ++e) {
                     const int64_t ii = ci[p] + di[e], jj = cj[p] + dj[e];
                     if (ii < 0 || ii >= h[p] || jj < 0 || jj >= w[p]) continue;
@@ -91,6 +98,49 @@ void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, d
             }
         }
         new_cells[p] += fresh;
+    }
+}
+
+/* The rays and table lookups of P poses, as cvm_bench.coverage.fog's numpy code computes them (the
+   same double operations): the B bins of pose p's field of view, bin = (rint(yaw / dtheta) + sector[j])
+   mod nb; rays (P, B + K, 6) float32 [x, y, z, cos, sin, 0] with the bin directions cos_t / sin_t first,
+   then the K scan directions scan_cos / scan_sin (P, K); the sensor's cell (ci, cj) and quarter-cell
+   sub-position from (x - ox) * inv_cell; group = sub * nb + bin (P, B); base = env_base + fl * hw +
+   ci * wmax + cj. Positions and headings must be below 2^52 cells / bins in magnitude. */
+void polar_rays(int64_t P, int64_t B, int64_t K, const double *x, const double *y, const double *yaw,
+                const double *z, const double *ox, const double *oy, const int64_t *env_base, const int64_t *fl,
+                int64_t hw, int64_t wmax, double inv_cell, int64_t q, int64_t nb, double dtheta,
+                const int64_t *sector, const double *cos_t, const double *sin_t, const double *scan_cos,
+                const double *scan_sin, float *rays, int64_t *group, int64_t *base, int64_t *ci, int64_t *cj)
+{
+    const int64_t R = B + K;
+    for (int64_t p = 0; p < P; ++p) {
+        const int64_t centre = (int64_t)nearbyint(yaw[p] / dtheta);
+        const double u = (x[p] - ox[p]) * inv_cell, v = (y[p] - oy[p]) * inv_cell;
+        const double uf = floor(u), vf = floor(v);
+        const int64_t sub = (int64_t)((v - vf) * (double)q) * (q * nb) + (int64_t)((u - uf) * (double)q) * nb;
+        ci[p] = (int64_t)vf;
+        cj[p] = (int64_t)uf;
+        base[p] = env_base[p] + fl[p] * hw + ci[p] * wmax + cj[p];
+        const float fx = (float)x[p], fy = (float)y[p], fz = (float)z[p];
+        float *ray = rays + p * R * 6;
+        for (int64_t j = 0; j < R; ++j) {
+            ray[6 * j] = fx;
+            ray[6 * j + 1] = fy;
+            ray[6 * j + 2] = fz;
+            ray[6 * j + 5] = 0.0f;
+        }
+        for (int64_t j = 0; j < B; ++j) {
+            int64_t b = (centre + sector[j]) % nb;
+            if (b < 0) b += nb;
+            group[p * B + j] = sub + b;
+            ray[6 * j + 3] = (float)cos_t[b];
+            ray[6 * j + 4] = (float)sin_t[b];
+        }
+        for (int64_t k = 0; k < K; ++k) {
+            ray[6 * (B + k) + 3] = (float)scan_cos[p * K + k];
+            ray[6 * (B + k) + 4] = (float)scan_sin[p * K + k];
+        }
     }
 }
 
@@ -134,7 +184,9 @@ _P = ctypes.c_void_p
 _I = ctypes.c_int64
 _D = ctypes.c_double
 _SIGNATURES = {
-    "reveal_bins": [_I, _I, _P, _P, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P],
+    "reveal_bins": [_I, _I, _P, _P, _I, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P],
+    "polar_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P, _P,
+                   _P, _P, _P],
     "slab_cast": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P],
 }
 

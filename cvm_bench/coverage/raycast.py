@@ -19,6 +19,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from functools import lru_cache
 
 import numpy as np
 
@@ -266,8 +267,16 @@ class PlanRaycaster:
         return like_input(depth, x)
 
 
+@lru_cache(maxsize=32)
 def scan_offsets(num_rays: int, fov_deg: float) -> np.ndarray:
-    """(num_rays,) float64 ray offsets from the heading in radians (see PlanRaycaster.scan)."""
+    """(num_rays,) float64 ray offsets from the heading in radians (see PlanRaycaster.scan); cached,
+    read-only."""
+    out = _scan_offsets(num_rays, fov_deg)
+    out.flags.writeable = False
+    return out
+
+
+def _scan_offsets(num_rays: int, fov_deg: float) -> np.ndarray:
     fov = math.radians(fov_deg)
     if fov_deg >= 360.0:
         return -math.pi + np.arange(num_rays) * (2 * math.pi / num_rays)

@@ -370,11 +370,15 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
     def _update_coverage(self, pose: torch.Tensor) -> None:
         """Reveal every env's current view and take its depth scan (pose (N, 4) x, y, yaw, floor):
         the coverage rays and the scan rays of all envs go in one raycast call."""
-        new_area, scan = self._coverage.reveal_and_scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(),
-                                                        num_rays=self.scan_rays, scan_fov_deg=self._obs_scan_fov,
-                                                        scan_max_range=self.max_range)
-        self._new_area = torch.as_tensor(new_area, device=self.device)
-        self._scan = torch.as_tensor(scan, device=self.device) / self.max_range
+        kw = dict(num_rays=self.scan_rays, scan_fov_deg=self._obs_scan_fov, scan_max_range=self.max_range)
+        if isinstance(self._coverage, BatchedCoverage):  # the host reference: one host copy of the poses
+            p = pose.detach().cpu().numpy().astype(np.float64)
+            new_area, scan = self._coverage.reveal_and_scan(p[:, 0], p[:, 1], p[:, 2], p[:, 3].astype(np.int64), **kw)
+            self._new_area = torch.from_numpy(new_area).to(self.device)
+            self._scan = torch.from_numpy(scan).to(self.device) / self.max_range
+        else:
+            new_area, scan = self._coverage.reveal_and_scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(), **kw)
+            self._new_area, self._scan = new_area, scan / self.max_range
         if self._egocentric:
             self._goal_obs = self._detect_goal(pose)
 
