@@ -200,9 +200,23 @@ def collect(timeout: float = 180.0) -> dict:
     else:
         report["physx_gpu"] = {"ok": False, "error": "no CUDA device visible to torch"}
 
+    report["coverage_kernels"] = _coverage_kernels()
     report["problems"] = problems
     report["ok"] = not problems
     return report
+
+
+def _coverage_kernels() -> dict:
+    """Whether the coverage maps' C kernels build and load here (optional: numpy/torch code otherwise)."""
+    import warnings
+
+    from cvm_bench.coverage import native
+
+    with warnings.catch_warnings(record=True) as caught:
+        warnings.simplefilter("always")
+        lib = native.load()
+    why = str(caught[0].message) if caught else ("disabled by CVM_BENCH_NATIVE" if lib is None else None)
+    return {"ok": lib is not None, "path": str(native.library_path()) if lib is not None else None, "error": why}
 
 
 def _print_human(r: dict) -> None:
@@ -224,6 +238,9 @@ def _print_human(r: dict) -> None:
     print(f"cpu render   {yes(r['cpu_render']['ok'])}")
     print(f"physx gpu    {yes(r['physx_gpu']['ok'])}" + (f"  ({r['physx_gpu']['error']})" if r["physx_gpu"]["error"] else ""))
     print(f"open3d       {r['open3d'] or 'not installed (room coverage needs it: pip install open3d-cpu)'}")
+    k = r["coverage_kernels"]
+    print("C kernels    " + ("built (room coverage's cell loops)" if k["ok"] else
+                             f"not available, coverage runs its numpy/torch code, ~2-5x slower ({k['error']})"))
     print(f"ray          {r['ray'] or 'not installed (optional: pip install -e .[ray])'}")
     print(f"mplib        {r['mplib'] or 'not installed (optional: pip install -e .[mplib])'}")
     if r["problems"]:

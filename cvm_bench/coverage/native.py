@@ -27,6 +27,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import shlex
 import shutil
 import subprocess
 import sys
@@ -207,14 +208,14 @@ def library_path() -> Path:
 
 
 def _compile(path: Path) -> None:
-    cc = os.environ.get("CC") or shutil.which("cc") or shutil.which("gcc") or shutil.which("clang")
+    cc = shlex.split(os.environ.get("CC", "")) or [c for c in (shutil.which(n) for n in ("cc", "gcc", "clang")) if c][:1]
     if not cc:
         raise RuntimeError("no C compiler found (set $CC, or install one, e.g. `apt-get install gcc`)")
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
         src, out = Path(tmp) / "coverage.c", Path(tmp) / path.name
         src.write_text(SOURCE)
-        cmd = [cc, "-O3", "-std=c99", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
+        cmd = [*cc, "-O3", "-std=c99", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr.strip()[:500]}")
