@@ -1,0 +1,184 @@
+"""Every GPU check of the project in one short run (GPU time is scarce: the default sizes fit ~8 minutes).
+
+    python benchmarks/gpu_check.py [--out DIR] [--parts tests,sim,coverage,train]
+    python benchmarks/gpu_check.py --cpu        # the same script on the CPU sim, tiny sizes: checks the script
+
+Parts (each one's failure is recorded and the next one runs):
+
+1. ``tests``: ``python -m pytest -m gpu`` (the GPU-only tests), pass/fail counts and the failures' tail.
+2. ``sim``: GPU-sim env steps/s (``physx_cuda``, state observations, random actions sampled on the
+   host once per step, one synchronize at the end) side by side in one process: CVM-Grasp-v1 and
+   CVM-Handover-v1 vs ManiSkill's TwoRobotPickCube-v1 at 1024 envs; CVM-RoomCoverage-Easy-v1 vs
+   PickCube-v1 at 1024 and 4096 envs.
+3. ``coverage``: room coverage alone (``BatchedCoverage.reveal_and_scan``) on the torch CUDA path at
+   N = 512 and 4096 (benchmarks/coverage_speed.py's measurement), beside the CPU torch path + C kernels.
+4. ``train``: PPO vs PPO+CVM training env-steps/s at 512 envs on CVM-RoomCoverage-Easy-v1
+   (``cvm-bench throughput``: overhead of CVM over plain PPO, Table 4).
+
+The summary goes to stdout and, as JSON, to ``DIR/gpu_check.json`` (default: ``$OUT`` when set, else
+the current directory). ``--cpu`` runs parts 2-4 on the CPU sim with one env and a few steps, and
+part 1 as ``--collect-only`` (the GPU tests skip on a CPU machine).
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import os
+import subprocess
+import sys
+import time
+import traceback
+from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
+
+
+def run_tests(cpu: bool, timeout: float) -> dict:
+    cmd = [sys.executable, "-m", "pytest", "-m", "gpu", "-q", "-p", "no:cacheprovider"]
+    cmd += ["--collect-only"] if cpu else ["-x", "--tb=short"]
+    t0 = time.perf_counter()
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+    tail = (res.stdout + res.stderr).strip().splitlines()[-25:]
+    return {"returncode": res.returncode, "seconds": time.perf_counter() - t0, "tail": tail, "ok": res.returncode == 0}
+
+
+def sim_speed(task: str, num_envs: int, steps: int, backend: str) -> dict:
+    """Env steps/s of ``task`` (state obs, random actions) over ``steps`` steps after 5 warm-up steps."""
+    import gymnasium as gym
+    import mani_skill.envs  # noqa: F401  (PickCube-v1, TwoRobotPickCube-v1)
+    import torch
+
+    import cvm_bench.tasks  # noqa: F401
+
+    render = {"render_backend": "cpu"} if backend == "cpu" else {}
+    env = gym.make(task, num_envs=num_envs, obs_mode="state", sim_backend=backend, **render)
+    try:
+        env.action_space.seed(0)
+        env.reset(seed=0)
+        for _ in range(5):
+            env.step(env.action_space.sample())
+        actions = [env.action_space.sample() for _ in range(steps)]
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        for a in actions:  # ManiSkill auto-resets finished envs on the GPU sim; the CPU sim is reset here
+            _, _, term, trunc, _ = env.step(a)
+            if backend == "cpu" and bool((term | trunc).any()):
+                env.reset()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        dt = time.perf_counter() - t0
+    finally:
+        env.close()
+    return {"task": task, "num_envs": num_envs, "steps": steps, "env_steps_per_s": num_envs * steps / dt}
+
+
+def sim_part(cpu: bool) -> list[dict]:
+    backend = "cpu" if cpu else "physx_cuda"
+    big, huge, steps = (1, 1, 3) if cpu else (1024, 4096, 100)
+    groups = [("TwoRobotPickCube-v1", ["CVM-Grasp-v1", "CVM-Handover-v1"], [big]),
+              ("PickCube-v1", ["CVM-RoomCoverage-Easy-v1"], sorted({big, huge}))]
+    rows = []
+    for ref, tasks, sizes in groups:
+        for n in sizes:
+            ref_row = sim_speed(ref, n, steps, backend)
+            rows.append(dict(ref_row, reference=ref, vs_reference=1.0))
+            for t in tasks:
+                try:
+                    r = sim_speed(t, n, steps, backend)
+                    rows.append(dict(r, reference=ref, vs_reference=r["env_steps_per_s"] / ref_row["env_steps_per_s"]))
+                except Exception as e:  # noqa: BLE001  (recorded; the next task still runs)
+                    rows.append({"task": t, "num_envs": n, "error": f"{type(e).__name__}: {e}"})
+            for r in rows[-len(tasks) - 1:]:
+                print(f"sim  {r['task']:28s} N={n:5d}  " + (f"{r['env_steps_per_s']:11.0f} env-steps/s  "
+                      f"x{r['vs_reference']:.2f} {ref}" if "error" not in r else f"FAILED: {r['error']}"), flush=True)
+    return rows
+
+
+def coverage_part(cpu: bool) -> list[dict]:
+    import numpy as np
+    import torch
+
+    from cvm_bench.coverage import BatchedCoverage, FloorPlan
+
+    pool = [FloorPlan.generate("1F6R-easy", s) for s in range(64)]
+    rng = np.random.default_rng(0)
+    impls = [("torch+C", "cpu")] + ([] if cpu else [("torch", "cuda")])
+    rows = []
+    for n in ((4,) if cpu else (512, 4096)):
+        plans = [pool[i % len(pool)] for i in range(n)]
+        poses = []
+        for _ in range(11 if not cpu else 3):
+            rooms = [int(rng.choice(p.room_indices())) for p in plans]
+            xy = np.array([p.sample_point(r, rng) for p, r in zip(plans, rooms)])
+            poses.append((xy[:, 0], xy[:, 1], rng.uniform(-np.pi, np.pi, n), np.zeros(n, np.int64)))
+        for impl, dev in impls:
+            cov = BatchedCoverage(plans, device=dev)
+            args = [tuple(torch.as_tensor(v, device=dev) for v in p) for p in poses]
+            cov.reveal_and_scan(*args[0])
+            if dev == "cuda":
+                torch.cuda.synchronize()
+            t0 = time.perf_counter()
+            for a in args[1:]:
+                cov.reveal_and_scan(*a)
+            if dev == "cuda":
+                torch.cuda.synchronize()
+            dt = time.perf_counter() - t0
+            rows.append({"impl": impl, "device": dev, "num_envs": n, "env_steps_per_s": n * (len(args) - 1) / dt})
+            print(f"coverage  {impl:8s} {dev:4s} N={n:5d}  {rows[-1]['env_steps_per_s']:12.0f} env-steps/s", flush=True)
+    return rows
+
+
+def train_part(cpu: bool) -> dict:
+    from cvm_bench.suites.throughput import measure
+
+    n, steps = (1, 64) if cpu else (512, 512 * 64)
+    res = measure("CVM-RoomCoverage-Easy-v1", ["ppo", "cvm"], steps, num_envs=n, progress=False,
+                  overrides={"sim_backend": "cpu"} if cpu else None)
+    for m, r in res["methods"].items():
+        print(f"train  {m:4s} N={n}  {r['steps_per_s']:10.0f} env-steps/s  overhead vs ppo {r['overhead_pct']:.1f}%",
+              flush=True)
+    return res
+
+
+def main() -> int:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--parts", default="tests,sim,coverage,train", help="comma-separated: tests, sim, coverage, train")
+    p.add_argument("--out", default=os.environ.get("OUT", "."), help="folder of gpu_check.json")
+    p.add_argument("--cpu", action="store_true", help="CPU sim, tiny sizes: a check of this script")
+    p.add_argument("--test-timeout", type=float, default=240.0, help="seconds for the GPU tests")
+    args = p.parse_args()
+    parts = [s.strip() for s in args.parts.split(",") if s.strip()]
+    valid = ("tests", "sim", "coverage", "train")
+    bad = [s for s in parts if s not in valid]
+    if bad or not parts:
+        p.error(f"unknown part(s) {bad or parts}; valid parts: {', '.join(valid)}")
+    import torch
+
+    if not args.cpu and not torch.cuda.is_available():
+        p.error("no CUDA device is visible to torch; run on a GPU machine, or pass --cpu to check the script")
+    summary: dict = {"cpu": args.cpu, "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
+    funcs = {"tests": lambda: run_tests(args.cpu, args.test_timeout), "sim": lambda: sim_part(args.cpu),
+             "coverage": lambda: coverage_part(args.cpu), "train": lambda: train_part(args.cpu)}
+    out = Path(args.out)
+    out.mkdir(parents=True, exist_ok=True)
+    for part in parts:
+        t0 = time.perf_counter()
+        try:
+            summary[part] = funcs[part]()
+        except Exception as e:  # noqa: BLE001  (recorded; the next part still runs)
+            summary[part] = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()[-2000:]}
+            print(f"{part} FAILED: {type(e).__name__}: {e}", flush=True)
+        summary[f"{part}_seconds"] = time.perf_counter() - t0
+        (out / "gpu_check.json").write_text(json.dumps(summary, indent=1))  # after every part: a kill keeps the rest
+    if "tests" in summary:
+        t = summary["tests"]
+        print("tests  " + ("passed" if t.get("ok") else "FAILED") + "\n  " + "\n  ".join(t.get("tail", [])[-5:]))
+    ok = all("error" not in summary[k] for k in parts if isinstance(summary[k], dict)) and \
+        summary.get("tests", {"ok": True}).get("ok", False)
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    raise SystemExit(main())
