@@ -13,9 +13,12 @@ without a device, which stays the oracle the tests hold this against), computed 
 - marking: the fog is uint8 per cell (2 unseen floor, 1 unseen stairwell, 0 seen or nothing to
   see); the visible cells are cleared with one ``index_fill_`` (padded entries point at one
   spare cell past the maps) and newly seen floor cells (v = 2) counted per env.
-- ``compile=True``: ``torch.compile`` the wall cast and the per-bin counts (fixed shapes per N);
-  on the CPU these fused loops are ~50x faster than eager torch, after a one-off compile of
-  ~15-50 s per N, so it is opt-in.
+- on the CPU, the C kernels of :mod:`~cvm_bench.coverage.native` (when they build) do the wall cast
+  and the search-clear-count of the visible cells in one pass each, with the same float32
+  operations: the same cells and distances as the torch code, ~5x faster at 512 envs;
+- ``compile=True``: ``torch.compile`` the wall cast and the per-bin counts (fixed shapes per N),
+  where the C kernels do not run (``native=False``, or an accelerator); opt-in, as the one-off
+  compile takes ~15-50 s per N.
 
 Poses must be inside their plan's walls (the room-coverage robot always is): a ray that meets
 no wall sees nothing. On CUDA nothing is checked that would need the values on the host
