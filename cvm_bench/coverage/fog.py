@@ -232,9 +232,69 @@ class BatchedCoverage:
                              f"{num_rays}, {scan_fov_deg}, {rng}")
         n = self.num_envs
         fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
-        r = self._rays(None, x, y, yaw, fl, None, None, scan_offsets=scan_offsets(num_rays, scan_fov_deg))
+        offsets = scan_offsets(num_rays, scan_fov_deg)
+        if self._native is not None and isinstance(x, np.ndarray):  # the per-step path, a few C calls
+            out = self._step_native(x, y, yaw, fl, offsets, rng)
+            if out is not None:
+                return out
+        r = self._rays(None, x, y, yaw, fl, None, None, scan_offsets=offsets)
         new_area = self._mark(r, fl)
         return like_input(new_area, x), like_input(np.minimum(r.scan_hit, rng).astype(np.float32), x)
+
+    def _step_native(self, x, y, yaw, fl, offsets, rng):
+        """reveal_and_scan of numpy poses in three C calls and open3d's cast, the same operations as
+        :meth:`_rays` + :meth:`_mark` (each numpy call costs more than its work at one env); None when
+        a check fails (the general path then raises the error naming the bad value)."""
+        n, k = self.num_envs, len(offsets)
+        xs, ys, yaws = (np.ascontiguousarray(v, np.float64).reshape(-1) for v in (x, y, yaw))
+        if not (xs.shape == ys.shape == yaws.shape == fl.shape == (n,)):
+            return None
+        fl = np.ascontiguousarray(fl)
+        tab = polar_table(self.max_range, self.cell_size)
+        fov = math.radians(self.fov_deg)
+        buf = self._step_buffers(tab, fov, k)
+        b = buf["addr"]
+        ang = yaws[:, None] + offsets[None]
+        sd = buf["scan_dir"]
+        np.cos(ang, out=sd[0])
+        np.sin(ang, out=sd[1])
+        st = self._static_pointers(None, self._ox, self._oy, self._env_base, self._h, self._w)
+        nb = buf["nb"]
+        _, hw, wmax = self._strides
+        status = self._native.step_rays(n, nb, k, xs.ctypes.data, ys.ctypes.data, yaws.ctypes.data, fl.ctypes.data,
+                                        b["ray_z"], buf["ray_z"].shape[1], b["z"], st[0], st[1], st[2], hw,
+                                        wmax, 1.0 / self.cell_size, tab.SUB, tab.num_bins, tab.dtheta,
+                                        *self._table_pointers(tab, fov), b["scan_dir"], b["scan_dir"] + 8 * n * k,
+                                        b["rays"], b["group"], b["base"], b["ci"], b["cj"])
+        if status:
+            return None
+        hit = np.ascontiguousarray(self.raycaster.cast(buf["rays"]), np.float32)  # (N, B + K)
+        ptr = self._native_pointers(tab)
+        hs = hit.shape[1]
+        h = hit.ctypes.data
+        self._native.reveal_bins(n, nb, b["group"], h, hs, self.max_range, tab.key_stride, ptr[0], None, ptr[1],
+                                 ptr[2], b["base"], ptr[3], ptr[4], b["ci"], b["cj"], st[3], st[4], ptr[5], b["new"])
+        area, scan = np.empty(n, np.float32), np.empty((n, k), np.float32)
+        cells = self.revealed_cells
+        if cells.dtype != np.int64 or not cells.flags.c_contiguous:
+            self.revealed_cells = cells = np.ascontiguousarray(cells, np.int64)
+        self._native.finish_step(n, cells.shape[1], b["new"], fl.ctypes.data, cells.ctypes.data, self.cell_area_m2,
+                                 area.ctypes.data, h, hs, nb, k, rng, scan.ctypes.data)
+        return area, scan
+
+    def _step_buffers(self, tab, fov: float, k: int) -> dict:
+        """The per-step path's work arrays for K scan rays (reused every call) and their addresses."""
+        key = ("step", id(tab), fov, k)
+        got = self._pointers.get(key)
+        if got is None or got["tab"] is not tab:
+            n, nb = self.num_envs, len(tab.sector(fov))
+            arrays = {"rays": np.empty((n, nb + k, 6), np.float32), "group": np.empty((n, nb), np.int64),
+                      "base": np.empty(n, np.int64), "ci": np.empty(n, np.int64), "cj": np.empty(n, np.int64),
+                      "z": np.empty(n), "new": np.zeros(n, np.int64), "scan_dir": np.empty((2, n, k)),
+                      "ray_z": np.ascontiguousarray(self.raycaster.ray_z_table, np.float64)}
+            got = dict(arrays, tab=tab, nb=nb, addr={name: a.ctypes.data for name, a in arrays.items()})
+            self._pointers[key] = got
+        return got
 
     def _mark(self, r: _Rays, fl: np.ndarray) -> np.ndarray:
         """Reveal the cells seen from the poses of :meth:`_rays` (pose i in env i) -> (N,) float32 new floor m^2."""

@@ -145,6 +145,45 @@ void polar_rays(int64_t P, int64_t B, int64_t K, const double *x, const double *
     }
 }
 
+/* The per-step path of the reference (pose p in env p): checks, sensor heights, then polar_rays.
+   ray_z: (P, F) scene z of each env's floors (NaN past its floors); z: (P) out. Returns 0; 1 when a
+   position or heading is not finite or not below 1e9 in magnitude, 2 when a floor is not one of its
+   plan's (nothing is written past the checks: the caller's general path then raises or copes). */
+int64_t step_rays(int64_t P, int64_t B, int64_t K, const double *x, const double *y, const double *yaw,
+                  const int64_t *fl, const double *ray_z, int64_t F, double *z, const double *ox, const double *oy,
+                  const int64_t *env_base, int64_t hw, int64_t wmax, double inv_cell, int64_t q, int64_t nb,
+                  double dtheta, const int64_t *sector, const double *cos_t, const double *sin_t,
+                  const double *scan_cos, const double *scan_sin, float *rays, int64_t *group, int64_t *base,
+                  int64_t *ci, int64_t *cj)
+{
+    for (int64_t p = 0; p < P; ++p) {
+        if (!(fabs(x[p]) < 1e9 && fabs(y[p]) < 1e9 && fabs(yaw[p]) < 1e9)) return 1;
+        if (fl[p] < 0 || fl[p] >= F || isnan(ray_z[p * F + fl[p]])) return 2;
+    }
+    for (int64_t p = 0; p < P; ++p) z[p] = ray_z[p * F + fl[p]];
+    polar_rays(P, B, K, x, y, yaw, z, ox, oy, env_base, fl, hw, wmax, inv_cell, q, nb, dtheta, sector, cos_t,
+               sin_t, scan_cos, scan_sin, rays, group, base, ci, cj);
+    return 0;
+}
+
+/* After reveal_bins on the per-step path: revealed[p, fl[p]] += new_cells[p] (revealed (P, F)), area[p] =
+   new_cells[p] * cell_area as float32 (computed in double, as numpy does), new_cells[p] = 0 again, and the
+   K scan distances hit[p * hs + off + k] clipped to rng (NaN kept, as numpy.minimum) into scan (P, K). */
+void finish_step(int64_t P, int64_t F, int64_t *new_cells, const int64_t *fl, int64_t *revealed, double cell_area,
+                 float *area, const float *hit, int64_t hs, int64_t off, int64_t K, double rng, float *scan)
+{
+    const float rf = (float)rng;
+    for (int64_t p = 0; p < P; ++p) {
+        revealed[p * F + fl[p]] += new_cells[p];
+        area[p] = (float)((double)new_cells[p] * cell_area);
+        new_cells[p] = 0;
+        for (int64_t k = 0; k < K; ++k) {
+            const float h = hit[p * hs + off + k];
+            scan[p * K + k] = (h < rf || isnan(h)) ? h : rf;
+        }
+    }
+}
+
 /* Distance along each of P x R rays (origin (px[p], py[p]), direction (cs, sn)[p * R + r]) to the
    nearest of the M boxes [x0, y0, x1, y1] of boxes[p] (NaN rows never hit; inf: none), 0 when the
    ray starts inside a box: kernels.slab_distances, float32, the same operations in the same order.
@@ -188,6 +227,9 @@ _SIGNATURES = {
     "reveal_bins": [_I, _I, _P, _P, _I, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P],
     "polar_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P, _P,
                    _P, _P, _P],
+    "step_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P,
+                  _P, _P, _P, _P],
+    "finish_step": [_I, _I, _P, _P, _P, _D, _P, _P, _I, _I, _I, _D, _P],
     "slab_cast": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P],
 }
 
@@ -237,7 +279,7 @@ def load():
         lib = ctypes.CDLL(str(path))
         for name, args in _SIGNATURES.items():
             fn = getattr(lib, name)
-            fn.argtypes, fn.restype = args, None
+            fn.argtypes, fn.restype = args, (_I if name == "step_rays" else None)
     except (OSError, RuntimeError) as e:
         warnings.warn(f"cvm_bench.coverage.native: the C kernels are not available ({e}); coverage runs "
                       f"its numpy / torch code, several times slower", RuntimeWarning, stacklevel=2)

@@ -154,6 +154,11 @@ class PlanRaycaster:
         return ans["t_hit"].numpy()
 
     # ------------------------------------------------------------------ horizontal rays
+    @property
+    def ray_z_table(self) -> np.ndarray:
+        """(N, F_max) float64 scene z of the horizontal rays of env i on floor f (NaN past a plan's floors)."""
+        return self._ray_z
+
     def ray_z(self, floor: np.ndarray) -> np.ndarray:
         """(N,) scene z of the horizontal rays of env i on floor[i] ((N,) int64), checked."""
         try:

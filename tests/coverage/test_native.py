@@ -42,9 +42,30 @@ def test_reference_gives_the_same_cells_with_and_without_the_kernels(tier):
         b, sb = slow.reveal_and_scan(*pose, num_rays=16)
         np.testing.assert_array_equal(a, b)
         np.testing.assert_array_equal(sa, sb)
+        if step % 4 == 1:  # torch inputs take the general path (with the kernels), numpy the per-step one
+            t = [torch.as_tensor(v) for v in random_poses(plans, rng)]
+            a, sa = fast.reveal_and_scan(*t, num_rays=8, scan_fov_deg=120.0, scan_max_range=2.0)
+            b, sb = slow.reveal_and_scan(*t, num_rays=8, scan_fov_deg=120.0, scan_max_range=2.0)
+            assert isinstance(a, torch.Tensor) and torch.equal(a, b) and torch.equal(sa, sb)
+            a, b = fast.reveal(*t[:3], t[3], fov_deg=200.0), slow.reveal(*t[:3], t[3], fov_deg=200.0)
+            assert torch.equal(a, b)
     np.testing.assert_array_equal(fast.revealed, slow.revealed)
     np.testing.assert_array_equal(fast.revealed_cells, slow.revealed_cells)
     assert 0.05 < fast.fraction.mean() < 1.0
+    # bad poses: the per-step path hands them to the general one, which names the bad value
+    x, y, yaw, fl = random_poses(plans, rng)
+    for cov in (fast, slow):
+        bad_floor = fl.copy()
+        bad_floor[5] = 7
+        with pytest.raises(ValueError, match="env 5: floor 7 is not in"):
+            cov.reveal_and_scan(x, y, yaw, bad_floor)
+        with pytest.raises(ValueError, match="non-finite"):
+            cov.reveal_and_scan(np.where(np.arange(N_ENVS) == 2, np.nan, x), y, yaw, fl)
+        with pytest.raises(ValueError, match="shape"):
+            cov.reveal_and_scan(x[:-1], y[:-1], yaw[:-1], fl[:-1])
+    far = x + 1e12  # finite but far off every grid: sees nothing, on both
+    np.testing.assert_array_equal(fast.reveal_and_scan(far, y, yaw, fl)[0], slow.reveal_and_scan(far, y, yaw, fl)[0])
+    np.testing.assert_array_equal(fast.revealed_cells, slow.revealed_cells)
     for i in (0, N_ENVS - 1):
         np.testing.assert_array_equal(fast.fog_state(i), slow.fog_state(i))
     # several poses of one env in one call (a replayed trajectory): a cell two poses see counts once
