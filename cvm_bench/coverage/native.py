@@ -2,7 +2,8 @@
 
 The coverage paths' numpy and torch code marks ~1,800 cells per pose with a dozen full-array
 passes (enumerate, gather, test, scatter, count). On the CPU that caps coverage near 15k
-env-steps/s at 512 envs. The two loops here do the same work in one pass each:
+env-steps/s at 512 envs, and at one env the ~60 small numpy calls of a step cost more than their
+work. The functions here do the same work in one pass each:
 
 - ``reveal_bins``: for every (pose, bearing bin), the visible prefix of the bin's distance-sorted
   cell list (a binary search against the bin's wall distance), each of those cells cleared in the
@@ -10,6 +11,10 @@ env-steps/s at 512 envs. The two loops here do the same work in one pass each:
   own: the numpy reference's sort keys (``group * key_stride + min(hit, range)``, float64, as its
   ``searchsorted``) or the torch path's float32 ``dist <= hit``; so a path gives the same cells,
   bit for bit, with or without this module (tests/coverage/test_native.py holds them together).
+- ``polar_rays``: the reference's ray directions (the field of view's bearing bins), table groups and
+  sensor cells, the same double operations as its numpy code; ``step_rays`` adds the per-step
+  checks and sensor heights, ``finish_step`` the counters, areas and the scan clip (the per-step
+  ``reveal_and_scan`` of one env is then three C calls around open3d's cast);
 - ``slab_cast``: the torch path's 2-D ray-vs-box wall cast (kernels.slab_distances), the same
   float32 operations in the same order.
 
