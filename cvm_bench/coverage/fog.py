@@ -482,7 +482,7 @@ class BatchedCoverage:
 
     def _native_pointers(self, tab) -> tuple:
         """Addresses of the arrays the C kernel reads every call (the table's, the fog's), taken once."""
-        key = (id(tab), self._fresh_flat.ctypes.data)
+        key = id(tab)  # the fog's address too: _set_all, which replaces the fog, clears these
         got = self._pointers.get(key)
         if got is None or got[0] is not tab:
             arrays = (tab.keys, tab.group_start, self._offsets(tab), tab.di, tab.dj)

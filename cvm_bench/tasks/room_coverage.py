@@ -372,10 +372,12 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         the coverage rays and the scan rays of all envs go in one raycast call."""
         kw = dict(num_rays=self.scan_rays, scan_fov_deg=self._obs_scan_fov, scan_max_range=self.max_range)
         if isinstance(self._coverage, BatchedCoverage):  # the host reference: one host copy of the poses
-            p = pose.detach().cpu().numpy().astype(np.float64)
-            new_area, scan = self._coverage.reveal_and_scan(p[:, 0], p[:, 1], p[:, 2], p[:, 3].astype(np.int64), **kw)
-            self._new_area = torch.from_numpy(new_area).to(self.device)
-            self._scan = torch.from_numpy(scan).to(self.device) / self.max_range
+            p = np.array(pose.detach().cpu().numpy().T, dtype=np.float64, order="C")  # (4, N) rows x, y, yaw, floor
+            new_area, scan = self._coverage.reveal_and_scan(p[0], p[1], p[2], p[3].astype(np.int64), **kw)
+            new_area, scan = torch.from_numpy(new_area), torch.from_numpy(scan)
+            if self.device.type != "cpu":
+                new_area, scan = new_area.to(self.device), scan.to(self.device)
+            self._new_area, self._scan = new_area, scan / self.max_range
         else:
             new_area, scan = self._coverage.reveal_and_scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(), **kw)
             self._new_area, self._scan = new_area, scan / self.max_range
