@@ -53,7 +53,9 @@ def test_reference_gives_the_same_cells_with_and_without_the_kernels(tier):
     np.testing.assert_array_equal(fast.revealed_cells, slow.revealed_cells)
     assert 0.05 < fast.fraction.mean() < 1.0
     # bad poses: the per-step path hands them to the general one, which names the bad value
-    x, y, yaw, fl = random_poses(plans, rng)
+    x, y, yaw, fl = random_poses(plans, rng, outside=2)
+    for u, v in zip(fast.visible_cells(x, y, yaw, fl), slow.visible_cells(x, y, yaw, fl)):
+        np.testing.assert_array_equal(u, v)
     for cov in (fast, slow):
         bad_floor = fl.copy()
         bad_floor[5] = 7
