@@ -98,8 +98,9 @@ def _threads(n: int) -> None:
     os.environ["OMP_NUM_THREADS"] = str(n)
 
 
-def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[dict]:
-    """Rows {impl, device, num_envs, env_steps_per_s, ms_per_call} for every N and implementation."""
+def coverage_alone(envs: list[int], calls: int, tier: str, seed: int, only=None) -> list[dict]:
+    """Rows {impl, device, num_envs, env_steps_per_s, ms_per_call} for every N and implementation
+    (only: a set of (impl, device) pairs to measure, e.g. {("torch", "cuda")}; None: all)."""
     from cvm_bench.coverage import BatchedCoverage, FloorPlan
 
     pool = [FloorPlan.generate(tier, s) for s in range(64)]
@@ -107,6 +108,8 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int) -> list[di
     impls = [("numpy+C", None, False, True), ("numpy", None, False, False), ("torch+C", "cpu", False, True),
              ("torch", "cpu", False, False), ("torch+compile", "cpu", True, False)]
     impls += [("torch", "cuda", False, False)] if torch.cuda.is_available() else []
+    if only is not None:
+        impls = [i for i in impls if (i[0], i[1] or "host") in only]
     rows = []
     for n in envs:
         plans = [pool[i % len(pool)] for i in range(n)]

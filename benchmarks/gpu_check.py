@@ -97,37 +97,11 @@ def sim_part(cpu: bool) -> list[dict]:
 
 
 def coverage_part(cpu: bool) -> list[dict]:
-    import numpy as np
-    import torch
+    sys.path.insert(0, str(Path(__file__).resolve().parent))
+    from coverage_speed import coverage_alone  # benchmarks/coverage_speed.py's measurement
 
-    from cvm_bench.coverage import BatchedCoverage, FloorPlan
-
-    pool = [FloorPlan.generate("1F6R-easy", s) for s in range(64)]
-    rng = np.random.default_rng(0)
-    impls = [("torch+C", "cpu")] + ([] if cpu else [("torch", "cuda")])
-    rows = []
-    for n in ((4,) if cpu else (512, 4096)):
-        plans = [pool[i % len(pool)] for i in range(n)]
-        poses = []
-        for _ in range(11 if not cpu else 3):
-            rooms = [int(rng.choice(p.room_indices())) for p in plans]
-            xy = np.array([p.sample_point(r, rng) for p, r in zip(plans, rooms)])
-            poses.append((xy[:, 0], xy[:, 1], rng.uniform(-np.pi, np.pi, n), np.zeros(n, np.int64)))
-        for impl, dev in impls:
-            cov = BatchedCoverage(plans, device=dev)
-            args = [tuple(torch.as_tensor(v, device=dev) for v in p) for p in poses]
-            cov.reveal_and_scan(*args[0])
-            if dev == "cuda":
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            for a in args[1:]:
-                cov.reveal_and_scan(*a)
-            if dev == "cuda":
-                torch.cuda.synchronize()
-            dt = time.perf_counter() - t0
-            rows.append({"impl": impl, "device": dev, "num_envs": n, "env_steps_per_s": n * (len(args) - 1) / dt})
-            print(f"coverage  {impl:8s} {dev:4s} N={n:5d}  {rows[-1]['env_steps_per_s']:12.0f} env-steps/s", flush=True)
-    return rows
+    only = {("torch+C", "cpu")} | (set() if cpu else {("torch", "cuda")})
+    return coverage_alone([4] if cpu else [512, 4096], 2 if cpu else 10, "1F6R-easy", 0, only=only)
 
 
 def train_part(cpu: bool) -> dict:
@@ -140,6 +114,12 @@ def train_part(cpu: bool) -> dict:
         print(f"train  {m:4s} N={n}  {r['steps_per_s']:10.0f} env-steps/s  overhead vs ppo {r['overhead_pct']:.1f}%",
               flush=True)
     return res
+
+
+def _failed(result) -> bool:
+    """A part's result holds an error (a part's own, or one row's of the sim part)."""
+    rows = result if isinstance(result, list) else [result]
+    return any(isinstance(r, dict) and "error" in r for r in rows)
 
 
 def main() -> int:
@@ -175,8 +155,8 @@ def main() -> int:
     if "tests" in summary:
         t = summary["tests"]
         print("tests  " + ("passed" if t.get("ok") else "FAILED") + "\n  " + "\n  ".join(t.get("tail", [])[-5:]))
-    ok = all("error" not in summary[k] for k in parts if isinstance(summary[k], dict)) and \
-        summary.get("tests", {"ok": True}).get("ok", False)
+    failed = [k for k in parts if _failed(summary[k])]
+    ok = not failed and summary.get("tests", {"ok": True}).get("ok", False)
     return 0 if ok else 1
 
 

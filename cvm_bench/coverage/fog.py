@@ -47,8 +47,7 @@ class _Rays:
 
     group, hit: (P, B) table group (sub-position, bin) and float32 wall distance of every bearing bin
     (hit may be a view with a longer row); scan_hit: (P, K) float32 wall distances of the scan rays, or
-    None; base: (P,) flat index of each sensor's cell; ci, cj, h, w: (P,) that cell and the grid size;
-    addr: the addresses of group, base, ci, cj, h, w when the C kernel made them (None: take them)."""
+    None; base: (P,) flat index of each sensor's cell; ci, cj, h, w: (P,) that cell and the grid size."""
 
     tab: PolarTable
     rng: float
@@ -60,7 +59,6 @@ class _Rays:
     cj: np.ndarray
     h: np.ndarray
     w: np.ndarray
-    addr: tuple | None = None
 
 
 class BatchedCoverage:
@@ -258,7 +256,7 @@ class BatchedCoverage:
         sd = buf["scan_dir"]
         np.cos(ang, out=sd[0])
         np.sin(ang, out=sd[1])
-        st = self._static_pointers(None, self._ox, self._oy, self._env_base, self._h, self._w)
+        st = self._static_pointers()
         nb = buf["nb"]
         _, hw, wmax = self._strides
         status = self._native.step_rays(n, nb, k, xs.ctypes.data, ys.ctypes.data, yaws.ctypes.data, fl.ctypes.data,
@@ -275,9 +273,7 @@ class BatchedCoverage:
         self._native.reveal_bins(n, nb, b["group"], h, hs, self.max_range, tab.key_stride, ptr[0], None, ptr[1],
                                  ptr[2], b["base"], ptr[3], ptr[4], b["ci"], b["cj"], st[3], st[4], ptr[5], b["new"])
         area, scan = np.empty(n, np.float32), np.empty((n, k), np.float32)
-        cells = self.revealed_cells
-        if cells.dtype != np.int64 or not cells.flags.c_contiguous:
-            self.revealed_cells = cells = np.ascontiguousarray(cells, np.int64)
+        cells = self.revealed_cells  # (N, F) int64, C order: set so by _set_all / set_plans
         self._native.finish_step(n, cells.shape[1], b["new"], fl.ctypes.data, cells.ctypes.data, self.cell_area_m2,
                                  area.ctypes.data, h, hs, nb, k, rng, scan.ctypes.data)
         return area, scan
@@ -374,48 +370,23 @@ class BatchedCoverage:
             z = self.raycaster.sensor_z(fl, envs)
             ox, oy, h, w = self._ox[envs], self._oy[envs], self._h[envs], self._w[envs]
             env_base = self._env_base[envs]
-        k = 0 if scan_offsets is None else len(scan_offsets)
-        if k:
-            ang = yaws[:, None] + scan_offsets[None]
-            scan_dir = np.empty((2, p, k))  # cos, sin of the scan rays
-            np.cos(ang, out=scan_dir[0])
-            np.sin(ang, out=scan_dir[1])
-        _, hw, wmax = self._strides
-        inv_cell = 1.0 / self.cell_size
-        sector = tab.sector(fov)
-        nb = len(sector)
-        if self._native is not None and max(np.abs(xs).max(), np.abs(ys).max(), np.abs(yaws).max()) < 1e9:
-            # the geometry below in one C pass (the same double operations), straight into the rays; the
-            # per-call arrays are packed so that few addresses are taken (each costs more than the C work)
-            geo = np.stack([xs, ys, yaws, z])  # (4, P) float64
-            ints = np.empty((3 + nb, p), np.int64)  # base, ci, cj, then group (P, B)
-            rays = np.empty((p, nb + k, 6), np.float32)
-            fl = np.ascontiguousarray(fl, np.int64)
-            g, it = geo.ctypes.data, ints.ctypes.data
-            st = self._static_pointers(envs, ox, oy, env_base, h, w)
-            self._native.polar_rays(p, nb, k, g, g + 8 * p, g + 16 * p, g + 24 * p, st[0], st[1], st[2],
-                                    fl.ctypes.data, hw, wmax, inv_cell, tab.SUB, tab.num_bins, tab.dtheta,
-                                    *self._table_pointers(tab, fov), *((None, None) if k == 0 else
-                                                                      (scan_dir.ctypes.data, scan_dir.ctypes.data + 8 * p * k)),
-                                    rays.ctypes.data, it + 24 * p, it, it + 8 * p, it + 16 * p)
-            hit = self.raycaster.cast(rays)
-            return _Rays(tab=tab, rng=rng, group=ints[3:].reshape(p, nb), hit=hit[:, :nb],
-                         scan_hit=hit[:, nb:] if k else None, base=ints[0], ci=ints[1], cj=ints[2], h=h, w=w,
-                         addr=(it + 24 * p, it, it + 8 * p, it + 16 * p, st[3], st[4]))
         bins = tab.sector_bins(yaws, fov)  # (P, B) in [0, num_bins)
+        nb = bins.shape[1]
         cos, sin = tab.cos[bins], tab.sin[bins]
-        if k:
-            cos, sin = np.concatenate([cos, scan_dir[0]], 1), np.concatenate([sin, scan_dir[1]], 1)
+        if scan_offsets is not None:
+            ang = yaws[:, None] + scan_offsets[None]
+            cos, sin = np.concatenate([cos, np.cos(ang)], 1), np.concatenate([sin, np.sin(ang)], 1)
         hit = self.raycaster.cast_horizontal(xs, ys, z, cos, sin)  # (P, B [+ K]): one cast for all
         scan_hit = hit[:, nb:] if scan_offsets is not None else None
         hit = hit[:, :nb]
-        u = (xs - ox) * inv_cell  # position in cells
-        v = (ys - oy) * inv_cell
+        u = (xs - ox) * (1.0 / self.cell_size)  # position in cells
+        v = (ys - oy) * (1.0 / self.cell_size)
         uf, vf = np.floor(u), np.floor(v)
         q = tab.SUB
         # quarter-cell sub-position of the sensor (u - floor(u) is exact and < 1)
         sub = ((v - vf) * q).astype(np.int64) * (q * tab.num_bins) + ((u - uf) * q).astype(np.int64) * tab.num_bins
         ci, cj = vf.astype(np.int64), uf.astype(np.int64)
+        _, hw, wmax = self._strides
         return _Rays(tab=tab, rng=rng, group=sub[:, None] + bins, hit=hit, scan_hit=scan_hit,
                      base=env_base + fl * hw + ci * wmax + cj, ci=ci, cj=cj, h=h, w=w)
 
@@ -473,8 +444,8 @@ class BatchedCoverage:
         hit = r.hit
         if hit.dtype != np.float32 or hit.strides[1] != 4:
             hit = np.ascontiguousarray(hit, dtype=np.float32)
-        addr = r.addr or tuple(np.ascontiguousarray(a, np.int64).ctypes.data
-                               for a in (r.group, r.base, r.ci, r.cj, r.h, r.w))
+        arrays = [np.ascontiguousarray(a, np.int64) for a in (r.group, r.base, r.ci, r.cj, r.h, r.w)]  # alive below
+        addr = [a.ctypes.data for a in arrays]
         self._native.reveal_bins(p, r.group.shape[1], addr[0], hit.ctypes.data, hit.strides[0] // 4, r.rng,
                                  r.tab.key_stride, ptr[0], None, ptr[1], ptr[2], addr[1], ptr[3], ptr[4], *addr[2:],
                                  ptr[5], new.ctypes.data)
@@ -498,17 +469,12 @@ class BatchedCoverage:
             got = self._pointers[("fov", id(tab), fov)] = (tab, *(a.ctypes.data for a in arrays))
         return got[1:]
 
-    def _static_pointers(self, envs, *arrays) -> tuple:
-        """Addresses of the per-env arrays (origins, bases, grid sizes): taken once for the per-step
-        path (envs None: this object's own arrays, alive as long as it is)."""
-        if envs is None and "static" in self._pointers:
-            return self._pointers["static"][1]
-        arrays = tuple(np.ascontiguousarray(a) for a in arrays)
-        got = tuple(a.ctypes.data for a in arrays)
-        if envs is None:
-            self._pointers["static"] = (arrays, got)
-        else:  # keep the arrays alive until the kernel ran: in the returned rays
-            self._pointers["poses"] = (arrays, got)
+    def _static_pointers(self) -> tuple:
+        """Addresses of the per-env arrays (grid origins x and y, map bases, grid heights and widths), taken once."""
+        got = self._pointers.get("static")
+        if got is None:
+            got = self._pointers["static"] = tuple(a.ctypes.data for a in (self._ox, self._oy, self._env_base,
+                                                                              self._h, self._w))
         return got
 
     def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,

@@ -11,10 +11,10 @@ work. The functions here do the same work in one pass each:
   own: the numpy reference's sort keys (``group * key_stride + min(hit, range)``, float64, as its
   ``searchsorted``) or the torch path's float32 ``dist <= hit``; so a path gives the same cells,
   bit for bit, with or without this module (tests/coverage/test_native.py holds them together).
-- ``polar_rays``: the reference's ray directions (the field of view's bearing bins), table groups and
-  sensor cells, the same double operations as its numpy code; ``step_rays`` adds the per-step
-  checks and sensor heights, ``finish_step`` the counters, areas and the scan clip (the per-step
-  ``reveal_and_scan`` of one env is then three C calls around open3d's cast);
+- ``step_rays``: the per-step checks and sensor heights of the reference, then (``polar_rays``) its
+  ray directions (the field of view's bearing bins), table groups and sensor cells, the same double
+  operations as its numpy code; ``finish_step``: the counters, areas and the scan clip. The
+  per-step ``reveal_and_scan`` of numpy poses is these two and ``reveal_bins`` around open3d's cast;
 - ``slab_cast``: the torch path's 2-D ray-vs-box wall cast (kernels.slab_distances), the same
   float32 operations in the same order.
 
@@ -230,8 +230,6 @@ _I = ctypes.c_int64
 _D = ctypes.c_double
 _SIGNATURES = {
     "reveal_bins": [_I, _I, _P, _P, _I, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P],
-    "polar_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P, _P,
-                   _P, _P, _P],
     "step_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P,
                   _P, _P, _P, _P],
     "finish_step": [_I, _I, _P, _P, _P, _D, _P, _P, _I, _I, _I, _D, _P],
