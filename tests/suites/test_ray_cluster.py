@@ -150,7 +150,15 @@ def test_killed_raylet_then_rerun_finishes_every_run_once(ray_cluster, tmp_path)
                     break
             time.sleep(0.1)
         assert victim is not None, "no run reached a checkpoint on node 2"
-        raylet.kill()  # node 2 dies: its Ray worker, and with it the run's training process
+        # node 2 dies, as a machine does: its raylet and every process under it (the Ray worker and
+        # the run's training process) at once. Killing the raylet alone leaves the worker alive until
+        # it notices, long enough for a tiny run to finish and write final.json (seen in CI).
+        doomed = [raylet, *raylet.children(recursive=True)]
+        for proc in doomed:
+            try:
+                proc.kill()
+            except psutil.NoSuchProcess:
+                pass
         t_kill = time.time()
         so, se = runner.communicate(timeout=300)
         print(f"first pass ended {time.time() - t_kill:.1f}s after the kill")
