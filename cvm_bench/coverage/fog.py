@@ -271,7 +271,8 @@ class BatchedCoverage:
         hs = hit.shape[1]
         h = hit.ctypes.data
         self._native.reveal_bins(n, nb, b["group"], h, hs, self.max_range, tab.key_stride, ptr[0], None, ptr[1],
-                                 ptr[2], b["base"], ptr[3], ptr[4], b["ci"], b["cj"], st[3], st[4], ptr[5], b["new"])
+                                 ptr[2], b["base"], ptr[3], ptr[4], b["ci"], b["cj"], st[3], st[4], ptr[5],
+                                 self._fresh_flat.size, b["new"])
         area, scan = np.empty(n, np.float32), np.empty((n, k), np.float32)
         cells = self.revealed_cells  # (N, F) int64, C order: set so by _set_all / set_plans
         self._native.finish_step(n, cells.shape[1], b["new"], fl.ctypes.data, cells.ctypes.data, self.cell_area_m2,
@@ -448,7 +449,7 @@ class BatchedCoverage:
         addr = [a.ctypes.data for a in arrays]
         self._native.reveal_bins(p, r.group.shape[1], addr[0], hit.ctypes.data, hit.strides[0] // 4, r.rng,
                                  r.tab.key_stride, ptr[0], None, ptr[1], ptr[2], addr[1], ptr[3], ptr[4], *addr[2:],
-                                 ptr[5], new.ctypes.data)
+                                 ptr[5], self._fresh_flat.size, new.ctypes.data)
         return new
 
     def _native_pointers(self, tab) -> tuple:

@@ -285,7 +285,8 @@ class TorchCoverage:
             base = base.contiguous()
             self._native.reveal_bins(n, nb, group.data_ptr(), hit.data_ptr(), nb, rng, tab.key_stride, None,
                                      t["dist"].data_ptr(), t["start"].data_ptr(), t["off"].data_ptr(), base.data_ptr(),
-                                     *([None] * 6), self._fog_flat.data_ptr(), new_cells.data_ptr())
+                                     *([None] * 6), self._fog_flat.data_ptr(), self._fog_flat.numel(),
+                                     new_cells.data_ptr())
             self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)
             return (new_cells * self.cell_area_m2).float(), scan_hit
         start = t["start"][group]

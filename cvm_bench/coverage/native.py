@@ -52,11 +52,13 @@ SOURCE = r"""
    the row stride of hit). Each visible cell base[p] + off[e] is cleared in fog; new_cells[p] counts
    those that were 2. With di != 0, the cells of a pose whose sensor cell (ci[p], cj[p]) is off its grid
    (rows [0, h[p]), cols [0, w[p])) or one of whose hits is not finite are checked one by one, and
-   those off the grid skipped (the cells of any other pose lie between the sensor and a wall). */
+   those off the grid skipped (the cells of any other pose lie between the sensor and a wall). Whatever
+   the inputs, a cell outside fog[0, fog_len) is never read or written (one compare per cell). */
 void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, int64_t hs, double rng,
                  double stride, const double *keys, const float *dist, const int64_t *start, const int32_t *off,
                  const int64_t *base, const int32_t *di, const int32_t *dj, const int64_t *ci,
-                 const int64_t *cj, const int64_t *h, const int64_t *w, uint8_t *fog, int64_t *new_cells)
+                 const int64_t *cj, const int64_t *h, const int64_t *w, uint8_t *fog, int64_t fog_len,
+                 int64_t *new_cells)
 {
     const float rngf = (float)rng;
     for (int64_t p = 0; p < P; ++p) {
@@ -97,6 +99,7 @@ void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, i
             } else {
                 for (int64_t e = first; e < lo; ++e) {
                     const int64_t c = b0 + off[e];
+                    if ((uint64_t)c >= (uint64_t)fog_len) continue;
                     const uint8_t v = fog[c];
                     fog[c] = 0;
                     fresh += (v == 2);
@@ -229,7 +232,7 @@ _P = ctypes.c_void_p
 _I = ctypes.c_int64
 _D = ctypes.c_double
 _SIGNATURES = {
-    "reveal_bins": [_I, _I, _P, _P, _I, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P],
+    "reveal_bins": [_I, _I, _P, _P, _I, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P],
     "step_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P,
                   _P, _P, _P, _P],
     "finish_step": [_I, _I, _P, _P, _P, _D, _P, _P, _I, _I, _I, _D, _P],

@@ -124,6 +124,31 @@ def test_slab_cast_is_the_torch_kernel_bit_for_bit():
     assert (out[0] == 0).all() and torch.isinf(out).any() and torch.isfinite(out).any()
 
 
+def test_reveal_bins_never_touches_memory_outside_the_fog():
+    """A visible cell whose flat index falls outside the fog (only if a hit disagrees with the geometry,
+    e.g. a caller's stale hits) is skipped, not written: the kernel is memory-safe whatever its inputs."""
+    lib = native.load()
+    big = np.full(20, 2, dtype=np.uint8)  # the fog is big[4:12]; the rest is a guard that must stay 2
+    fog = big[4:12]
+    start = np.array([0, 3], np.int64)
+    off = np.array([-5, 2, 10], np.int32)  # flat cells -4, 3, 11 from base 1: only 3 is inside the fog
+    dist = np.array([0.1, 0.2, 0.3], np.float32)
+    keys = dist.astype(np.float64)  # key mode, group 0: keys are the distances
+    group, base, hit = np.zeros(1, np.int64), np.ones(1, np.int64), np.full(1, 1.0, np.float32)
+    zeros32, on_grid, size = np.zeros(3, np.int32), np.zeros(1, np.int64), np.full(1, 100, np.int64)
+    for key_mode in (False, True):
+        fog[:] = 2
+        new = np.zeros(1, np.int64)
+        lib.reveal_bins(1, 1, group.ctypes.data, hit.ctypes.data, 1, 5.0, 10.0,
+                        keys.ctypes.data if key_mode else None, None if key_mode else dist.ctypes.data,
+                        start.ctypes.data, off.ctypes.data, base.ctypes.data,
+                        *((zeros32.ctypes.data, zeros32.ctypes.data, on_grid.ctypes.data, on_grid.ctypes.data,
+                           size.ctypes.data, size.ctypes.data) if key_mode else [None] * 6),
+                        fog.ctypes.data, fog.size, new.ctypes.data)
+        assert new[0] == 1 and fog[3] == 0 and (np.delete(fog, 3) == 2).all()
+        assert (big[:4] == 2).all() and (big[12:] == 2).all(), big
+
+
 def test_without_the_kernels_coverage_still_works(monkeypatch, tmp_path):
     monkeypatch.setenv("CVM_BENCH_NATIVE", "0")
     assert native.load() is None
