@@ -62,7 +62,8 @@ def sim_speed(task: str, num_envs: int, steps: int, backend: str) -> dict:
         if torch.cuda.is_available():
             torch.cuda.synchronize()
         t0 = time.perf_counter()
-        for a in actions:  # ManiSkill auto-resets finished envs on the GPU sim; the CPU sim is reset here
+        for a in actions:  # GPU sim: no env is reset (a finished one steps on at the same cost); the CPU
+            # sim's single env is reset where its episode ends
             _, _, term, trunc, _ = env.step(a)
             if backend == "cpu" and bool((term | trunc).any()):
                 env.reset()

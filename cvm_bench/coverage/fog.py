@@ -121,8 +121,7 @@ class BatchedCoverage:
         self.revealed_cells = np.zeros_like(self.total_cells)
         _, fmax, hmax, wmax = self._fresh.shape
         self._strides = (fmax * hmax * wmax, hmax * wmax, wmax)
-        self._cell_offsets: dict = {}
-        self._pointers: dict = {}
+        self._cache: dict = {}  # what _cached builds: table offsets, arrays' addresses, work buffers
         self._ox, self._oy = self.origins[:, 0].copy(), self.origins[:, 1].copy()  # (N,) grid origins
         self._h, self._w = self.shapes[:, 0].copy(), self.shapes[:, 1].copy()  # (N,) grid sizes
         self._env_base = np.arange(n, dtype=np.int64) * self._strides[0]  # (N,) flat index of each env's map
@@ -279,19 +278,25 @@ class BatchedCoverage:
                                  area.ctypes.data, h, hs, nb, k, rng, scan.ctypes.data)
         return area, scan
 
+    def _cached(self, key, tab, build):
+        """``build()``, once per ``key`` until :meth:`_set_all` (which replaces the maps these refer to);
+        kept with the polar table it was built for, so a key holding a dead table's reused id is rebuilt."""
+        got = self._cache.get(key)
+        if got is None or got[0] is not tab:
+            got = self._cache[key] = (tab, build())
+        return got[1]
+
     def _step_buffers(self, tab, fov: float, k: int) -> dict:
         """The per-step path's work arrays for K scan rays (reused every call) and their addresses."""
-        key = ("step", id(tab), fov, k)
-        got = self._pointers.get(key)
-        if got is None or got["tab"] is not tab:
+        def build():
             n, nb = self.num_envs, len(tab.sector(fov))
             arrays = {"rays": np.empty((n, nb + k, 6), np.float32), "group": np.empty((n, nb), np.int64),
                       "base": np.empty(n, np.int64), "ci": np.empty(n, np.int64), "cj": np.empty(n, np.int64),
                       "z": np.empty(n), "new": np.zeros(n, np.int64), "scan_dir": np.empty((2, n, k)),
                       "ray_z": np.ascontiguousarray(self.raycaster.ray_z_table, np.float64)}
-            got = dict(arrays, tab=tab, nb=nb, addr={name: a.ctypes.data for name, a in arrays.items()})
-            self._pointers[key] = got
-        return got
+            return dict(arrays, nb=nb, addr={name: a.ctypes.data for name, a in arrays.items()})
+
+        return self._cached(("step", id(tab), fov, k), tab, build)
 
     def _mark(self, r: _Rays, fl: np.ndarray) -> np.ndarray:
         """Reveal the cells seen from the poses of :meth:`_rays` (pose i in env i) -> (N,) float32 new floor m^2."""
@@ -429,11 +434,8 @@ class BatchedCoverage:
 
     def _offsets(self, tab) -> np.ndarray:
         """(E,) int32 flat offset of every polar-table entry from its sensor's cell in the padded maps."""
-        got = self._cell_offsets.get(id(tab))
-        if got is None or got[0] is not tab:  # the table is kept with its offsets: its id stays its own
-            wmax = self._strides[2]
-            got = self._cell_offsets[id(tab)] = (tab, (tab.di * wmax + tab.dj).astype(np.int32))  # half the bytes
-        return got[1]
+        wmax = self._strides[2]
+        return self._cached(("offsets", id(tab)), tab, lambda: (tab.di * wmax + tab.dj).astype(np.int32))  # half the bytes
 
     def _reveal_native(self, r: _Rays) -> np.ndarray:
         """Mark the cells :meth:`_rays`' poses see as seen, in one C pass -> (P,) int64 newly seen floor cells
@@ -454,29 +456,22 @@ class BatchedCoverage:
 
     def _native_pointers(self, tab) -> tuple:
         """Addresses of the arrays the C kernel reads every call (the table's, the fog's), taken once."""
-        key = id(tab)  # the fog's address too: _set_all, which replaces the fog, clears these
-        got = self._pointers.get(key)
-        if got is None or got[0] is not tab:
+        def build():
             arrays = (tab.keys, tab.group_start, self._offsets(tab), tab.di, tab.dj)
             assert all(a.flags.c_contiguous for a in arrays)
-            got = self._pointers[key] = (tab, *(a.ctypes.data for a in arrays), self._fresh_flat.ctypes.data)
-        return got[1:]
+            return (*(a.ctypes.data for a in arrays), self._fresh_flat.ctypes.data)
+
+        return self._cached(("table", id(tab)), tab, build)
 
     def _table_pointers(self, tab, fov: float) -> tuple:
         """Addresses of a field of view's bin offsets and the table's bin directions, taken once."""
-        got = self._pointers.get(("fov", id(tab), fov))
-        if got is None or got[0] is not tab:
-            arrays = (tab.sector(fov), tab.cos, tab.sin)
-            got = self._pointers[("fov", id(tab), fov)] = (tab, *(a.ctypes.data for a in arrays))
-        return got[1:]
+        return self._cached(("fov", id(tab), fov), tab,
+                            lambda: tuple(a.ctypes.data for a in (tab.sector(fov), tab.cos, tab.sin)))
 
     def _static_pointers(self) -> tuple:
         """Addresses of the per-env arrays (grid origins x and y, map bases, grid heights and widths), taken once."""
-        got = self._pointers.get("static")
-        if got is None:
-            got = self._pointers["static"] = tuple(a.ctypes.data for a in (self._ox, self._oy, self._env_base,
-                                                                              self._h, self._w))
-        return got
+        return self._cached("static", None, lambda: tuple(a.ctypes.data for a in (self._ox, self._oy, self._env_base,
+                                                                                   self._h, self._w)))
 
     def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,
                      max_range: float | None = None):

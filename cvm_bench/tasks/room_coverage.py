@@ -373,14 +373,11 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         kw = dict(num_rays=self.scan_rays, scan_fov_deg=self._obs_scan_fov, scan_max_range=self.max_range)
         if isinstance(self._coverage, BatchedCoverage):  # the host reference: one host copy of the poses
             p = np.array(pose.detach().cpu().numpy().T, dtype=np.float64, order="C")  # (4, N) rows x, y, yaw, floor
-            new_area, scan = self._coverage.reveal_and_scan(p[0], p[1], p[2], p[3].astype(np.int64), **kw)
-            new_area, scan = torch.from_numpy(new_area), torch.from_numpy(scan)
-            if self.device.type != "cpu":
-                new_area, scan = new_area.to(self.device), scan.to(self.device)
-            self._new_area, self._scan = new_area, scan / self.max_range
+            out = self._coverage.reveal_and_scan(p[0], p[1], p[2], p[3].astype(np.int64), **kw)
+            new_area, scan = (torch.from_numpy(v).to(self.device) for v in out)  # no copy on the CPU
         else:
             new_area, scan = self._coverage.reveal_and_scan(pose[:, 0], pose[:, 1], pose[:, 2], pose[:, 3].long(), **kw)
-            self._new_area, self._scan = new_area, scan / self.max_range
+        self._new_area, self._scan = new_area, scan / self.max_range
         if self._egocentric:
             self._goal_obs = self._detect_goal(pose)
 
