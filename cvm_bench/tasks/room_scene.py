@@ -16,14 +16,16 @@ import numpy as np
 import sapien
 
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.tasks.rover_spec import (
+    CORRIDOR_COLOUR,
+    GOAL_COLOUR,
+    GOAL_POST,
+    RAMP_COLOUR,
+    ROOM_COLOURS,
+    WALL_COLOUR,
+)
 
 __all__ = ["GOAL_POST", "ROOM_COLOURS", "as_plan", "as_pool", "as_seed", "build_goal_marker", "build_plan"]
-
-ROOM_COLOURS = np.array([  # floor colours per room, so RGB observations tell rooms apart
-    [0.76, 0.60, 0.42], [0.62, 0.66, 0.70], [0.55, 0.70, 0.55], [0.80, 0.72, 0.55], [0.70, 0.55, 0.55],
-    [0.55, 0.60, 0.75], [0.75, 0.75, 0.65], [0.60, 0.50, 0.40], [0.65, 0.75, 0.75]])
-GOAL_POST = (0.08, 0.08, 0.35)
-"""Half sizes (m) of the goal marker: a red post 0.7 m tall."""
 
 
 def as_plan(p: Any) -> FloorPlan:
@@ -57,7 +59,7 @@ def build_goal_marker(scene):
     """One red post per sub-scene of ``scene`` (kinematic, no collision; the env moves it to the goal
     every episode) -> the merged Actor."""
     b = scene.create_actor_builder()
-    red = sapien.render.RenderMaterial(base_color=[0.9, 0.08, 0.05, 1.0])
+    red = sapien.render.RenderMaterial(base_color=[*GOAL_COLOUR, 1.0])
     b.add_box_visual(sapien.Pose([0, 0, GOAL_POST[2]]), list(GOAL_POST), material=red)
     b.initial_pose = sapien.Pose([0.0, 0.0, 0.0])
     return b.build_kinematic("goal_marker")
@@ -66,7 +68,7 @@ def build_goal_marker(scene):
 def build_plan(scene, i: int, plan: FloorPlan) -> None:
     """Static actors of sub-scene i: one for the walls, one for the floor slabs, one per ramp (every
     builder with an initial pose: ManiSkill warns about builders without one)."""
-    grey = sapien.render.RenderMaterial(base_color=[0.85, 0.85, 0.82, 1.0])
+    grey = sapien.render.RenderMaterial(base_color=[*WALL_COLOUR, 1.0])
     walls = scene.create_actor_builder()
     for x0, y0, z0, x1, y1, z1 in plan.wall_boxes():
         pose = sapien.Pose([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2])
@@ -82,7 +84,7 @@ def build_plan(scene, i: int, plan: FloorPlan) -> None:
     for k, room in enumerate(plan.rooms):
         if k in upper_wells:
             continue
-        colour = ROOM_COLOURS[k % len(ROOM_COLOURS)] if room.kind == "room" else np.array([0.5, 0.5, 0.5])
+        colour = ROOM_COLOURS[k % len(ROOM_COLOURS)] if room.kind == "room" else np.array(CORRIDOR_COLOUR)
         mat = sapien.render.RenderMaterial(base_color=[*colour.tolist(), 1.0])
         z1 = room.floor * plan.floor_height
         for x0, y0, x1, y1 in room.rects:
@@ -120,7 +122,7 @@ def build_ramp(scene, i: int, k: int, plan: FloorPlan, rp) -> None:
     b = scene.create_actor_builder()
     half = [length / 2, width / 2, th / 2]
     b.add_box_collision(sapien.Pose(), half)
-    b.add_box_visual(sapien.Pose(), half, material=sapien.render.RenderMaterial(base_color=[0.6, 0.45, 0.3, 1]))
+    b.add_box_visual(sapien.Pose(), half, material=sapien.render.RenderMaterial(base_color=[*RAMP_COLOUR, 1]))
     b.initial_pose = sapien.Pose(centre.tolist(), q)
     b.set_scene_idxs([i])
     b.build_static(f"ramp_{i}_{k}")

@@ -34,28 +34,22 @@ from mani_skill.agents.controllers.base_controller import BaseController, Contro
 from mani_skill.agents.registration import register_agent
 from mani_skill.sensors.camera import CameraConfig
 
-ASSET_DIR = Path(__file__).resolve().parent / "assets"
-ROVER_RADIUS = 0.18
-"""Collision radius of the body (m)."""
-ROVER_HEIGHT = 0.30
-"""Body height (m)."""
-CAMERA_HEIGHT = 0.28
-"""Height of the forward camera above the body's base (m)."""
-MAX_LINEAR = 1.0
-"""Top forward / backward speed (m/s)."""
-MAX_ANGULAR = math.pi / 2
-"""Top turn rate (rad/s)."""
-
-DISCRETE_ACTION_NAMES = ("stop", "forward", "backward", "turn_left", "turn_right", "forward_left", "forward_right")
-DISCRETE_ACTIONS = (  # (v / MAX_LINEAR, omega / MAX_ANGULAR) per discrete action
-    (0.0, 0.0),
-    (1.0, 0.0),
-    (-1.0, 0.0),
-    (0.0, 1.0),
-    (0.0, -1.0),
-    (1.0, 1.0),
-    (1.0, -1.0),
+from cvm_bench.tasks.rover_spec import (  # re-exported: the constants live SAPIEN-free
+    CAMERA_FOV_DEG,
+    CAMERA_HEIGHT,
+    CAMERA_SIZE,
+    DISCRETE_ACTION_NAMES,
+    DISCRETE_ACTIONS,
+    MAX_ANGULAR,
+    MAX_LINEAR,
+    ROVER_HEIGHT,
+    ROVER_RADIUS,
 )
+
+ASSET_DIR = Path(__file__).resolve().parent / "assets"
+
+__all__ = ["CAMERA_HEIGHT", "DISCRETE_ACTIONS", "DISCRETE_ACTION_NAMES", "MAX_ANGULAR", "MAX_LINEAR", "ROVER_HEIGHT",
+           "ROVER_RADIUS", "Rover", "RoverVelController", "RoverVelControllerConfig"]
 
 
 class RoverVelController(BaseController):
@@ -131,8 +125,8 @@ class Rover(BaseAgent):
     fix_root_link = True
     keyframes = dict(rest=Keyframe(pose=sapien.Pose(), qpos=np.zeros(4, dtype=np.float32)))
     base_joint_names = ("root_x_joint", "root_y_joint", "root_yaw_joint")
-    camera_fov_deg = 90.0
-    camera_size = 128
+    camera_fov_deg = CAMERA_FOV_DEG
+    camera_size = CAMERA_SIZE
 
     @property
     def _sensor_configs(self):

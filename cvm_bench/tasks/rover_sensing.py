@@ -11,11 +11,10 @@ import math
 import numpy as np
 
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.tasks.rover_spec import CAMERA_FORWARD
 
 __all__ = ["CAMERA_FORWARD", "ColumnDepth", "full_height_walls"]
 
-CAMERA_FORWARD = 0.17
-"""The forward camera's offset ahead of the body centre (m; camera_link in rover.urdf)."""
 
 
 def full_height_walls(plan: FloorPlan) -> bool:
