@@ -45,15 +45,23 @@ from cvm_bench.tasks.room_scene import (
     build_goal_marker,
     build_plan,
 )
-from cvm_bench.tasks.rover import CAMERA_HEIGHT, MAX_ANGULAR, ROVER_RADIUS, Rover
+from cvm_bench.tasks.room_task import (
+    DENSE_SUCCESS_REWARD,
+    EasyTier,
+    HardTier,
+    MediumTier,
+    RoomTier,
+    SpawnTables,
+    dense_reward,
+    sample_episodes,
+)
+from cvm_bench.tasks.rover import CAMERA_HEIGHT, Rover
 from cvm_bench.tasks.rover_sensing import CAMERA_FORWARD, ColumnDepth
 
 __all__ = ["RoomCoverageEnv", "RoomCoverageEasyEnv", "RoomCoverageMediumEnv", "RoomCoverageHardEnv"]
 
-_SPAWN_POINTS = 32  # candidate start / goal points per room, drawn once per layout
 
-
-class RoomCoverageEnv(EpisodeRecords, BaseEnv):
+class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
     """**Task Description:**
     Drive the rover from a random room of a multi-room floor plan to a goal point (a red
     post) in another room (a far one in Hard, often on the other floor), exploring the
@@ -113,14 +121,8 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
     SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd")
     SUPPORTED_REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
     agent: Rover
-    domain = "navigation"
-    """Task family, read by the trainer's VecEnv into ``EnvSpec.domain``."""
-    DENSE_SUCCESS_REWARD = 3.0
+    DENSE_SUCCESS_REWARD = DENSE_SUCCESS_REWARD
     """The dense reward at success: its maximum (each dense term is at most 1 per step)."""
-
-    TIER: str = ""
-    GOAL_MIN_HOP_FRAC = 0.0
-    """The goal room is at least ceil(frac * eccentricity of the start room) door hops away (at least 1)."""
 
     def __init__(
         self,
@@ -219,6 +221,9 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
     def reset(self, seed=None, options=None):
         if self._coverage is not None:  # keep the finished episodes' records (auto-reset vector envs too)
             self._save_records((options or {}).get("env_idx"))
+        # a seeded reset plays the episodes of ManiSkill's per-env episode seeds; an unseeded one draws fresh
+        # seeds from torch's generator (see _episode_seeds)
+        self._reset_seeded = seed is not None
         return super().reset(seed=seed, options=options)
 
     def _load_agent(self, options: dict):
@@ -264,49 +269,19 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
         self._column_depth = ColumnDepth(plans, self.image_size, Rover.camera_fov_deg, self.depth_far)
 
     def _build_spawn_tables(self, plans: list[FloorPlan]) -> None:
-        """Per env: candidate points of every room (R_max, P, 2), room floors, valid mask and door hops."""
-        rooms = [p.room_indices(kind="room") for p in plans]
-        r_max = max(len(r) for r in rooms)
-        pts = np.zeros((self.num_envs, r_max, _SPAWN_POINTS, 2), dtype=np.float32)
-        floor = np.zeros((self.num_envs, r_max), dtype=np.int64)
-        valid = np.zeros((self.num_envs, r_max), dtype=bool)
-        hops = np.zeros((self.num_envs, r_max, r_max), dtype=np.int64)
-        margin = ROVER_RADIUS + 0.17
-        for i, (plan, idx) in enumerate(zip(plans, rooms)):  # once per layout change
-            rng = np.random.default_rng(0 if plan.seed is None else int(plan.seed))
-            h = plan.room_hops()
-            for a, r in enumerate(idx):
-                pts[i, a] = [plan.sample_point(r, rng, margin=margin) for _ in range(_SPAWN_POINTS)]
-                floor[i, a] = plan.rooms[r].floor
-                valid[i, a] = True
-                hops[i, a, : len(idx)] = h[r, idx]
-        dev = self.device
-        self._spawn_pts = torch.from_numpy(pts).to(dev)
-        self._spawn_floor = torch.from_numpy(floor).to(dev)
-        self._spawn_valid = torch.from_numpy(valid).to(dev)
-        self._room_hops = torch.from_numpy(hops).to(dev)
-        self._floor_height = torch.tensor([p.floor_height for p in plans], dtype=torch.float32, device=dev)
-        self._num_floors = torch.tensor([p.num_floors for p in plans], dtype=torch.long, device=dev)
+        """Per env: candidate points of every room, room floors, valid mask and door hops (shared code:
+        :class:`cvm_bench.tasks.room_task.SpawnTables`)."""
+        if not hasattr(self, "_spawn_cache"):
+            self._spawn_cache = {}
+        self._spawn = SpawnTables.build(plans, self.device, cache=self._spawn_cache)
+        self._floor_height, self._num_floors = self._spawn.floor_height, self._spawn.num_floors
 
     # ------------------------------------------------------------------ episodes
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
         with torch.device(self.device):
-            b = len(env_idx)
-            valid = self._spawn_valid[env_idx].float()  # (b, R)
-            start_room = torch.multinomial(valid, 1).squeeze(1)
-            hops = self._room_hops[env_idx, start_room]  # (b, R)
-            ecc = torch.where(self._spawn_valid[env_idx], hops, torch.zeros_like(hops)).amax(1)
-            need = torch.clamp(torch.ceil(self.GOAL_MIN_HOP_FRAC * ecc.float()).long(), min=1)
-            ok = self._spawn_valid[env_idx] & (hops >= need[:, None])
-            ok = torch.where(ok.any(1, keepdim=True), ok, self._spawn_valid[env_idx])  # a one-room plan
-            goal_room = torch.multinomial(ok.float(), 1).squeeze(1)
-            p_s = torch.randint(0, _SPAWN_POINTS, (b,))
-            p_g = torch.randint(0, _SPAWN_POINTS, (b,))
-            start_xy = self._spawn_pts[env_idx, start_room, p_s]
-            goal_xy = self._spawn_pts[env_idx, goal_room, p_g]
-            start_f = self._spawn_floor[env_idx, start_room]
-            goal_f = self._spawn_floor[env_idx, goal_room]
-            yaw = (torch.rand(b) * 2 - 1) * math.pi
+            ep = sample_episodes(self._spawn, env_idx, self._episode_seeds(env_idx), self.GOAL_MIN_HOP_FRAC)
+            start_xy, start_f, yaw = ep["start_xy"], ep["start_floor"], ep["yaw"]
+            goal_xy, goal_f = ep["goal_xy"], ep["goal_floor"]
             fh = self._floor_height[env_idx]
             # the body rests on the slab of an upper floor, its collision 5 mm above the link origin
             z = start_f.float() * fh - torch.where(start_f > 0, 0.005, 0.0)
@@ -326,6 +301,14 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
             self._pose = pose
             self._update_coverage(pose)
             self._record_pose(pose, env_idx)
+
+    def _episode_seeds(self, env_idx: torch.Tensor) -> torch.Tensor:
+        """(b,) int64 episode seeds of the envs being reset: ManiSkill's ``_episode_seed`` rows after a seeded
+        reset (so a seed fixes the episode, as on the torch simulator), else fresh draws of torch's generator."""
+        if getattr(self, "_reset_seeded", False):
+            rows = np.asarray(self._episode_seed, dtype=np.int64).reshape(-1)[env_idx.cpu().numpy()]
+            return torch.from_numpy(rows).to(self.device)
+        return torch.randint(0, 2**31, (len(env_idx),), dtype=torch.int64, device=self.device)
 
     def _place_marker(self, goal: torch.Tensor, floor_height: torch.Tensor) -> None:
         """Move the goal posts of the envs the scene's reset mask selects (goal rows (k, 3) x, y, floor)."""
@@ -465,11 +448,8 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
     def compute_dense_reward(self, obs, action, info: dict) -> torch.Tensor:
         """(N,) float32 in [0, 2], DENSE_SUCCESS_REWARD at success (see the class docstring): non-negative
         and largest at success, as ManiSkill's dense rewards are, so normalized_dense lies in [0, 1]."""
-        turn_area = 0.5 * self.max_range ** 2 * MAX_ANGULAR / self.control_freq  # one turn step's new sector
-        reveal = (self._new_area / turn_area).clamp(0.0, 1.0)
-        near = 1.0 - torch.tanh(info["distance_to_goal"] / self.max_range)  # ManiSkill's reaching shape
-        reward = reveal + torch.where(info["same_floor"], near, torch.zeros_like(near))
-        return torch.where(info["success"], torch.full_like(reward, self.DENSE_SUCCESS_REWARD), reward)
+        return dense_reward(self._new_area, info["distance_to_goal"], info["same_floor"], info["success"],
+                            self.max_range, self.control_freq)
 
     def compute_normalized_dense_reward(self, obs, action, info: dict) -> torch.Tensor:
         """(N,) float32: the dense reward / DENSE_SUCCESS_REWARD (1.0 at success)."""
@@ -556,20 +536,16 @@ class RoomCoverageEnv(EpisodeRecords, BaseEnv):
 
 
 @register_env("CVM-RoomCoverage-Easy-v1", max_episode_steps=3000)
-class RoomCoverageEasyEnv(RoomCoverageEnv):
+class RoomCoverageEasyEnv(EasyTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Easy: 1 floor, 6 rooms (tier 1F6R-easy).\n"
-    TIER = "1F6R-easy"
 
 
 @register_env("CVM-RoomCoverage-Medium-v1", max_episode_steps=3000)
-class RoomCoverageMediumEnv(RoomCoverageEnv):
+class RoomCoverageMediumEnv(MediumTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Medium: 1 floor, 9 rooms (tier 1F9R-medium).\n"
-    TIER = "1F9R-medium"
 
 
 @register_env("CVM-RoomCoverage-Hard-v1", max_episode_steps=3000)
-class RoomCoverageHardEnv(RoomCoverageEnv):
+class RoomCoverageHardEnv(HardTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Hard: 2 floors, 18 rooms, narrow corridors, a ramp (tier 2F18R-hard).\n"
-    TIER = "2F18R-hard"
-    GOAL_MIN_HOP_FRAC = 0.5
 

@@ -1,0 +1,176 @@
+"""The room-coverage task without a simulator: tiers, episode sampling and rewards, shared by both backends.
+
+The ManiSkill task (:mod:`cvm_bench.tasks.room_coverage`) and the batched torch simulator
+(:mod:`cvm_bench.sim.room_env`) both import this module (it imports torch, numpy and
+:mod:`cvm_bench.coverage` only), so the two play the same task:
+
+- :class:`RoomTier` and its three subclasses carry each tier's facts as class attributes (task id,
+  plan tier, goal distance rule, horizon); both backends' task classes inherit them;
+- :class:`SpawnTables` (candidate start / goal points per room, built once per layout) and
+  :func:`sample_episodes`: the start room, point and heading and the goal room and point of an
+  episode, a pure function of the plan and the episode seed (counter-based draws,
+  :func:`cvm_bench.seeding.uniforms`): env i's episode with seed s is the same whichever envs reset
+  with it, on either backend and on any device;
+- :func:`dense_reward`: the dense reward of both backends.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+import torch
+
+from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.seeding import uniforms
+from cvm_bench.tasks.rover_spec import MAX_ANGULAR, ROVER_RADIUS
+
+__all__ = ["DENSE_SUCCESS_REWARD", "ROOM_TIERS", "SPAWN_POINTS", "RoomTier", "SpawnTables", "dense_reward",
+           "sample_episodes"]
+
+SPAWN_POINTS = 32
+"""Candidate start / goal points per room, drawn once per layout."""
+SPAWN_MARGIN = ROVER_RADIUS + 0.17
+"""Least distance (m) of a spawn point from its room's walls' centre lines (0.35 m: the body plus half a wall)."""
+DENSE_SUCCESS_REWARD = 3.0
+"""The dense reward at success: its maximum (each dense term is at most 1 per step)."""
+
+
+class RoomTier:
+    """Facts of one room-coverage tier, as class attributes both backends' task classes inherit."""
+
+    UID: str = ""
+    """The task id registered with gymnasium / ManiSkill."""
+    TIER: str = ""
+    """The FloorPlan tier of generated layouts (``FloorPlan.generate(TIER, seed)``)."""
+    GOAL_MIN_HOP_FRAC = 0.0
+    """The goal room is at least ceil(frac * eccentricity of the start room) door hops away (at least 1)."""
+    MAX_EPISODE_STEPS = 3000
+    """The registered horizon (control steps; the paper's 3000-step episodes)."""
+    domain = "navigation"
+    """Task family, read by the trainer's VecEnv into ``EnvSpec.domain``."""
+
+
+class EasyTier(RoomTier):
+    UID, TIER = "CVM-RoomCoverage-Easy-v1", "1F6R-easy"
+
+
+class MediumTier(RoomTier):
+    UID, TIER = "CVM-RoomCoverage-Medium-v1", "1F9R-medium"
+
+
+class HardTier(RoomTier):
+    UID, TIER = "CVM-RoomCoverage-Hard-v1", "2F18R-hard"
+    GOAL_MIN_HOP_FRAC = 0.5
+
+
+ROOM_TIERS: dict[str, type[RoomTier]] = {t.UID: t for t in (EasyTier, MediumTier, HardTier)}
+"""Task id -> tier class."""
+
+
+def _plan_spawn(plan: FloorPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """One plan's rooms: spawn points (R, P, 2) float32, floors (R,) int64, door hops (R, R) int64."""
+    idx = plan.room_indices(kind="room")
+    rng = np.random.default_rng(0 if plan.seed is None else int(plan.seed))
+    h = plan.room_hops()
+    pts = np.array([[plan.sample_point(r, rng, margin=SPAWN_MARGIN) for _ in range(SPAWN_POINTS)] for r in idx],
+                   dtype=np.float32).reshape(len(idx), SPAWN_POINTS, 2)
+    floor = np.array([plan.rooms[r].floor for r in idx], dtype=np.int64)
+    return pts, floor, h[np.ix_(idx, idx)].astype(np.int64)
+
+
+@dataclass
+class SpawnTables:
+    """Per env, its plan's candidate points (N, R_max, P, 2) float32, room floors (N, R_max) int64, valid
+    rooms (N, R_max) bool and door hops between rooms (N, R_max, R_max) int64, plus floor heights (N,)
+    float32 and floor counts (N,) int64; all on one device. Built on the host once per layout."""
+
+    pts: torch.Tensor
+    floor: torch.Tensor
+    valid: torch.Tensor
+    hops: torch.Tensor
+    floor_height: torch.Tensor
+    num_floors: torch.Tensor
+
+    @classmethod
+    def build(cls, plans: Sequence[FloorPlan], device="cpu", cache: dict | None = None) -> SpawnTables:
+        """Tables of ``plans`` (one per env). ``cache``: a dict kept by the caller, plan -> its arrays, so a
+        layout change regenerates only the plans it has not seen."""
+        per = []
+        for plan in plans:  # host work, once per layout change
+            hit = cache.get(plan) if cache is not None else None
+            if hit is None:
+                hit = _plan_spawn(plan)
+                if cache is not None:
+                    cache[plan] = hit
+            per.append(hit)
+        n, r_max = len(plans), max(len(p[1]) for p in per)
+        pts = np.zeros((n, r_max, SPAWN_POINTS, 2), dtype=np.float32)
+        floor = np.zeros((n, r_max), dtype=np.int64)
+        valid = np.zeros((n, r_max), dtype=bool)
+        hops = np.zeros((n, r_max, r_max), dtype=np.int64)
+        for i, (p, f, h) in enumerate(per):
+            r = len(f)
+            pts[i, :r], floor[i, :r], valid[i, :r], hops[i, :r, :r] = p, f, True, h
+        dev = torch.device(device)
+        return cls(torch.from_numpy(pts).to(dev), torch.from_numpy(floor).to(dev), torch.from_numpy(valid).to(dev),
+                   torch.from_numpy(hops).to(dev),
+                   torch.tensor([p.floor_height for p in plans], dtype=torch.float32, device=dev),
+                   torch.tensor([p.num_floors for p in plans], dtype=torch.long, device=dev))
+
+
+def _nth_true(mask: torch.Tensor, k: torch.Tensor) -> torch.Tensor:
+    """(B,) column of the k-th (0-based) True of each row of ``mask`` (B, R) bool; k < row count."""
+    rank = torch.cumsum(mask.long(), 1) - 1
+    return torch.argmax((mask & (rank == k[:, None])).long(), 1)
+
+
+def _pick(mask: torch.Tensor, u: torch.Tensor) -> torch.Tensor:
+    """(B,) a column of ``mask``'s True entries, uniformly by ``u`` (B,) float64 in [0, 1)."""
+    count = mask.sum(1)
+    k = torch.minimum(torch.floor(u * count).long(), count - 1)
+    return _nth_true(mask, k)
+
+
+def sample_episodes(tables: SpawnTables, env_idx: torch.Tensor, seeds: torch.Tensor,
+                    goal_min_hop_frac: float) -> dict[str, torch.Tensor]:
+    """Start and goal of the episodes of envs ``env_idx`` (B,) long with episode seeds ``seeds`` (B,) int64.
+
+    Returns (on the tables' device): ``start_xy`` (B, 2) float32, ``start_floor`` (B,) int64, ``yaw``
+    (B,) float32 in [-pi, pi), ``goal_xy`` (B, 2) float32, ``goal_floor`` (B,) int64. The start room is
+    uniform over the plan's rooms, the goal room uniform over the rooms at least
+    ``ceil(goal_min_hop_frac * eccentricity)`` (at least 1) door hops away (any room of a one-room plan),
+    the points uniform over the rooms' spawn points. No host sync.
+    """
+    dev = tables.pts.device
+    env_idx = torch.as_tensor(env_idx, device=dev).long().reshape(-1)
+    u = uniforms(torch.as_tensor(seeds, device=dev).reshape(-1), 5)
+    valid = tables.valid[env_idx]  # (B, R)
+    start_room = _pick(valid, u[:, 0])
+    hops = tables.hops[env_idx, start_room]  # (B, R)
+    ecc = torch.where(valid, hops, torch.zeros_like(hops)).amax(1)
+    need = torch.clamp(torch.ceil(goal_min_hop_frac * ecc.float()).long(), min=1)
+    ok = valid & (hops >= need[:, None])
+    ok = torch.where(ok.any(1, keepdim=True), ok, valid)
+    goal_room = _pick(ok, u[:, 1])
+    p_s = torch.floor(u[:, 2] * SPAWN_POINTS).long().clamp(max=SPAWN_POINTS - 1)
+    p_g = torch.floor(u[:, 3] * SPAWN_POINTS).long().clamp(max=SPAWN_POINTS - 1)
+    return dict(
+        start_xy=tables.pts[env_idx, start_room, p_s], start_floor=tables.floor[env_idx, start_room],
+        yaw=((u[:, 4] * 2.0 - 1.0) * math.pi).float(),
+        goal_xy=tables.pts[env_idx, goal_room, p_g], goal_floor=tables.floor[env_idx, goal_room],
+    )
+
+
+def dense_reward(new_area: torch.Tensor, distance: torch.Tensor, same_floor: torch.Tensor, success: torch.Tensor,
+                 max_range: float, control_freq: float) -> torch.Tensor:
+    """(N,) float32 dense reward in [0, 2], DENSE_SUCCESS_REWARD at success: newly revealed floor area over
+    the area one turn step can reveal (clipped to [0, 1]) plus ``1 - tanh(d / max_range)`` of the goal
+    distance d while on the goal's floor (ManiSkill's reaching shape). Inputs (N,) on one device."""
+    turn_area = 0.5 * max_range ** 2 * MAX_ANGULAR / control_freq  # one turn step's new sector
+    reveal = (new_area.float() / turn_area).clamp(0.0, 1.0)
+    near = 1.0 - torch.tanh(distance / max_range)
+    reward = reveal + torch.where(same_floor, near, torch.zeros_like(near))
+    return torch.where(success, torch.full_like(reward, DENSE_SUCCESS_REWARD), reward)
