@@ -16,6 +16,8 @@ import torch
 from gymnasium import spaces
 from transforms3d.euler import euler2quat
 
+from cvm_bench.tasks.actions import _as_tensor, _describe, check_array_action
+
 __all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_array_action", "check_robot_uids"]
 
 # ----------------------------------------------------------------- arm base poses
@@ -66,53 +68,6 @@ def check_robot_uids(task: str, robot_uids: Any, supported: list) -> Any:
 # broadcast), and a MultiAgent dict with a missing key ends in a KeyError. Discrete actions (the rover)
 # are not checked at all. So both families call check_action from their _step_action override, the one
 # place every action passes (env.step and every wrapper) before ManiSkill converts it.
-
-
-def _as_tensor(value: Any) -> torch.Tensor:
-    if isinstance(value, torch.Tensor):
-        return value
-    return torch.as_tensor(np.asarray(value))
-
-
-def check_array_action(name: str, value: Any, space: spaces.Space, num_envs: int) -> None:
-    """ValueError unless ``value`` is one valid action of a Box or Discrete ``space`` (see check_action).
-
-    ``name`` starts the message (e.g. ``"GraspEnv action for 'panda_wristcam-0'"``).
-    """
-    try:
-        a = _as_tensor(value)
-    except (TypeError, ValueError) as e:
-        raise ValueError(f"{name}: cannot read {value!r} as an array ({e}); expected {_describe(space)}") from None
-    if isinstance(space, spaces.Discrete):
-        shapes = {(), (num_envs,)}
-    elif isinstance(space, spaces.Box):
-        shapes = {tuple(space.shape), (num_envs, *space.shape)}
-    else:
-        raise ValueError(f"{name}: unsupported action space {space}")
-    if tuple(a.shape) not in shapes:
-        raise ValueError(
-            f"{name} has shape {tuple(a.shape)}; expected one of {sorted(shapes, key=len)} for {_describe(space)} "
-            f"with num_envs={num_envs}"
-        )
-    # Values are checked on the host only: on a CUDA tensor the check would cost a device sync per step
-    # (ManiSkill's own NaN check is CPU-sim only for the same reason).
-    if a.device.type != "cpu" or a.numel() == 0:
-        return
-    if isinstance(space, spaces.Discrete):
-        lo, hi = int(space.start), int(space.start + space.n)
-        bad = (a < lo) | (a >= hi)
-        if a.is_floating_point():
-            bad = bad | ~torch.isfinite(a) | (a != a.round())
-        if bool(bad.any()):
-            raise ValueError(f"{name} = {value!r}: not an integer in range({lo}, {hi}) ({_describe(space)})")
-    elif a.is_floating_point() and not bool(torch.isfinite(a).all()):
-        raise ValueError(f"{name} contains NaN or inf: {value!r}; expected finite values for {_describe(space)}")
-
-
-def _describe(space: spaces.Space) -> str:
-    if isinstance(space, spaces.Box):
-        return f"Box(shape={tuple(space.shape)}, low={float(np.min(space.low)):g}, high={float(np.max(space.high)):g})"
-    return str(space)
 
 
 def check_action(env: Any, action: Any) -> None:

@@ -36,6 +36,7 @@ from mani_skill.utils.structs.types import SimConfig
 
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.fog import BatchedCoverage
+from cvm_bench.tasks import restore_lazy_specs
 from cvm_bench.tasks.common import check_action, check_robot_uids
 from cvm_bench.tasks.room_records import EpisodeRecords
 from cvm_bench.tasks.room_scene import (
@@ -120,6 +121,12 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
     SUPPORTED_ROBOTS = ["cvm_rover"]
     SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd")
     SUPPORTED_REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
+    EPISODE_METRICS = (  # cvm_bench.metrics.Metric fields as plain data (read via ManiSkill's registry)
+        dict(name="success_once", key="success", aggregate="any", doc="episodes that reached the goal"),
+        dict(name="success_at_end", key="success", aggregate="final", table=False, doc="episodes at the goal at the end"),
+        dict(name="coverage", aggregate="final", doc="fraction of the plan's floor revealed by the episode's end"),
+        dict(name="revealed_area_m2", aggregate="final", table=False, doc="floor area revealed by the end (m^2)"),
+    )
     agent: Rover
     DENSE_SUCCESS_REWARD = DENSE_SUCCESS_REWARD
     """The dense reward at success: its maximum (each dense term is at most 1 per step)."""
@@ -549,3 +556,6 @@ class RoomCoverageMediumEnv(MediumTier, RoomCoverageEnv):
 class RoomCoverageHardEnv(HardTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Hard: 2 floors, 18 rooms, narrow corridors, a ramp (tier 2F18R-hard).\n"
 
+
+# gym.make(id, sim_backend="torch") builds the torch simulator, however this module was imported
+restore_lazy_specs([RoomCoverageEasyEnv.UID, RoomCoverageMediumEnv.UID, RoomCoverageHardEnv.UID])

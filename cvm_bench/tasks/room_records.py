@@ -63,13 +63,17 @@ class EpisodeRecords:
         self._traj = grown(self._traj)
         self._last["traj"] = grown(self._last["traj"])
 
-    def _save_records(self, env_idx) -> None:
-        """Copy the running episode of envs ``env_idx`` (None: all) that took a step into the records."""
+    def _save_records(self, env_idx, mask: torch.Tensor | None = None) -> None:
+        """Copy the running episode of envs ``env_idx`` (None: all) that took a step into the records;
+        ``mask`` ((N,) bool on the env device, with ``env_idx`` None): only the envs where it is True, by
+        masked writes (no host sync: the batched simulator's auto-reset)."""
         if getattr(self, "_traj", None) is None:
             return
         idx = torch.arange(self.num_envs, device=self.device) if env_idx is None else torch.as_tensor(
             env_idx, device=self.device).long()
         keep = self._traj_len[idx] > 1
+        if mask is not None:
+            keep = keep & mask
         dev = self.device
         cov = torch.as_tensor(self._coverage.fraction, dtype=torch.float32, device=dev)  # numpy or torch path
         area = torch.as_tensor(self._coverage.revealed_area_m2, dtype=torch.float32, device=dev)
@@ -89,6 +93,10 @@ class EpisodeRecords:
         put("version", torch.full_like(idx, self._plan_version))
         put("valid", torch.ones_like(keep))
 
+    def _record_task_id(self) -> str:
+        """The task id written into the records: the id ManiSkill's registry holds for this class."""
+        return task_id_of(type(self))
+
     def last_episode_records(self) -> list[dict | None]:
         """Per env (len N): the JSON-serialisable record of its last finished episode, or None.
 
@@ -98,7 +106,7 @@ class EpisodeRecords:
         A running episode is recorded when the env is next reset.
         """
         last = {k: v.cpu() for k, v in self._last.items()}  # converting for logging, not a hot path
-        task = task_id_of(type(self))  # the id ManiSkill's registry holds for this class
+        task = self._record_task_id()
         out: list[dict | None] = []
         for i in range(self.num_envs):
             if not bool(last["valid"][i]):

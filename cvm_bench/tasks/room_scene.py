@@ -9,13 +9,16 @@ boxes from :class:`cvm_bench.coverage.FloorPlan`), ``build_goal_marker`` the goa
 from __future__ import annotations
 
 import math
-from pathlib import Path
-from typing import Any
 
 import numpy as np
 import sapien
 
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.tasks.room_task import (  # re-exported: the layout arguments are SAPIEN-free
+    as_plan,
+    as_pool,
+    as_seed,
+)
 from cvm_bench.tasks.rover_spec import (
     CORRIDOR_COLOUR,
     GOAL_COLOUR,
@@ -26,33 +29,6 @@ from cvm_bench.tasks.rover_spec import (
 )
 
 __all__ = ["GOAL_POST", "ROOM_COLOURS", "as_plan", "as_pool", "as_seed", "build_goal_marker", "build_plan"]
-
-
-def as_plan(p: Any) -> FloorPlan:
-    """A FloorPlan from a FloorPlan, its ``to_dict()`` dict or a JSON path (ValueError otherwise)."""
-    if isinstance(p, FloorPlan):
-        return p
-    if isinstance(p, dict):
-        return FloorPlan.from_dict(p)
-    if isinstance(p, (str, Path)):
-        return FloorPlan.load(p)
-    raise ValueError(f"floor_plan must be a FloorPlan, its to_dict() dict or a JSON path; got {type(p).__name__}")
-
-
-def as_seed(name: str, v: Any) -> int:
-    """A layout seed: a non-negative int (bools refused), else a ValueError naming ``name``."""
-    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 0:
-        raise ValueError(f"{name} must be a non-negative int layout seed, got {v!r}")
-    return int(v)
-
-
-def as_pool(pool: Any) -> list[int | FloorPlan]:
-    """Entries of ``layout_pool``: layout seeds (ints, generated lazily, cached) or plans."""
-    if isinstance(pool, (str, bytes, dict, FloorPlan)) or not hasattr(pool, "__len__") or len(pool) == 0:
-        raise ValueError(f"layout_pool must be a non-empty list of layout seeds (ints) or floor plans "
-                         f"(FloorPlan, its dict, a JSON path); got {pool!r}")
-    return [as_seed(f"layout_pool[{k}]", p) if isinstance(p, (int, np.integer, bool)) else as_plan(p)
-            for k, p in enumerate(pool)]
 
 
 def build_goal_marker(scene):

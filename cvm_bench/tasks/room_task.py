@@ -11,7 +11,9 @@ The ManiSkill task (:mod:`cvm_bench.tasks.room_coverage`) and the batched torch 
   episode, a pure function of the plan and the episode seed (counter-based draws,
   :func:`cvm_bench.seeding.uniforms`): env i's episode with seed s is the same whichever envs reset
   with it, on either backend and on any device;
-- :func:`dense_reward`: the dense reward of both backends.
+- :func:`dense_reward`: the dense reward of both backends;
+- :func:`as_plan` / :func:`as_seed` / :func:`as_pool`: the checks of the ``floor_plan`` / ``layout_seed`` /
+  ``layout_pool`` arguments.
 """
 
 from __future__ import annotations
@@ -19,6 +21,8 @@ from __future__ import annotations
 import math
 from collections.abc import Sequence
 from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
 
 import numpy as np
 import torch
@@ -27,8 +31,8 @@ from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.seeding import uniforms
 from cvm_bench.tasks.rover_spec import MAX_ANGULAR, ROVER_RADIUS
 
-__all__ = ["DENSE_SUCCESS_REWARD", "ROOM_TIERS", "SPAWN_POINTS", "RoomTier", "SpawnTables", "dense_reward",
-           "sample_episodes"]
+__all__ = ["DENSE_SUCCESS_REWARD", "ROOM_TIERS", "SPAWN_POINTS", "RoomTier", "SpawnTables", "as_plan", "as_pool", "as_seed",
+           "dense_reward", "sample_episodes"]
 
 SPAWN_POINTS = 32
 """Candidate start / goal points per room, drawn once per layout."""
@@ -70,6 +74,36 @@ ROOM_TIERS: dict[str, type[RoomTier]] = {t.UID: t for t in (EasyTier, MediumTier
 """Task id -> tier class."""
 
 
+# ------------------------------------------------------------------ layout arguments
+def as_plan(p: Any) -> FloorPlan:
+    """A FloorPlan from a FloorPlan, its ``to_dict()`` dict or a JSON path (ValueError otherwise)."""
+    if isinstance(p, FloorPlan):
+        return p
+    if isinstance(p, dict):
+        return FloorPlan.from_dict(p)
+    if isinstance(p, (str, Path)):
+        return FloorPlan.load(p)
+    raise ValueError(f"floor_plan must be a FloorPlan, its to_dict() dict or a JSON path; got {type(p).__name__}")
+
+
+def as_seed(name: str, v: Any) -> int:
+    """A layout seed: a non-negative int (bools refused), else a ValueError naming ``name``."""
+    if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or int(v) < 0:
+        raise ValueError(f"{name} must be a non-negative int layout seed, got {v!r}")
+    return int(v)
+
+
+def as_pool(pool: Any) -> list[int | FloorPlan]:
+    """Entries of ``layout_pool``: layout seeds (ints, generated lazily, cached) or plans."""
+    if isinstance(pool, (str, bytes, dict, FloorPlan)) or not hasattr(pool, "__len__") or len(pool) == 0:
+        raise ValueError(f"layout_pool must be a non-empty list of layout seeds (ints) or floor plans "
+                         f"(FloorPlan, its dict, a JSON path); got {pool!r}")
+    return [as_seed(f"layout_pool[{k}]", p) if isinstance(p, (int, np.integer, bool)) else as_plan(p)
+            for k, p in enumerate(pool)]
+
+
+
+# ------------------------------------------------------------------ episodes
 def _plan_spawn(plan: FloorPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
     """One plan's rooms: spawn points (R, P, 2) float32, floors (R,) int64, door hops (R, R) int64."""
     idx = plan.room_indices(kind="room")
