@@ -187,8 +187,8 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         self._resets = 0
         self.num_scene_builds = 0
         super().__init__()
-        # the spaces come from a first observation, as ManiSkill builds them (one reset of a fixed layout)
-        self.reset(seed=0)
+        # the spaces come from a first observation, as ManiSkill builds them (an unseeded first reset)
+        self.reset()
         obs = self._get_obs()
         self.single_observation_space = space_of(obs, batched=False)
         self.observation_space = space_of(obs, batched=True)
@@ -509,6 +509,59 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         if self.obs_mode in ("depth", "rgbd"):
             out["depth"] = self._camera.depth_mm(x, y, z, p[:, 3])
         return out
+
+    # ------------------------------------------------------------------ state (exact resume)
+    _STATE_KEYS = ("_goal", "_start", "_at_goal_steps", "_success_once", "_elapsed", "_ep_seed", "_ep_count", "_traj",
+                   "_traj_len", "_new_area", "_scan", "_pose")
+
+    def get_state_dict(self) -> dict:
+        """Everything the next steps depend on, as CPU tensors and plain data (torch.save-able): the rover,
+        the task tensors, the fog of war (bit-packed), the records, the layouts and the seed schedule.
+        ``set_state_dict`` of it continues bit for bit."""
+        cov = self._coverage
+        state = {k: getattr(self, k).cpu().clone() for k in self._STATE_KEYS}
+        state["goal_obs"] = self._goal_obs.cpu().clone() if self._egocentric else None
+        state["rover"] = self._dyn.get_state().cpu().clone()
+        fog = cov.fog.cpu().numpy()  # 2 unseen floor, 1 unseen stairwell, 0 seen: two bit planes
+        state["fog"] = torch.from_numpy(np.packbits(fog > 0, axis=None))
+        state["fog_floor"] = torch.from_numpy(np.packbits(fog == 2, axis=None))
+        state["revealed_cells"] = cov.revealed_cells.cpu().clone()
+        state["last"] = {k: v.cpu().clone() for k, v in self._last.items()}
+        state["plans"] = [p.to_dict() for p in self._plans]
+        used = set(self._last["version"].cpu().tolist())
+        state["plan_history"] = {v: [p.to_dict() for p in ps] for v, ps in self._plan_history.items() if v in used}
+        state["scalars"] = dict(schedule=self._schedule, resets=self._resets, max_traj_len=self._max_traj_len,
+                                plan_version=self._plan_version, max_episode_steps=self.max_episode_steps)
+        return state
+
+    def set_state_dict(self, state: dict) -> None:
+        """Restore a :meth:`get_state_dict` of an env with the same task, N and options."""
+        plans = [FloorPlan.from_dict(d) for d in state["plans"]]
+        if len(plans) != self.num_envs:
+            raise ValueError(f"state holds {len(plans)} envs; this env has num_envs={self.num_envs}")
+        if [p.to_dict() for p in self._plans] != state["plans"]:
+            self._set_plans(plans)
+        dev, cov = self.device, self._coverage
+        for k in self._STATE_KEYS:
+            setattr(self, k, state[k].to(dev).clone())
+        if self._egocentric:
+            self._goal_obs = state["goal_obs"].to(dev).clone()
+        self._dyn.set_state(state["rover"].to(dev))
+        shape = tuple(cov.fog.shape)
+        size = int(np.prod(shape))
+        seen_not = np.unpackbits(state["fog"].numpy(), count=size).reshape(shape).astype(bool)
+        floor = np.unpackbits(state["fog_floor"].numpy(), count=size).reshape(shape).astype(bool)
+        fog = np.where(floor, 2, np.where(seen_not, 1, 0)).astype(np.uint8)
+        cov.fog.copy_(torch.from_numpy(fog).to(dev))
+        cov.revealed_cells = state["revealed_cells"].to(dev).clone()
+        self._last = {k: v.to(dev).clone() for k, v in state["last"].items()}
+        sc = state["scalars"]
+        self._schedule = None if sc["schedule"] is None else tuple(sc["schedule"])
+        self._resets, self._max_traj_len = int(sc["resets"]), int(sc["max_traj_len"])
+        self._plan_version = int(sc["plan_version"])
+        self._plan_history = {int(v): [FloorPlan.from_dict(d) for d in ps] for v, ps in state["plan_history"].items()}
+        self._plan_history[self._plan_version] = self._plans
+        self.set_max_episode_steps(int(sc["max_episode_steps"]))
 
     def set_max_episode_steps(self, steps: int) -> None:
         """The time limit (control steps) at which ``step`` truncates an env (``gym.make(max_episode_steps=)``)."""

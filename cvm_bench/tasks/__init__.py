@@ -33,6 +33,8 @@ LAZY_TASKS: dict[str, tuple[str, int]] = {
     "CVM-RoomCoverage-Medium-v1": ("cvm_bench.tasks.room_coverage", 3000),
     "CVM-RoomCoverage-Hard-v1": ("cvm_bench.tasks.room_coverage", 3000),
 }
+SIM_BACKENDS = ("auto", "cpu", "physx_cpu", "gpu", "cuda", "physx_cuda", "torch")
+"""The ``sim_backend`` values ``gym.make`` takes for a CVM id (ManiSkill's names, and the torch simulator)."""
 TASK_MODULES: tuple[str, ...] = tuple(dict.fromkeys(m for m, _ in LAZY_TASKS.values()))
 
 # A task module imported directly (before any gym.make) re-registers its ids over the lazy
@@ -86,7 +88,11 @@ def task_id_of(cls: type) -> str:
 def _make_lazy(env_id: str, **kwargs: Any):
     """The entry point of every CVM id: ``sim_backend="torch"`` builds the batched torch simulator (no
     SAPIEN / ManiSkill import; room coverage only), anything else the ManiSkill env."""
-    if kwargs.get("sim_backend") == "torch":
+    backend = kwargs.get("sim_backend", "auto")
+    if not isinstance(backend, str) or backend.split(":")[0] not in SIM_BACKENDS:
+        raise ValueError(f"{env_id}: unknown sim_backend {backend!r}; valid: {', '.join(SIM_BACKENDS)} "
+                         "(ManiSkill's, 'cuda:K' for a device, and 'torch': the batched torch simulator of room coverage)")
+    if backend == "torch":
         from cvm_bench.sim import make_env
 
         return make_env(env_id, **kwargs)

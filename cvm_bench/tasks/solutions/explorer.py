@@ -31,7 +31,7 @@ import math
 import numpy as np
 
 from cvm_bench.coverage.floorplan import CellClass
-from cvm_bench.tasks.rover import MAX_ANGULAR, MAX_LINEAR, ROVER_RADIUS
+from cvm_bench.tasks.rover_spec import MAX_ANGULAR, MAX_LINEAR, ROVER_RADIUS
 from cvm_bench.tasks.solutions import register_solver
 
 PLAN_CELL = 0.1
