@@ -56,6 +56,7 @@ from mani_skill.utils.structs.actor import Actor
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
+from cvm_bench.metrics import SUCCESS_METRICS
 from cvm_bench.tasks.common import ARM_BASE_Y, arm_base_poses, check_action, check_robot_uids
 from cvm_bench.tasks.objects import ObjectAsset, distractor_asset, pepper_asset
 
@@ -101,6 +102,8 @@ class BimanualPepperEnv(BaseEnv):
     REST_QPOS = (0.0, np.pi / 8, 0.0, -np.pi * 5 / 8, 0.0, np.pi * 3 / 4, np.pi / 4, 0.04, 0.04)
     DEFAULT_NUM_DISTRACTORS: tuple[int, int] = (0, 0)
     MAX_DENSE_REWARD: float = 1.0
+    EPISODE_METRICS = SUCCESS_METRICS
+    """The episode metrics (``cvm_bench.metrics``): success at some step, and at the last step."""
 
     def __init__(
         self,
