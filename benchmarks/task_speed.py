@@ -11,6 +11,11 @@ Groups (each entry's ratio is over its group's reference, the first row):
   and the goal detection). Goal: depth >= 0.7x state.
 - ``manipulation``: ManiSkill's TwoRobotPickCube-v1 (reference) and the cvm-bench manipulation tasks,
   all in ``--manip-obs-mode`` (default ``rgb``: every camera rendered by lavapipe on the CPU).
+- ``torch``: the batched torch simulator (``sim_backend="torch"``, ``--torch-envs`` envs on the CPU)
+  against the ManiSkill CPU env of the same task: reference the ManiSkill env in ``state``, then
+  ManiSkill ``depth`` (``--nav-image-size``), torch ``egocentric`` (odometry, forward scan, goal
+  detection; coverage on) and torch ``depth``. Steps/s counts env steps (a torch step is N of them).
+  Goals: egocentric >= 50k env-steps/s at N=1024 and >= 50x the ManiSkill env; depth 64x64 >= 20k.
 
 Each env is built once (one fixed layout for navigation); then ``--rounds`` rounds go round-robin
 over all entries, each stepping its group's step count of seeded random actions (an env resets where
@@ -32,8 +37,20 @@ MANIP_TASKS = ("CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1")
 
 
 def _round(env, steps: int, seed: int) -> float:
-    """Steps/s of ``steps`` random-action steps (sampled before the clock starts)."""
+    """Env steps/s of ``steps`` random-action steps (sampled before the clock starts)."""
     import numpy as np
+
+    if getattr(env.unwrapped, "sim_backend", None) == "torch":  # a batch that resets its own envs
+        import torch
+
+        n = env.unwrapped.num_envs
+        g = torch.Generator().manual_seed(seed)
+        actions = torch.randint(0, 7, (steps, n), generator=g)
+        env.reset(seed=seed)
+        start = time.perf_counter()
+        for a in actions:
+            env.step(a)
+        return steps * n / (time.perf_counter() - start)
 
     space = env.unwrapped.single_action_space
     space.seed(seed)
@@ -54,6 +71,15 @@ def _entries(args) -> list[dict]:
         for mode in ("state", "depth"):
             out.append(dict(group="navigation", label=f"{NAV_TASK} {mode}", task=NAV_TASK, steps=args.nav_steps,
                             kwargs=dict(obs_mode=mode, layout_seed=0, image_size=args.nav_image_size)))
+    if "torch" in args.groups:
+        size = dict(layout_seed=0, image_size=args.nav_image_size, max_episode_steps=500)
+        for mode in ("state", "depth"):
+            out.append(dict(group="torch", label=f"maniskill cpu {mode}", task=NAV_TASK, steps=args.nav_steps,
+                            kwargs=dict(obs_mode=mode, sim_backend="cpu", **size)))
+        for mode in ("egocentric", "depth"):
+            out.append(dict(group="torch", label=f"torch N={args.torch_envs} {mode}", task=NAV_TASK,
+                            steps=args.torch_steps, kwargs=dict(obs_mode=mode, sim_backend="torch", device="cpu",
+                                                                num_envs=args.torch_envs, **size)))
     if "manipulation" in args.groups:
         for task in [MANIP_REFERENCE] + [t for t in args.manip_tasks if t != MANIP_REFERENCE]:
             out.append(dict(group="manipulation", label=f"{task} {args.manip_obs_mode}", task=task,
@@ -63,22 +89,25 @@ def _entries(args) -> list[dict]:
 
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
-    parser.add_argument("--groups", default="navigation,manipulation", help="comma-separated: navigation, manipulation")
+    parser.add_argument("--groups", default="navigation,manipulation",
+                        help="comma-separated: navigation, manipulation, torch")
     parser.add_argument("--nav-steps", type=int, default=300, help="steps per round of each navigation entry")
     parser.add_argument("--nav-image-size", type=int, default=128, help="the depth camera's image size")
     parser.add_argument("--manip-steps", type=int, default=20, help="steps per round of each manipulation entry")
     parser.add_argument("--manip-tasks", default=",".join(MANIP_TASKS), help="comma-separated task ids")
     parser.add_argument("--manip-obs-mode", default="rgb")
+    parser.add_argument("--torch-envs", type=int, default=1024, help="envs of the torch simulator's batch")
+    parser.add_argument("--torch-steps", type=int, default=30, help="batch steps per round of each torch entry")
     parser.add_argument("--rounds", type=int, default=3, help="round-robin rounds")
     parser.add_argument("--threads", type=int, default=1, help="torch threads")
     parser.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     args = parser.parse_args(argv)
     args.groups = [g for g in args.groups.split(",") if g]
     args.manip_tasks = [t for t in args.manip_tasks.split(",") if t]
-    bad = sorted(set(args.groups) - {"navigation", "manipulation"})
+    bad = sorted(set(args.groups) - {"navigation", "manipulation", "torch"})
     if bad or not args.groups:
-        raise SystemExit(f"--groups: unknown {bad or args.groups}; valid: navigation, manipulation")
-    for name in ("nav_steps", "manip_steps", "rounds", "threads"):
+        raise SystemExit(f"--groups: unknown {bad or args.groups}; valid: navigation, manipulation, torch")
+    for name in ("nav_steps", "manip_steps", "rounds", "threads", "torch_envs", "torch_steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
@@ -93,7 +122,7 @@ def main(argv: list[str] | None = None) -> dict:
     for e in entries:
         if e["task"] not in gym.registry:
             raise SystemExit(f"unknown task {e['task']!r}")
-    envs = [gym.make(e["task"], sim_backend="cpu", num_envs=1, **e["kwargs"]) for e in entries]
+    envs = [gym.make(e["task"], **{"sim_backend": "cpu", "num_envs": 1, **e["kwargs"]}) for e in entries]
     best = [0.0] * len(entries)
     try:
         for r in range(args.rounds):
@@ -107,7 +136,7 @@ def main(argv: list[str] | None = None) -> dict:
         ref.setdefault(e["group"], b)
     rows = [dict(group=e["group"], entry=e["label"], steps_per_s=round(b, 1 if b >= 10 else 3),
                  ratio=round(b / ref[e["group"]], 3)) for e, b in zip(entries, best)]
-    print(f"{'group':13s} {'entry':36s} {'steps/s':>9s} {'ratio':>7s}")
+    print(f"{'group':13s} {'entry':36s} {'steps/s':>9s} {'ratio':>7s}")  # ratio: over the group's first row
     for row in rows:
         print(f"{row['group']:13s} {row['entry']:36s} {row['steps_per_s']:9.3g} {row['ratio']:7.2f}")
     result = dict(rounds=args.rounds, threads=args.threads, nav_steps=args.nav_steps,

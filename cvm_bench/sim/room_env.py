@@ -93,11 +93,13 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
     success, observations, rewards, actions) on the batched torch simulator; the tier subclasses are built by
     :mod:`cvm_bench.sim`. Observation modes ``state``, ``state_dict``, ``depth``, ``rgb``, ``rgbd``, ``none``:
     as ManiSkill's, except that ``rgb`` is a flat-shaded image of the same cast as the depth (walls, floors
-    coloured per room, ramps, the goal post; no lighting), not SAPIEN's render.
+    coloured per room, ramps, the goal post; no lighting), not SAPIEN's render. ``egocentric`` (this
+    simulator only): the visual modes' vector part alone (odometry, the forward scan, the goal detection),
+    no camera image.
     """
 
     SUPPORTED_ROBOTS = ["cvm_rover"]
-    SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd")
+    SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd", "egocentric")
     SUPPORTED_REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
     SUPPORTED_CONTROL_MODES = ("se2_discrete", "se2_vel")
     DENSE_SUCCESS_REWARD = DENSE_SUCCESS_REWARD
@@ -244,14 +246,14 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
             self._coverage = TorchCoverage(self._plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
                                            max_range=self.max_range, device=self.device)
             self._dyn = RoverDynamics(self._plans, device=self.device)
-            if self._egocentric and self.obs_mode != "state":
+            if self.obs_mode in ("depth", "rgb", "rgbd"):
                 self._camera = TorchCamera(self._plans, image_size=self.image_size, hfov_deg=CAMERA_FOV_DEG,
                                            depth_far=self.depth_far, device=self.device)
-        else:
-            self._coverage.set_plans(self._plans)
-            self._dyn.set_plans(self._plans)
+        else:  # rows env_idx only: the other envs keep their maps and bodies
+            self._coverage.set_plans(plans, env_idx)
+            self._dyn.set_plans(plans, env_idx)
             if self._camera is not None:
-                self._camera.set_plans(self._plans)
+                self._camera.set_plans(plans, env_idx)
         self._spawn = SpawnTables.build(self._plans, self.device, cache=self._spawn_cache)
         self._floor_height, self._num_floors = self._spawn.floor_height, self._spawn.num_floors
         self._alloc_buffers()
@@ -486,9 +488,10 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
                        extra=dict(goal=goal, floor=pose[:, 3:4], scan=self._scan))
             return flatten_obs(obs) if self.obs_mode == "state" else obs
         obs = dict(agent=dict(velocity=vel),
-                   extra=dict(scan=self._scan, goal_seen=self._goal_obs[:, :1], goal=self._goal_obs[:, 1:]),
-                   sensor_param=dict(rover_camera=dict(intrinsic_cv=self._intrinsics())),
-                   sensor_data=dict(rover_camera=self._images()))
+                   extra=dict(scan=self._scan, goal_seen=self._goal_obs[:, :1], goal=self._goal_obs[:, 1:]))
+        if self.obs_mode != "egocentric":
+            obs.update(sensor_param=dict(rover_camera=dict(intrinsic_cv=self._intrinsics())),
+                       sensor_data=dict(rover_camera=self._images()))
         return obs
 
     def _intrinsics(self) -> torch.Tensor:
