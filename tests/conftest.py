@@ -1,8 +1,11 @@
 import os
+import sys
 
 import pytest
 
 os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+
+pytest_plugins = ("pytester",)  # tests/agents/test_registry_cleanup.py runs a small session of its own
 
 
 def _has_cuda() -> bool:
@@ -21,3 +24,52 @@ def pytest_collection_modifyitems(config, items):
     for item in items:
         if "gpu" in item.keywords:
             item.add_marker(skip_gpu)
+
+
+# --- intrinsic methods that test modules register --------------------------------------------------
+# A test module may ``@register`` its own methods (tests/agents/test_ppo.py: "test-probe", ...). They
+# are registered when pytest imports the module, at collection, so without this they would sit in
+# the registry for the whole session: every later ``names()`` (a parametrisation, a "valid names"
+# message) would see them. Each module's own registrations are taken out right after its import and
+# put back only while that module's tests run (``_module_registrations``).
+REGISTRY_MODULE = "cvm_bench.agents.intrinsic.registry"
+STASHED: dict[str, dict[str, tuple]] = {}  # test module file -> {method name: registry entry}
+
+
+def _registry() -> dict | None:
+    """The method registry, if anything has imported it yet (this conftest never imports torch)."""
+    mod = sys.modules.get(REGISTRY_MODULE)
+    return None if mod is None else mod._REGISTRY
+
+
+def foreign_entries(registry: dict) -> dict[str, tuple]:
+    """The entries whose class is not defined in the cvm_bench package: a test's own methods."""
+    return {name: entry for name, entry in registry.items() if not entry[0].__module__.startswith("cvm_bench.")}
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_make_collect_report(collector):
+    yield  # collecting a Module imports it: its @register lines run now
+    if not isinstance(collector, pytest.Module) or (registry := _registry()) is None:
+        return
+    added = foreign_entries(registry)
+    if added:
+        STASHED.setdefault(str(collector.path), {}).update(added)
+        for name in added:
+            del registry[name]
+
+
+@pytest.fixture(scope="module", autouse=True)
+def _module_registrations(request):
+    """The module's own methods are registered while its tests run, and removed after them."""
+    own = STASHED.get(str(request.path), {})
+    registry = _registry()
+    if not own or registry is None:
+        yield
+        return
+    registry.update(own)
+    yield
+    for name in own:
+        registry.pop(name, None)
+    left = foreign_entries(registry)
+    assert not left, f"test methods outlived their module in the intrinsic registry: {sorted(left)}"
