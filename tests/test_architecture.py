@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import ast
+import functools
 import re
 from pathlib import Path
 
@@ -39,13 +40,15 @@ def _imports(path: Path, modules: dict[str, Path]) -> set[str]:
     return found
 
 
-def _graph() -> dict[str, set[str]]:
+@functools.cache
+def _graph() -> dict[str, frozenset[str]]:
+    """Module -> the cvm_bench modules it imports (parsed once per session: every file of the package)."""
     modules = _modules()
     graph = {}
     for name, path in modules.items():
         deps = _imports(path, modules) - {name}
         # a package and its own submodules import each other by Python's semantics: not a cycle
-        graph[name] = {d for d in deps if not d.startswith(name + ".") and not name.startswith(d + ".")}
+        graph[name] = frozenset(d for d in deps if not d.startswith(name + ".") and not name.startswith(d + "."))
     return graph
 
 
