@@ -1,8 +1,13 @@
-"""The command line: one module per verb, a fast --help, every bad input and OSError a one-line error."""
+"""The command line: one module per verb, a fast --help, every bad input and OSError a one-line error.
+
+Bad input is checked in this process (``main(argv)``); a child process only where the check needs one
+(a fresh interpreter's imports, a file-size limit) and for the one real run of ``collect``.
+"""
 
 from __future__ import annotations
 
 import json
+import os
 import subprocess
 import sys
 
@@ -11,13 +16,13 @@ import pytest
 from cvm_bench import commands
 from cvm_bench.commands import main
 
-VERBS = ("doctor", "solve", "train", "run", "leaderboard", "report", "coverage-map", "throughput")
+VERBS = ("doctor", "solve", "collect", "train", "run", "leaderboard", "report", "coverage-map", "throughput")
 
 
 def test_every_verb_is_one_explicit_module():
     parser = commands.build_parser()
     sub = next(a for a in parser._actions if a.dest == "command")
-    assert set(VERBS) <= set(sub.choices) and len(sub.choices) == len(commands.COMMANDS)
+    assert set(VERBS) == set(sub.choices) and len(sub.choices) == len(commands.COMMANDS)
     for module in commands.COMMANDS:
         assert callable(module.add_parser) and callable(module.run)
 
@@ -113,11 +118,6 @@ def test_train_set_errors_name_the_key(tmp_path, capsys, setting, expect):
 
 
 # --- every OSError: one line, non-zero exit, in every command --------------------------------------
-def _cli(*args, env=None, preexec_fn=None):
-    return subprocess.run([sys.executable, "-m", "cvm_bench", *args], capture_output=True, text=True, timeout=300,
-                          env=env, preexec_fn=preexec_fn)
-
-
 @pytest.fixture
 def results_dir(tmp_path):
     import importlib.util
@@ -151,27 +151,40 @@ def test_out_that_is_a_file_is_one_line_in_every_command(tmp_path, results_dir, 
             (name, lines)
 
 
+FULL_DISK = """
+import json, resource, signal, sys
+from contextlib import redirect_stderr
+from io import StringIO
+from cvm_bench.commands import main
+signal.signal(signal.SIGXFSZ, signal.SIG_IGN)  # a full disk, as the process sees it: every write past 100 bytes fails
+resource.setrlimit(resource.RLIMIT_FSIZE, (100, 100))
+out = []
+for argv in json.loads(sys.argv[1]):
+    with redirect_stderr(StringIO()) as err:
+        out.append([main(argv), err.getvalue()])
+print(json.dumps(out))
+"""
+
+
 def test_full_disk_is_one_line_and_leaves_no_temp_file(tmp_path, results_dir):
-    import resource
-    import signal
-
-    def small_files():  # a full disk, as the process sees it: every write past 100 bytes fails
-        signal.signal(signal.SIGXFSZ, signal.SIG_IGN)
-        resource.setrlimit(resource.RLIMIT_FSIZE, (100, 100))
-
-    for argv, where in ((["leaderboard", str(results_dir), "--format", "html", "--out", str(tmp_path / "t.html")],
-                         tmp_path), (["report", str(results_dir), "--out", str(tmp_path / "rep")], tmp_path / "rep")):
-        out = _cli(*argv, preexec_fn=small_files)
-        assert out.returncode == 1, out.stderr[-2000:]
-        lines = out.stderr.strip().splitlines()
-        assert "Traceback" not in out.stderr and lines[-1].startswith(f"cvm-bench {argv[0]}: error: File too large")
+    cases = [(["leaderboard", str(results_dir), "--format", "html", "--out", str(tmp_path / "t.html")], tmp_path),
+             (["report", str(results_dir), "--out", str(tmp_path / "rep")], tmp_path / "rep")]
+    # one child for both commands: the file-size limit must not reach this process
+    proc = subprocess.run([sys.executable, "-c", FULL_DISK, json.dumps([argv for argv, _ in cases])],
+                          capture_output=True, text=True, timeout=300)
+    assert proc.returncode == 0, proc.stderr[-2000:]
+    for (argv, where), (rc, err) in zip(cases, json.loads(proc.stdout.strip().splitlines()[-1])):
+        assert rc == 1, (argv[0], err[-2000:])
+        lines = err.strip().splitlines()
+        assert "Traceback" not in err and lines[-1].startswith(f"cvm-bench {argv[0]}: error: File too large"), lines
         assert not [p for p in where.rglob("*") if p.name.endswith(".tmp")]
 
 
-def test_unreadable_path_is_one_line(tmp_path):
-    out = _cli("coverage-map", "/proc/self/no/such/run")
-    assert out.returncode != 0 and "Traceback" not in out.stderr
-    assert out.stderr.strip().splitlines()[-1].startswith("cvm-bench coverage-map: error: ")
+def test_unreadable_path_is_one_line(capsys):
+    assert main(["coverage-map", "/proc/self/no/such/run"]) != 0
+    err = capsys.readouterr().err
+    assert "Traceback" not in err and len(err.strip().splitlines()) == 1
+    assert err.startswith("cvm-bench coverage-map: error: ") and "/proc/self/no/such/run" in err
 
 
 def test_throughput_refuses_zero_envs(capsys):
@@ -182,3 +195,35 @@ def test_throughput_refuses_zero_envs(capsys):
 
     with pytest.raises(ValueError, match="num_envs must be an integer >= 1"):
         measure("PushCube-v1", ["ppo"], 10, num_envs=0)
+
+
+# --- collect: bad input in this process, one real (tiny) run in a child --------------------------------
+@pytest.mark.parametrize("args, message", [
+    (["CVM-Grasp-v1", "--env-kwargs", "{max_episode_steps: 3}"], "--env-kwargs: malformed JSON"),
+    (["CVM-Grasp-v1", "--env-kwargs", "[3]"], "--env-kwargs must be a JSON object, got '[3]'"),
+    (["CVM-Grasp-v1", "--episodes", "0"], "episodes must be an int >= 1, got 0"),
+    (["PushCube-v1", "--episodes", "1"], "no solver for task 'PushCube-v1'"),
+])
+def test_collect_bad_input_is_one_line(tmp_path, capsys, args, message):
+    assert main(["collect", *args, "--out", str(tmp_path / "ds")]) == 2
+    err = capsys.readouterr().err
+    assert message in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "ds").exists()
+
+
+def test_collect_subprocess_smoke(tmp_path):
+    """``python -m cvm_bench collect`` as a user runs it: one short solver episode, the dataset and its card."""
+    out = tmp_path / "ds"
+    proc = subprocess.run(
+        [sys.executable, "-m", "cvm_bench", "collect", "CVM-RoomCoverage-Easy-v1", "--episodes", "1", "--seed", "4",
+         "--env-kwargs", '{"max_episode_steps": 12, "layout_seed": 0}', "--out", str(out), "--json"],
+        capture_output=True, text=True, timeout=300, env={**os.environ, "CVM_BENCH_CACHE": str(tmp_path / "cache")})
+    assert proc.returncode == 0, proc.stderr[-3000:]
+    card = json.loads(proc.stdout.strip().splitlines()[-1])
+    assert card == json.loads((out / "card.json").read_text())
+    assert card["task"] == "CVM-RoomCoverage-Easy-v1" and card["episodes"] == 1 and card["seeds"] == [4, 4]  # first, last
+    assert card["transitions"] == 12 and card["size_mb"] > 0  # the solver does not finish in 12 steps
+    assert f"dataset: {out}" in proc.stdout
+    meta = json.loads((out / "trajectories.json").read_text())
+    assert meta["env_info"]["env_id"] == "CVM-RoomCoverage-Easy-v1" and meta["episodes"][0]["episode_seed"] == 4
+    assert (out / "trajectories.h5").stat().st_size > 0
