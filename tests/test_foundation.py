@@ -1,8 +1,10 @@
-"""The real stack works here: package import, doctor, ManiSkill CPU sim with rendering."""
+"""The real stack works here: package import, doctor (the ManiSkill CPU sim and its rendering, probed in
+child processes), the lazy task registration, and what importing or collecting the tests costs."""
 
 import json
 import subprocess
 import sys
+from pathlib import Path
 
 import gymnasium as gym
 import pytest
@@ -32,39 +34,29 @@ def test_doctor_json_reports_usable_render_device():
 
 
 @pytest.mark.parametrize("argv", [["no-such-command"], ["doctor", "--no-such-flag"], []])
-def test_cli_bad_usage_exits_2(argv):
-    out = _cli(*argv, timeout=60)
-    assert out.returncode == 2
-    assert "usage:" in out.stderr
+def test_cli_bad_usage_exits_2(argv, capsys):
+    from cvm_bench.commands import main
+
+    with pytest.raises(SystemExit) as e:
+        main(argv)
+    assert e.value.code == 2
+    assert "usage:" in capsys.readouterr().err
 
 
-def test_pickcube_rgb_renders_on_cpu():
-    import mani_skill.envs  # noqa: F401
+def test_doctor_without_vulkan_says_what_is_missing_and_how_to_fix(monkeypatch, capsys):
+    """In this process: doctor's probes are child processes, which inherit the missing Vulkan driver.
 
-    env = gym.make("PickCube-v1", obs_mode="rgb", sim_backend="cpu", sensor_configs=dict(width=64, height=64))
-    try:
-        obs, _ = env.reset(seed=0)
-        for _ in range(3):
-            obs, *_ = env.step(env.action_space.sample())
-        img = obs["sensor_data"]["base_camera"]["rgb"]
-        assert img.shape[-3:] == (64, 64, 3)
-        assert img.float().std() > 5.0  # not a blank frame
-        assert len(img.reshape(-1, 3).unique(dim=0)) > 50  # many distinct colours: a real scene
-    finally:
-        env.close()
+    (The CPU render path itself is doctor's ``cpu_render`` probe, checked by the test above.)"""
+    from cvm_bench.commands import main
 
-
-def test_doctor_without_vulkan_says_what_is_missing_and_how_to_fix():
-    import os
-
-    env = dict(os.environ, VK_ICD_FILENAMES="/nonexistent/icd.json", VK_DRIVER_FILES="/nonexistent/icd.json")
-    out = subprocess.run([sys.executable, "-m", "cvm_bench", "doctor", "--json"], capture_output=True,
-                         text=True, timeout=600, env=env)
-    assert out.returncode == 1, out.stdout + out.stderr
-    report = json.loads(out.stdout.strip().splitlines()[-1])
-    assert report["ok"] is False and report["render_device"] is None
+    monkeypatch.setenv("VK_ICD_FILENAMES", "/nonexistent/icd.json")
+    monkeypatch.setenv("VK_DRIVER_FILES", "/nonexistent/icd.json")
+    assert main(["doctor", "--json"]) == 1
+    out = capsys.readouterr().out
+    report = json.loads(out.strip().splitlines()[-1])
+    assert report["ok"] is False and report["render_device"] is None and not report["cpu_render"]["ok"]
     assert any("setup_vulkan.sh" in p for p in report["problems"])
-    assert "PROBLEMS" in out.stdout
+    assert "PROBLEMS" in out
 
 
 def test_parse_vulkaninfo_names_the_missing_feature():
@@ -106,6 +98,24 @@ def _imports_after(code: str) -> list[str]:
 def test_coverage_and_package_import_no_simulator():
     assert _imports_after("import cvm_bench.coverage") == []
     assert _imports_after("import cvm_bench, gymnasium as gym; assert 'CVM-Grasp-v1' in gym.registry") == []
+
+
+COLLECT_PROBE = """
+import json, sys, pytest
+rc = pytest.main(["--collect-only", "-q", "-p", "no:cacheprovider", "-p", "no:xdist", *sys.argv[1:]])
+print(json.dumps([int(rc), [m for m in ("sapien", "mani_skill") if m in sys.modules]]))
+"""
+
+
+def test_collecting_the_task_tests_imports_no_simulator():
+    """The task tests are parametrised over the static LAZY_TASKS table (held equal to ManiSkill's registry
+    below), so collecting them, e.g. to pick one test or to start a parallel worker, loads no SAPIEN."""
+    files = ["tests/tasks/test_conformance.py", "tests/tasks/test_manipulation.py"]
+    out = subprocess.run([sys.executable, "-c", COLLECT_PROBE, *files], capture_output=True, text=True,
+                         timeout=300, cwd=Path(__file__).resolve().parents[1])
+    assert out.returncode == 0, out.stdout[-2000:] + out.stderr[-2000:]
+    rc, heavy = json.loads(out.stdout.strip().splitlines()[-1])
+    assert rc == 0 and heavy == [], out.stdout[-2000:]
 
 
 def test_lazy_task_table_equals_maniskill_registry():

@@ -14,6 +14,9 @@ obs mode (manipulation ``rgb``) or the non-rendering ones (navigation ``depth`` 
 mode ``"all"`` (it draws both the rgb_array and the sensors picture), a video for one task with
 clutter; the async vector env runs once per action space kind (Dict, Discrete). Everything that does
 not render runs on all six ids.
+
+Parametrised over the static table ``cvm_bench.tasks.LAZY_TASKS`` (no SAPIEN at collection);
+``test_task_ids_from_registry`` holds it and the per-task facts below equal to ManiSkill's registry.
 """
 
 from __future__ import annotations
@@ -22,20 +25,33 @@ import gymnasium as gym
 import numpy as np
 import pytest
 import torch
-from mani_skill.utils.registration import REGISTERED_ENVS
-from mani_skill.utils.wrappers import CPUGymWrapper, RecordEpisode
 
-from cvm_bench.tasks import load_task_modules
-from cvm_bench.tasks.wrappers import BoxActionWrapper
+from cvm_bench.tasks import LAZY_TASKS
 
-load_task_modules()
-TASKS = sorted(uid for uid in REGISTERED_ENVS if uid.startswith("CVM-"))
+TASKS = sorted(LAZY_TASKS)
+NAV_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd")  # RoomCoverageEnv.SUPPORTED_OBS_MODES
 REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
 TINY = 16  # camera width = height (px)
 
 
+def _registered(task: str):
+    """ManiSkill's spec of ``task`` (imports the task modules: inside tests only, never at collection)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    from cvm_bench.tasks import load_task_modules
+
+    load_task_modules()
+    return REGISTERED_ENVS[task]
+
+
+def _box_action_wrapper(env):
+    from cvm_bench.tasks.wrappers import BoxActionWrapper
+
+    return BoxActionWrapper(env)
+
+
 def _is_nav(task: str) -> bool:
-    return getattr(REGISTERED_ENVS[task].cls, "domain", "manipulation") == "navigation"
+    return "RoomCoverage" in task
 
 
 def _make(task: str, **kw):
@@ -52,7 +68,7 @@ FULL = ("CVM-Grasp-v1", "CVM-RoomCoverage-Easy-v1")  # one task per family gets 
 
 def _obs_modes(task: str) -> list[str]:
     if _is_nav(task):
-        modes = list(REGISTERED_ENVS[task].cls.SUPPORTED_OBS_MODES)
+        modes = list(NAV_OBS_MODES)
         return modes if task in FULL else [m for m in modes if m in ("state", "state_dict", "none", "depth")]
     # sensor_data = rgb + depth + segmentation + position, so rgbd and any texture mix are covered by it
     visual = ["rgb", "depth", "sensor_data", "pointcloud"] if task in FULL else ["rgb"]
@@ -83,7 +99,14 @@ def _actions(env, n: int, seed: int):
 
 
 def test_task_ids_from_registry():
-    assert len(TASKS) == 6 and all(uid in gym.registry for uid in TASKS), TASKS
+    from cvm_bench.tasks import task_ids
+
+    assert len(TASKS) == 6 and sorted(task_ids()) == TASKS and all(uid in gym.registry for uid in TASKS), TASKS
+    for task in TASKS:  # the static facts the parametrisation uses
+        cls = _registered(task).cls
+        assert _is_nav(task) == (getattr(cls, "domain", "manipulation") == "navigation"), task
+        if _is_nav(task):
+            assert tuple(cls.SUPPORTED_OBS_MODES) == NAV_OBS_MODES, task
 
 
 # ------------------------------------------------------------------------------ obs modes
@@ -125,6 +148,8 @@ def test_obs_modes_with_and_without_cpu_gym_wrapper(task, obs_mode):
         assert not list(_leaves(obs))
     else:
         _check_visual(base, obs, (1,))
+
+    from mani_skill.utils.wrappers import CPUGymWrapper
 
     cpu = CPUGymWrapper(env)  # numpy in, numpy / Python scalars out, no batch axis (same env, no new reset)
     obs, rew, terminated, truncated, info = cpu.step(cpu.action_space.sample())
@@ -262,7 +287,7 @@ def test_reward_modes_and_time_limit(task, reward_mode):
 
 @pytest.mark.parametrize("task", TASKS)
 def test_default_time_limit_is_the_registered_one(task):
-    registered = REGISTERED_ENVS[task].max_episode_steps
+    registered = _registered(task).max_episode_steps
     assert gym.spec(task).max_episode_steps == registered
     env = _make(task)
     assert env.get_wrapper_attr("_max_episode_steps") == registered  # ManiSkill's batched TimeLimitWrapper
@@ -322,9 +347,10 @@ def test_gymnasium_vector_envs(task, kind):
 def test_record_episode_video_and_trajectory(task, tmp_path):
     from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
     from mani_skill.utils.io_utils import load_json
+    from mani_skill.utils.wrappers import RecordEpisode
 
     env = _make(task, render_mode="rgb_array", max_episode_steps=3)
-    env = RecordEpisode(BoxActionWrapper(env), output_dir=str(tmp_path), trajectory_name="traj",
+    env = RecordEpisode(_box_action_wrapper(env), output_dir=str(tmp_path), trajectory_name="traj",
                         save_video=True, save_trajectory=True, video_fps=10, info_on_video=False)
     env.reset(seed=0)
     taken = []
@@ -387,7 +413,7 @@ def test_bad_actions_are_value_errors(task):
             env.step(bad)
     with pytest.raises(ValueError, match="shape"):
         env.step(wrong)
-    flat = BoxActionWrapper(env)
+    flat = _box_action_wrapper(env)
     with pytest.raises(ValueError, match="BoxActionWrapper.*NaN or inf"):
         flat.step(np.full(flat.single_action_space.shape, np.nan, np.float32))
     env.close()
@@ -396,7 +422,7 @@ def test_bad_actions_are_value_errors(task):
 @pytest.mark.parametrize("task", ["CVM-Grasp-v1", "CVM-RoomCoverage-Easy-v1"])
 def test_box_action_wrapper_drives_the_same_actions(task):
     """The flat action through the wrapper and the native action give the same step."""
-    native, flat = _make(task), BoxActionWrapper(_make(task))
+    native, flat = _make(task), _box_action_wrapper(_make(task))
     native.reset(seed=0)
     flat.reset(seed=0)
     space = native.unwrapped.single_action_space

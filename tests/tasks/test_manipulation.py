@@ -12,12 +12,10 @@ import pytest
 import torch
 
 import cvm_bench  # noqa: F401  (registers the task ids)
-from cvm_bench.tasks import objects as objs
-from cvm_bench.tasks import task_ids
-from cvm_bench.tasks.solutions import get_solver
+from cvm_bench.tasks import LAZY_TASKS
 
-TASK_IDS = task_ids()  # from ManiSkill's registry
-MANIP = [t for t in ("CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1") if t in TASK_IDS]
+# the static table (no SAPIEN at collection); tests/test_foundation.py holds it equal to ManiSkill's registry
+MANIP = [t for t in ("CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1") if t in LAZY_TASKS]
 CAM = 32  # small cameras keep rendering cheap
 
 
@@ -38,7 +36,9 @@ def _random_actions(env, n, seed):
 
 
 def test_grasp_registered():
-    assert "CVM-Grasp-v1" in TASK_IDS and "CVM-Grasp-v1" in gym.registry
+    from cvm_bench.tasks import task_ids
+
+    assert len(MANIP) == 3 and set(MANIP) <= set(task_ids()) and "CVM-Grasp-v1" in gym.registry
 
 
 OBS_CASES = [(t, m) for t in MANIP for m in ("state", "state_dict", "rgb+depth")]
@@ -190,6 +190,8 @@ def test_clutter_layout():
 
 
 def test_objects_deterministic_and_cached(tmp_path, monkeypatch):
+    from cvm_bench.tasks import objects as objs
+
     monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path))
     a = objs.pepper_asset(5)
     assert all(str(tmp_path) in f for f, _ in a.visual)
@@ -216,8 +218,8 @@ def test_objects_deterministic_and_cached(tmp_path, monkeypatch):
     [("CVM-Grasp-v1", [0, 1]), ("CVM-Handover-v1", [0]), ("CVM-TargetedHandover-v1", [0])],
 )
 def test_solver_succeeds(task, seeds):
-    if task not in TASK_IDS:
-        pytest.fail(f"{task} is not registered")
+    from cvm_bench.tasks.solutions import get_solver
+
     solve, env_kwargs = get_solver(task)
     env = gym.make(task, obs_mode="state", **env_kwargs)
     for seed in seeds:
