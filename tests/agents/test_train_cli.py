@@ -1,13 +1,15 @@
-"""`cvm-bench train` end to end on a real ManiSkill task: smoke run, bad input, SIGKILL + resume."""
+"""`cvm-bench train` end to end on a real ManiSkill task: one subprocess smoke run, bad input, the rules of --resume.
+
+Killing a training process and resuming it exactly is tests/agents/test_determinism.py's (a real SIGKILL,
+4 async envs); a torn newest checkpoint and unreadable checkpoints are tests/agents/test_rundir.py's.
+"""
 
 from __future__ import annotations
 
 import json
 import os
-import signal
 import subprocess
 import sys
-import time
 
 import pytest
 
@@ -17,21 +19,28 @@ from cvm_bench.commands import main
 
 TINY = ["--set", "num_steps=16", "--set", "num_minibatches=2", "--set", "update_epochs=2",
         "--set", "hidden_dim=32", "--set", "hidden_layers=1"]
-VOLATILE = {"time_s", "charts/SPS", "sps", "wall_time_s"}
 
 
 def _cli(*args: str) -> list[str]:
     return [sys.executable, "-m", "cvm_bench", "train", *args]
 
 
-def test_train_subprocess_smoke(tmp_path):
-    out = tmp_path / "run"
-    proc = subprocess.run(
-        _cli("--task", "PushCube-v1", "--method", "ppo", "--seed", "3", "--steps", "32", "--out", str(out),
-             "--eval-episodes", "1", "--no-progress", *TINY),
-        capture_output=True, text=True, timeout=300, env={**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"},
-    )
+SMOKE = ["--task", "PushCube-v1", "--method", "ppo", "--seed", "3", "--steps", "32", "--eval-episodes", "1",
+         "--no-progress", *TINY]
+
+
+@pytest.fixture(scope="module")
+def smoke_run(tmp_path_factory):
+    """(run directory, finished process) of one real ``python -m cvm_bench train`` (2 iterations)."""
+    out = tmp_path_factory.mktemp("train") / "run"
+    proc = subprocess.run(_cli(*SMOKE, "--out", str(out)), capture_output=True, text=True, timeout=300,
+                          env={**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"})
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return out, proc
+
+
+def test_train_subprocess_smoke(smoke_run):
+    out, proc = smoke_run
     final = json.loads((out / "final.json").read_text())
     assert json.loads(proc.stdout.strip().splitlines()[-1]) == final
     for key in ("task", "method", "seed", "total_steps", "env_steps", "success_rate", "success_at_end", "coverage",
@@ -65,69 +74,21 @@ def test_bad_input_is_a_clear_error(args, message, capsys, tmp_path):
     assert message in capsys.readouterr().err
 
 
-def _rows(run_dir):
-    return [{k: v for k, v in json.loads(line).items() if k not in VOLATILE}
-            for line in (run_dir / "metrics.jsonl").read_text().splitlines()]
-
-
-def test_sigkill_then_resume_matches_uninterrupted_run(tmp_path):
-    steps, every = 16 * 10, 2
-    args = ["--task", "PushCube-v1", "--seed", "5", "--steps", str(steps), "--checkpoint-every", str(every),
-            "--eval-episodes", "1", "--no-progress", *TINY]
-    # the uninterrupted reference run, in this process
-    ref = tmp_path / "ref"
-    assert main(["train", *args, "--out", str(ref)]) == 0
-    # the same run in a child process, SIGKILLed once its second checkpoint exists
-    run = tmp_path / "killed"
-    child = subprocess.Popen(_cli(*args, "--out", str(run)), stdout=subprocess.DEVNULL, stderr=subprocess.DEVNULL,
-                             env={**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"})
-    deadline = time.time() + 240
-    while time.time() < deadline and child.poll() is None:
-        if (run / "checkpoints" / "ckpt_000004.pt").exists():
-            break
-        time.sleep(0.01)
-    child.send_signal(signal.SIGKILL)
-    child.wait()
-    assert not (run / "final.json").exists(), "the child finished before it could be killed"
-    assert checkpoint_paths(run), "the child was killed before its first checkpoint"
-    killed_rows = len((run / "metrics.jsonl").read_text().splitlines())
-    # resume to the end
-    assert main(["train", *args, "--out", str(run), "--resume"]) == 0
-    assert _rows(run) == _rows(ref), f"resumed after {killed_rows} logged iterations"
-    f_ref = {k: v for k, v in json.loads((ref / "final.json").read_text()).items() if k not in VOLATILE}
-    f_run = {k: v for k, v in json.loads((run / "final.json").read_text()).items() if k not in VOLATILE}
-    assert f_run == f_ref
-    # resuming a finished run returns it; changed flags are refused
-    assert main(["train", *args, "--out", str(run), "--resume"]) == 0
-    assert main(["train", *args, "--out", str(run), "--resume", "--set", "gamma=0.5"]) == 2
+def test_resume_of_a_finished_run_returns_it_and_changed_flags_are_refused(smoke_run, capsys):
+    out, _ = smoke_run
+    final = (out / "final.json").read_bytes()
+    # resuming a finished run returns it, as it is
+    assert main(["train", *SMOKE, "--out", str(out), "--resume"]) == 0
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == json.loads(final)
+    assert (out / "final.json").read_bytes() == final
+    # flags that differ from the stored config.json are refused, naming the field
+    assert main(["train", *SMOKE, "--out", str(out), "--resume", "--set", "gamma=0.5"]) == 2
+    err = capsys.readouterr().err
+    assert "--resume: the flags differ from" in err and err.strip().endswith("in: gamma"), err
     # starting over an existing run without --resume is refused
-    assert main(["train", *args, "--out", str(run)]) == 2
-
-
-def test_truncated_checkpoint_is_a_clear_cli_error(tmp_path, capsys):
-    cfg = TrainConfig.for_task("PushCube-v1", total_steps=16, num_steps=16, num_minibatches=2, update_epochs=1,
-                               eval_episodes=0, hidden_dim=16, hidden_layers=1, tensorboard=False)
-    run = tmp_path / "run"
-    train(cfg, run, progress=False)
-    (run / "final.json").unlink()
-    ckpt = checkpoint_paths(run)[-1]
-    ckpt.write_bytes(ckpt.read_bytes()[:100])
-    with pytest.raises(ValueError, match="truncated or not a checkpoint"):
-        train(cfg, run, resume=True, progress=False)
-
-
-def test_truncated_newest_checkpoint_falls_back_to_the_previous_one(tmp_path):
-    cfg = TrainConfig.for_task("PushCube-v1", total_steps=48, num_steps=16, num_minibatches=2, update_epochs=1,
-                               eval_episodes=0, hidden_dim=16, hidden_layers=1, tensorboard=False,
-                               checkpoint_every=1, keep_checkpoints=2)
-    run = tmp_path / "run"
-    ref = train(cfg, run, progress=False)
-    (run / "final.json").unlink()
-    older, newest = checkpoint_paths(run)[-2:]
-    newest.write_bytes(newest.read_bytes()[:100])
-    with pytest.warns(UserWarning, match=rf"{newest.name}.*resuming from the older {older.name}"):
-        final = train(cfg, run, resume=True, progress=False)
-    assert final["env_steps"] == ref["env_steps"] == 48
+    assert main(["train", *SMOKE, "--out", str(out)]) == 2
+    assert "already holds a run; pass resume=True (--resume)" in capsys.readouterr().err
+    assert (out / "final.json").read_bytes() == final and checkpoint_paths(out)[-1].name == "ckpt_000002.pt"
 
 
 def test_resume_takes_the_runners_run_lock(tmp_path, capsys):
