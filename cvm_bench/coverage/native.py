@@ -18,10 +18,10 @@ work. The functions here do the same work in one pass each:
 - ``slab_cast``: the torch path's 2-D ray-vs-box wall cast (kernels.slab_distances), the same
   float32 operations in the same order.
 
-The source is compiled on first use with the system C compiler (``$CC``, else ``cc``; plain C99,
-no -march flags, so the library runs on any CPU of the architecture) into
-``$CVM_BENCH_CACHE/native`` (default ``~/.cache/cvm_bench``), named by a hash of the source and
-the platform; a second process reuses it. Without a compiler, or with ``CVM_BENCH_NATIVE=0``,
+The source, ``native.c`` next to this module (package data), is compiled on first use with the
+system C compiler (``$CC``, else ``cc``; see the flags in ``native.c``) into
+``$CVM_BENCH_CACHE/native`` (default ``~/.cache/cvm_bench``), named by a hash of the source, the
+flags and the platform; a second process reuses it. Without a compiler, or with ``CVM_BENCH_NATIVE=0``,
 :func:`load` returns None and the coverage paths run their numpy / torch code (a warning says
 why, once). Nothing is downloaded.
 """
@@ -38,195 +38,19 @@ import subprocess
 import sys
 import tempfile
 import warnings
+from importlib import resources
 from pathlib import Path
 
-__all__ = ["SOURCE", "library_path", "load"]
+__all__ = ["FLAGS", "library_path", "load", "source"]
 
-SOURCE = r"""
-#include <stdint.h>
-#include <math.h>
+FLAGS = ("-O3", "-std=c99", "-ffp-contract=off", "-shared", "-fPIC")
 
-/* For every (pose p, bin k) of P x B: the entries e in [start[g], start[g + 1]) of table group
-   g = group[p * B + k] that are visible (key mode, keys != 0: keys[e] <= g * stride + min(hit, rng)
-   in double; float mode: dist[e] <= hit), i.e. a prefix found by binary search; hit[p * hs + k] (hs:
-   the row stride of hit). Each visible cell base[p] + off[e] is cleared in fog; new_cells[p] counts
-   those that were 2. With di != 0, the cells of a pose whose sensor cell (ci[p], cj[p]) is off its grid
-   (rows [0, h[p]), cols [0, w[p])) or one of whose hits is not finite are checked one by one, and
-   those off the grid skipped (the cells of any other pose lie between the sensor and a wall). Whatever
-   the inputs, a cell outside fog[0, fog_len) is never read or written (one compare per cell). */
-void reveal_bins(int64_t P, int64_t B, const int64_t *group, const float *hit, int64_t hs, double rng,
-                 double stride, const double *keys, const float *dist, const int64_t *start, const int32_t *off,
-                 const int64_t *base, const int32_t *di, const int32_t *dj, const int64_t *ci,
-                 const int64_t *cj, const int64_t *h, const int64_t *w, uint8_t *fog, int64_t fog_len,
-                 int64_t *new_cells)
-{
-    const float rngf = (float)rng;
-    for (int64_t p = 0; p < P; ++p) {
-        int64_t fresh = 0;
-        const int64_t b0 = base[p];
-        int check = 0;
-        if (di) {
-            check = ci[p] < 0 || ci[p] >= h[p] || cj[p] < 0 || cj[p] >= w[p];
-            for (int64_t k = 0; k < B && !check; ++k) check = !isfinite(hit[p * hs + k]);
-        }
-        for (int64_t k = 0; k < B; ++k) {
-            const int64_t g = group[p * B + k];
-            int64_t lo = start[g], hi = start[g + 1];
-            const int64_t first = lo;
-            const float hf = hit[p * hs + k];
-            if (keys) {
-                const float hc = hf > rngf ? rngf : hf;
-                const double target = (double)g * stride + (double)hc;
-                while (lo < hi) {
-                    const int64_t mid = lo + ((hi - lo) >> 1);
-                    if (keys[mid] <= target) lo = mid + 1; else hi = mid;
-                }
-            } else {
-                while (lo < hi) {
-                    const int64_t mid = lo + ((hi - lo) >> 1);
-                    if (dist[mid] <= hf) lo = mid + 1; else hi = mid;
-                }
-            }
-            if (check) {
-                for (int64_t e = first; e < lo; ++e) {
-                    const int64_t ii = ci[p] + di[e], jj = cj[p] + dj[e];
-                    if (ii < 0 || ii >= h[p] || jj < 0 || jj >= w[p]) continue;
-                    const int64_t c = b0 + off[e];
-                    const uint8_t v = fog[c];
-                    fog[c] = 0;
-                    fresh += (v == 2);
-                }
-            } else {
-                for (int64_t e = first; e < lo; ++e) {
-                    const int64_t c = b0 + off[e];
-                    if ((uint64_t)c >= (uint64_t)fog_len) continue;
-                    const uint8_t v = fog[c];
-                    fog[c] = 0;
-                    fresh += (v == 2);
-                }
-            }
-        }
-        new_cells[p] += fresh;
-    }
-}
 
-/* The rays and table lookups of P poses, as cvm_bench.coverage.fog's numpy code computes them (the
-   same double operations): the B bins of pose p's field of view, bin = (rint(yaw / dtheta) + sector[j])
-   mod nb; rays (P, B + K, 6) float32 [x, y, z, cos, sin, 0] with the bin directions cos_t / sin_t first,
-   then the K scan directions scan_cos / scan_sin (P, K); the sensor's cell (ci, cj) and quarter-cell
-   sub-position from (x - ox) * inv_cell; group = sub * nb + bin (P, B); base = env_base + fl * hw +
-   ci * wmax + cj. Positions and headings must be below 2^52 cells / bins in magnitude. */
-void polar_rays(int64_t P, int64_t B, int64_t K, const double *x, const double *y, const double *yaw,
-                const double *z, const double *ox, const double *oy, const int64_t *env_base, const int64_t *fl,
-                int64_t hw, int64_t wmax, double inv_cell, int64_t q, int64_t nb, double dtheta,
-                const int64_t *sector, const double *cos_t, const double *sin_t, const double *scan_cos,
-                const double *scan_sin, float *rays, int64_t *group, int64_t *base, int64_t *ci, int64_t *cj)
-{
-    const int64_t R = B + K;
-    for (int64_t p = 0; p < P; ++p) {
-        const int64_t centre = (int64_t)nearbyint(yaw[p] / dtheta);
-        const double u = (x[p] - ox[p]) * inv_cell, v = (y[p] - oy[p]) * inv_cell;
-        const double uf = floor(u), vf = floor(v);
-        const int64_t sub = (int64_t)((v - vf) * (double)q) * (q * nb) + (int64_t)((u - uf) * (double)q) * nb;
-        ci[p] = (int64_t)vf;
-        cj[p] = (int64_t)uf;
-        base[p] = env_base[p] + fl[p] * hw + ci[p] * wmax + cj[p];
-        const float fx = (float)x[p], fy = (float)y[p], fz = (float)z[p];
-        float *ray = rays + p * R * 6;
-        for (int64_t j = 0; j < R; ++j) {
-            ray[6 * j] = fx;
-            ray[6 * j + 1] = fy;
-            ray[6 * j + 2] = fz;
-            ray[6 * j + 5] = 0.0f;
-        }
-        for (int64_t j = 0; j < B; ++j) {
-            int64_t b = (centre + sector[j]) % nb;
-            if (b < 0) b += nb;
-            group[p * B + j] = sub + b;
-            ray[6 * j + 3] = (float)cos_t[b];
-            ray[6 * j + 4] = (float)sin_t[b];
-        }
-        for (int64_t k = 0; k < K; ++k) {
-            ray[6 * (B + k) + 3] = (float)scan_cos[p * K + k];
-            ray[6 * (B + k) + 4] = (float)scan_sin[p * K + k];
-        }
-    }
-}
+def source() -> str:
+    """The C source, ``native.c`` of this package (shipped as package data)."""
+    return resources.files(__package__).joinpath("native.c").read_text()
 
-/* The per-step path of the reference (pose p in env p): checks, sensor heights, then polar_rays.
-   ray_z: (P, F) scene z of each env's floors (NaN past its floors); z: (P) out. Returns 0; 1 when a
-   position or heading is not finite or not below 1e9 in magnitude, 2 when a floor is not one of its
-   plan's (nothing is written past the checks: the caller's general path then raises or copes). */
-int64_t step_rays(int64_t P, int64_t B, int64_t K, const double *x, const double *y, const double *yaw,
-                  const int64_t *fl, const double *ray_z, int64_t F, double *z, const double *ox, const double *oy,
-                  const int64_t *env_base, int64_t hw, int64_t wmax, double inv_cell, int64_t q, int64_t nb,
-                  double dtheta, const int64_t *sector, const double *cos_t, const double *sin_t,
-                  const double *scan_cos, const double *scan_sin, float *rays, int64_t *group, int64_t *base,
-                  int64_t *ci, int64_t *cj)
-{
-    for (int64_t p = 0; p < P; ++p) {
-        if (!(fabs(x[p]) < 1e9 && fabs(y[p]) < 1e9 && fabs(yaw[p]) < 1e9)) return 1;
-        if (fl[p] < 0 || fl[p] >= F || isnan(ray_z[p * F + fl[p]])) return 2;
-    }
-    for (int64_t p = 0; p < P; ++p) z[p] = ray_z[p * F + fl[p]];
-    polar_rays(P, B, K, x, y, yaw, z, ox, oy, env_base, fl, hw, wmax, inv_cell, q, nb, dtheta, sector, cos_t,
-               sin_t, scan_cos, scan_sin, rays, group, base, ci, cj);
-    return 0;
-}
 
-/* After reveal_bins on the per-step path: revealed[p, fl[p]] += new_cells[p] (revealed (P, F)), area[p] =
-   new_cells[p] * cell_area as float32 (computed in double, as numpy does), new_cells[p] = 0 again, and the
-   K scan distances hit[p * hs + off + k] clipped to rng (NaN kept, as numpy.minimum) into scan (P, K). */
-void finish_step(int64_t P, int64_t F, int64_t *new_cells, const int64_t *fl, int64_t *revealed, double cell_area,
-                 float *area, const float *hit, int64_t hs, int64_t off, int64_t K, double rng, float *scan)
-{
-    const float rf = (float)rng;
-    for (int64_t p = 0; p < P; ++p) {
-        revealed[p * F + fl[p]] += new_cells[p];
-        area[p] = (float)((double)new_cells[p] * cell_area);
-        new_cells[p] = 0;
-        for (int64_t k = 0; k < K; ++k) {
-            const float h = hit[p * hs + off + k];
-            scan[p * K + k] = (h < rf || isnan(h)) ? h : rf;
-        }
-    }
-}
-
-/* Distance along each of P x R rays (origin (px[p], py[p]), direction (cs, sn)[p * R + r]) to the
-   nearest of the M boxes [x0, y0, x1, y1] of boxes[p] (NaN rows never hit; inf: none), 0 when the
-   ray starts inside a box: kernels.slab_distances, float32, the same operations in the same order.
-   work: 2 R floats. The inner loop runs over rays, so the compiler vectorises it. */
-void slab_cast(int64_t P, int64_t R, int64_t M, const float *px, const float *py, const float *cs,
-               const float *sn, const float *boxes, float *out, float *work)
-{
-    const float tiny = 1e-12f;
-    float *ic = work, *is = work + R;
-    for (int64_t p = 0; p < P; ++p) {
-        const float *c = cs + p * R, *s = sn + p * R, *bx = boxes + p * M * 4;
-        float *o = out + p * R;
-        for (int64_t r = 0; r < R; ++r) {
-            ic[r] = 1.0f / (fabsf(c[r]) < tiny ? tiny : c[r]);
-            is[r] = 1.0f / (fabsf(s[r]) < tiny ? tiny : s[r]);
-            o[r] = INFINITY;
-        }
-        for (int64_t m = 0; m < M; ++m) {
-            const float *b = bx + 4 * m;
-            if (isnan(b[0]) || isnan(b[1]) || isnan(b[2]) || isnan(b[3])) continue;
-            const float x0 = b[0] - px[p], x1 = b[2] - px[p], y0 = b[1] - py[p], y1 = b[3] - py[p];
-            for (int64_t r = 0; r < R; ++r) {
-                const float tx0 = x0 * ic[r], tx1 = x1 * ic[r], ty0 = y0 * is[r], ty1 = y1 * is[r];
-                float near = tx0 < tx1 ? tx0 : tx1, far = tx0 > tx1 ? tx0 : tx1;
-                const float ymax = ty0 > ty1 ? ty0 : ty1, ymin = ty0 < ty1 ? ty0 : ty1;
-                far = ymax < far ? ymax : far;
-                near = ymin > near ? ymin : near;
-                near = near < 0.0f ? 0.0f : near;
-                const float d = near <= far ? near : INFINITY;
-                o[r] = d < o[r] ? d : o[r];
-            }
-        }
-    }
-}
-"""
 
 _P = ctypes.c_void_p
 _I = ctypes.c_int64
@@ -249,8 +73,8 @@ def _cache_root() -> Path:
 
 
 def library_path() -> Path:
-    """Where the compiled library of this source and platform lives (it may not exist yet)."""
-    tag = hashlib.sha256(f"{SOURCE}|{sys.platform}|{platform.machine()}".encode()).hexdigest()[:16]
+    """Where the compiled library of this source, flags and platform lives (it may not exist yet)."""
+    tag = hashlib.sha256(f"{source()}|{' '.join(FLAGS)}|{sys.platform}|{platform.machine()}".encode()).hexdigest()[:16]
     suffix = ".dll" if sys.platform == "win32" else ".so"
     return _cache_root() / f"coverage_{tag}{suffix}"
 
@@ -261,9 +85,9 @@ def _compile(path: Path) -> None:
         raise RuntimeError("no C compiler found (set $CC, or install one, e.g. `apt-get install gcc`)")
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-        src, out = Path(tmp) / "coverage.c", Path(tmp) / path.name
-        src.write_text(SOURCE)
-        cmd = [*cc, "-O3", "-std=c99", "-shared", "-fPIC", "-o", str(out), str(src), "-lm"]
+        src, out = Path(tmp) / "native.c", Path(tmp) / path.name
+        src.write_text(source())
+        cmd = [*cc, *FLAGS, "-o", str(out), str(src), "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr.strip()[:500]}")
