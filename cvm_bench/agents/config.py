@@ -113,7 +113,8 @@ class TrainConfig:
     obs_mode: str = "state"
     """ManiSkill obs_mode: ``state``, ``rgb``, ``depth``, ``rgbd`` (images are flattened to rgb/depth keys)."""
     sim_backend: str = "auto"
-    """``auto`` (physx_cuda when CUDA is available, else cpu), ``cpu`` or ``physx_cuda``/``gpu``."""
+    """``auto`` (physx_cuda when CUDA is available, else cpu), ``cpu``, ``physx_cuda``/``gpu``, or ``torch``
+    (the batched torch simulator, ``cvm_bench.agents.vec_torch``)."""
     vector: str = "auto"
     """CPU vectorisation: ``auto`` (one ManiSkill env if N=1, else async), ``async``, ``sync``."""
     device: str = "auto"
@@ -208,7 +209,7 @@ class TrainConfig:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is out of range; valid: {valid}")
         choices = {
             "preset": ("auto", *PRESETS), "obs_mode": ("state", "rgb", "depth", "rgbd"),
-            "sim_backend": ("auto", "cpu", "physx_cpu", "gpu", "physx_cuda", "cuda"),
+            "sim_backend": ("auto", "cpu", "physx_cpu", "gpu", "physx_cuda", "cuda", "torch"),
             "regime": ("online", "offline"),
             "vector": ("auto", "async", "sync"), "bootstrap_at_done": ("truncated", "always"),
         }

@@ -1,20 +1,27 @@
-"""Vector environments for the PPO loop: one interface over ManiSkill's GPU batch and CPU envs.
+"""Vector environments for the PPO loop: one torch interface, one ``VecEnv`` subclass per kind.
 
-``make_vec_env(cfg, purpose)`` returns a ``VecEnv`` whose ``reset``/``step`` speak torch on one
-device, with observations as dicts (``state``/``rgb``/``depth``, see
-``cvm_bench.agents.types.EnvSpec``) and flat actions. Three kinds:
+``make_vec_env(cfg, purpose)`` (from a ``TrainConfig``) and ``build_vec_env(task, ...)`` pick
+the class and return a ``VecEnv`` whose ``reset``/``step`` speak torch on one device, with
+observations as dicts (``state``/``rgb``/``depth``, see ``cvm_bench.agents.types.EnvSpec``) and
+flat actions. The contract every kind keeps is the ``VecEnv`` base class
+(``cvm_bench.agents.vec_base``, with ``StepResult``; re-exported here). The kinds:
 
-- ``maniskill``: one ManiSkill batch: the GPU sim (``physx_cuda``), or the CPU sim with one env
-  and ``vector="auto"``. Tensors stay on the env device.
-- ``async`` / ``sync``: CPU sim, gymnasium's ``AsyncVectorEnv`` (one spawned process per env)
-  or ``SyncVectorEnv`` over ``CPUGymWrapper`` (numpy, converted to torch here), each env inside
-  a ``SeededEpisodes`` worker wrapper (``cvm_bench.agents.env_worker``).
+- ``ManiSkillBatchVecEnv`` (kind ``maniskill``): one ManiSkill batch: the GPU sim
+  (``physx_cuda``), or the CPU sim with one env and ``vector="auto"``. Tensors stay on the env
+  device.
+- ``GymVecEnv`` (kinds ``async`` / ``sync``): CPU sim, gymnasium's ``AsyncVectorEnv`` (one
+  spawned process per env) or ``SyncVectorEnv`` over ``CPUGymWrapper`` (numpy, converted to
+  torch here), each env inside a ``SeededEpisodes`` worker wrapper (``cvm_bench.agents.env_worker``).
+- ``sim_backend="torch"``: ``cvm_bench.agents.vec_torch.TorchVecEnv``, a batched torch
+  simulator. The factory imports that module only then, and nothing on that path imports
+  ManiSkill (no registry look-up before the dispatch).
 
-Both auto-reset in the SAME step (gymnasium's ``SAME_STEP`` mode): where an episode ended at
-step t, ``StepResult.obs`` is the first observation of the next episode and
+Every kind auto-resets in the SAME step (gymnasium's ``SAME_STEP`` mode): where an episode ended
+at step t, ``StepResult.obs`` is the first observation of the next episode and
 ``StepResult.final_obs`` the last observation of the finished one. Multi-agent ``Dict`` action
 spaces are flattened to one Box (ManiSkill's ``FlattenActionSpaceWrapper``, inside the worker on
-CPU); image observation modes use ``FlattenRGBDObservationWrapper``.
+CPU); image observation modes use ``FlattenRGBDObservationWrapper``. ``StepResult.info`` holds
+the task's declared episode metrics (``cvm_bench.metrics``; ``VecEnv.metrics``).
 
 Seeding (see ``docs/protocol.md``): env i's k-th episode (k = 0, 1, ...) is reset with
 ``episode_seed(run_seed, purpose, i, k)``, auto-resets included; CPU workers own private
@@ -26,10 +33,10 @@ episodes (CPU: bit-exact, by replaying the actions since each episode's seeded r
 
 from __future__ import annotations
 
+import contextlib
 import difflib
 import functools
 import warnings
-from dataclasses import dataclass
 
 import gymnasium as gym
 import numpy as np
@@ -43,43 +50,27 @@ from cvm_bench.agents.env_worker import (
     make_cpu_env,
     wrap_maniskill,
 )
-from cvm_bench.agents.types import EnvSpec, Obs
+from cvm_bench.agents.types import Obs
+from cvm_bench.agents.vec_base import StepResult, VecEnv, check_vec_args
+from cvm_bench.metrics import Metric, declared_metrics
 
-__all__ = ["OBS_KEYS", "StepResult", "VecEnv", "check_task", "episode_seed", "make_vec_env", "to_obs_dict",
-           "SeededEpisodes"]
+__all__ = ["OBS_KEYS", "GymVecEnv", "ManiSkillBatchVecEnv", "SeededEpisodes", "StepResult", "VecEnv",
+           "build_vec_env", "check_task", "episode_seed", "make_vec_env", "resolve_sim_backend", "task_metrics",
+           "to_obs_dict"]
 
 OBS_KEYS = ("state", "rgb", "depth")
-
-
-@dataclass
-class StepResult:
-    """One vector step. All tensors (N, ...) on the VecEnv device.
-
-    obs: observation to act on next (the reset observation where an episode ended).
-    final_obs: s_{t+1} of the transition: equals ``obs`` except where done, where it is the
-        final observation of the finished episode.
-    reward: (N,) float32. terminated, truncated: (N,) bool.
-    success: (N,) bool ``info["success"]`` of this step (before any reset), or None.
-    coverage: (N,) float32 ``info["coverage"]`` of this step (room coverage), or None.
-    """
-
-    obs: Obs
-    final_obs: Obs
-    reward: torch.Tensor
-    terminated: torch.Tensor
-    truncated: torch.Tensor
-    success: torch.Tensor | None
-    coverage: torch.Tensor | None
+# accepted sim_backend spellings -> the resolved backend ("auto" resolves by CUDA availability)
+SIM_BACKENDS = {"cpu": "cpu", "physx_cpu": "cpu", "gpu": "physx_cuda", "cuda": "physx_cuda",
+                "physx_cuda": "physx_cuda", "torch": "torch"}
 
 
 def resolve_sim_backend(sim_backend: str) -> str:
-    """``auto`` -> ``physx_cuda`` when CUDA is available, else ``cpu``; aliases normalised."""
+    """``auto`` -> ``physx_cuda`` when CUDA is available, else ``cpu``; aliases normalised; ``torch`` as is."""
     if sim_backend == "auto":
         return "physx_cuda" if torch.cuda.is_available() else "cpu"
-    aliases = {"cpu": "cpu", "physx_cpu": "cpu", "gpu": "physx_cuda", "cuda": "physx_cuda", "physx_cuda": "physx_cuda"}
-    if sim_backend not in aliases:
-        raise ValueError(f"unknown sim_backend {sim_backend!r}; valid values: auto, {', '.join(aliases)}")
-    return aliases[sim_backend]
+    if sim_backend not in SIM_BACKENDS:
+        raise ValueError(f"unknown sim_backend {sim_backend!r}; valid values: auto, {', '.join(SIM_BACKENDS)}")
+    return SIM_BACKENDS[sim_backend]
 
 
 def registered_tasks() -> list[str]:
@@ -120,6 +111,14 @@ def max_episode_steps_of(task: str, env_kwargs: dict) -> int | None:
     return REGISTERED_ENVS[task].max_episode_steps
 
 
+def task_metrics(task: str) -> tuple[Metric, ...]:
+    """The episode metrics a registered ManiSkill task declares (``EPISODE_METRICS`` of its class)."""
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    check_task(task)
+    return declared_metrics(REGISTERED_ENVS[task].cls)
+
+
 def to_obs_dict(obs, device: torch.device) -> Obs:
     """Env observation (tensor, ndarray or dict) -> {"state"/"rgb"/"depth": (N, ...) tensor on device}.
 
@@ -142,191 +141,106 @@ def _stack_obs(items: list):
     return np.stack(items)
 
 
-class VecEnv:
-    """Uniform torch interface over a batch of N envs (see module docstring).
+def _metric_tensor(value, num_envs: int, device: torch.device) -> torch.Tensor:
+    """An info value (tensor or array) -> (N,) on ``device``: bool kept, anything else float32."""
+    t = torch.as_tensor(value, device=device).reshape(num_envs)
+    return t if t.dtype == torch.bool else t.float()
 
-    Args: task, num_envs, obs_mode, sim_backend, vector (``auto``/``async``/``sync``; an explicit
-    mode is honoured at any N on the CPU sim), env_kwargs (for ``gym.make``), device, seed (the
-    run seed of the episode seeds), purpose (``train``/``eval``: separate episode streams),
-    ignore_terminations (success/failure never end an episode; only the time limit does;
-    ``StepResult.success`` is still reported).
 
-    Attributes: num_envs, device, spec (EnvSpec, set by the first reset), kind, max_episode_steps,
-    discrete, has_episode_records (the task offers ``last_episode_records()``).
+# ---------------------------------------------------------------------------------- ManiSkill kinds
+def _read_task(venv: VecEnv) -> None:
+    """The attributes a ManiSkill kind takes from the task's registry entry (checks the task id)."""
+    check_task(venv.task)
+    from mani_skill.utils.registration import REGISTERED_ENVS
+
+    task_cls = REGISTERED_ENVS[venv.task].cls
+    venv.max_episode_steps = max_episode_steps_of(venv.task, venv.env_kwargs)
+    venv.domain = str(getattr(task_cls, "domain", "manipulation"))
+    venv.has_episode_records = hasattr(task_cls, "last_episode_records")
+    venv.metrics = declared_metrics(task_cls)
+
+
+@contextlib.contextmanager
+def _named_build_errors(venv: VecEnv):
+    """ManiSkill refuses a bad obs/reward/control mode with AssertionError or NotImplementedError
+    (raised again in the parent by the async workers): one named error at this boundary."""
+    try:
+        yield
+    except (AssertionError, NotImplementedError) as e:
+        raise ValueError(f"task {venv.task!r} cannot be built with obs_mode={venv.obs_mode!r}, "
+                         f"env_kwargs={venv.env_kwargs!r}: {e}") from None
+
+
+class ManiSkillBatchVecEnv(VecEnv):
+    """One ManiSkill batch (kind ``maniskill``): the GPU sim, or the CPU sim with one env.
+
+    ``sim_backend``: ``physx_cuda`` or ``cpu`` (any spelling ``resolve_sim_backend`` takes).
+    The batch's resets are ours, seeded per env (``_reset_done``); ManiSkill's vector wrapper
+    only zeroes terminations. CPU sim: ``state_dict`` keeps the actions since the episode's reset
+    (exact replay); GPU: best effort (see ``load_state_dict``).
     """
 
-    def __init__(
-        self,
-        task: str,
-        num_envs: int = 1,
-        obs_mode: str = "state",
-        sim_backend: str = "auto",
-        vector: str = "auto",
-        env_kwargs: dict | None = None,
-        device: str = "auto",
-        seed: int = 0,
-        purpose: str = "train",
-        ignore_terminations: bool = False,
-    ):
-        check_task(task)
-        from mani_skill.utils.registration import REGISTERED_ENVS
+    kind = "maniskill"
 
-        if obs_mode not in ("state", "rgb", "depth", "rgbd"):
-            raise ValueError(f"unknown obs_mode {obs_mode!r}; valid values: state, rgb, depth, rgbd")
-        if vector not in ("auto", "async", "sync"):
-            raise ValueError(f"unknown vector mode {vector!r}; valid values: auto, async, sync")
-        if purpose not in PURPOSES:
-            raise ValueError(f"unknown purpose {purpose!r}; valid values: {', '.join(PURPOSES)}")
-        if isinstance(num_envs, bool) or not isinstance(num_envs, (int, np.integer)) or num_envs < 1:
-            raise ValueError(f"num_envs={num_envs!r}; must be an integer >= 1")
-        if isinstance(seed, bool) or not isinstance(seed, (int, np.integer)):
-            raise ValueError(f"seed={seed!r}; must be an integer")
-        env_kwargs = dict(env_kwargs or {})
-        self.task, self.num_envs, self.obs_mode = task, int(num_envs), obs_mode
-        self.seed, self.purpose, self.ignore_terminations = int(seed), purpose, bool(ignore_terminations)
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "state", vector: str = "auto",
+                 env_kwargs: dict | None = None, device: str = "auto", seed: int = 0, purpose: str = "train",
+                 ignore_terminations: bool = False, sim_backend: str = "physx_cuda"):
+        super().__init__(task, num_envs=num_envs, obs_mode=obs_mode, vector=vector, env_kwargs=env_kwargs,
+                         device=device, seed=seed, purpose=purpose, ignore_terminations=ignore_terminations)
         self.sim_backend = resolve_sim_backend(sim_backend)
-        self.max_episode_steps = max_episode_steps_of(task, env_kwargs)
-        task_cls = REGISTERED_ENVS[task].cls
-        self.domain = str(getattr(task_cls, "domain", "manipulation"))
-        self.has_episode_records = hasattr(task_cls, "last_episode_records")
-        if self.sim_backend == "cpu" and (self.num_envs > 1 or vector != "auto"):
-            self.kind = "sync" if vector == "sync" else "async"
-        else:
-            self.kind = "maniskill"
-        if self.sim_backend != "cpu" and vector != "auto":
-            warnings.warn(f"vector={vector!r} applies to the CPU sim only; {self.sim_backend} runs one batch", stacklevel=2)
+        if self.sim_backend not in ("cpu", "physx_cuda"):
+            raise ValueError(f"ManiSkillBatchVecEnv runs ManiSkill's cpu or physx_cuda sim, not {self.sim_backend!r}")
+        _read_task(self)
+        from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
 
-        # ManiSkill refuses a bad obs/reward/control mode with AssertionError or NotImplementedError
-        # (raised again in the parent by the async workers): one named error at this boundary.
-        try:
-            if self.kind == "maniskill":
-                from mani_skill.vector.wrappers.gymnasium import ManiSkillVectorEnv
-
-                env = gym.make(task, num_envs=self.num_envs, obs_mode=obs_mode, sim_backend=self.sim_backend, **env_kwargs)
-                # resets are ours (seeded per env, see _reset_done); the wrapper only zeroes terminations
-                self.env = ManiSkillVectorEnv(wrap_maniskill(env, obs_mode), auto_reset=False,
-                                              ignore_terminations=self.ignore_terminations)
-                env_device = torch.device(self.env.device)
-                single_action_space = self.env.single_action_space
-                self._episode = np.zeros(self.num_envs, dtype=np.int64)  # k_i: the episode env i plays
-                # CPU sim: actions since each episode's reset, for state_dict (GPU: not kept, see load_state_dict)
-                self._actions: list[list[torch.Tensor]] | None = [[] for _ in range(self.num_envs)] \
-                    if self.sim_backend == "cpu" else None
-            else:
-                fns = [functools.partial(make_cpu_env, task, obs_mode, env_kwargs, self.seed, purpose, i,
-                                         self.ignore_terminations, self.kind == "async") for i in range(self.num_envs)]
-                mode = gym.vector.AutoresetMode.SAME_STEP  # gymnasium calls reset(): SeededEpisodes seeds it
-                if self.kind == "async":
-                    self.env = gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
-                else:
-                    self.env = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
-                env_device = torch.device("cpu")
-                single_action_space = self.env.single_action_space
-        except (AssertionError, NotImplementedError) as e:
-            raise ValueError(f"task {task!r} cannot be built with obs_mode={obs_mode!r}, "
-                             f"env_kwargs={env_kwargs!r}: {e}") from None
-        self.device = env_device if device == "auto" else torch.device(device)
-
-        if isinstance(single_action_space, gym.spaces.Discrete):
-            self.discrete = True
-            self.action_shape: tuple[int, ...] = ()
-            self.num_actions: int | None = int(single_action_space.n)
-            self.action_low = self.action_high = None
-        elif isinstance(single_action_space, gym.spaces.Box):
-            self.discrete = False
-            self.action_shape = tuple(single_action_space.shape)
-            self.num_actions = None
-            self.action_low = torch.as_tensor(single_action_space.low, device=self.device, dtype=torch.float32)
-            self.action_high = torch.as_tensor(single_action_space.high, device=self.device, dtype=torch.float32)
-        else:
-            self.close()
-            raise ValueError(f"task {task!r}: unsupported action space {single_action_space}; "
-                             "the env must give a Box or Discrete space (Dict spaces of Boxes are flattened)")
-        self.spec: EnvSpec | None = None
+        with _named_build_errors(self):
+            env = gym.make(task, num_envs=self.num_envs, obs_mode=obs_mode, sim_backend=self.sim_backend,
+                           **self.env_kwargs)
+            self.env = ManiSkillVectorEnv(wrap_maniskill(env, obs_mode), auto_reset=False,
+                                          ignore_terminations=self.ignore_terminations)
+        self._episode = np.zeros(self.num_envs, dtype=np.int64)  # k_i: the episode env i plays
+        # CPU sim: actions since each episode's reset, for state_dict (GPU: not kept, see load_state_dict)
+        self._actions: list[list[torch.Tensor]] | None = [[] for _ in range(self.num_envs)] \
+            if self.sim_backend == "cpu" else None
+        self._info_keys = tuple(dict.fromkeys(m.info_key for m in self.metrics))
+        self.init_device(self.env.device)
+        self.init_action_space(self.env.single_action_space)
 
     # ------------------------------------------------------------------------------ episodes
     def _seeds(self, env_idx: np.ndarray) -> list[int]:
         seeds = episode_seed(self.seed, self.purpose, env_idx, self._episode[env_idx])
         return [int(s) for s in np.atleast_1d(seeds)]
 
-    def _set_spec(self, obs: Obs) -> Obs:
-        if self.spec is None:
-            self.spec = EnvSpec(
-                obs_shapes={k: tuple(v.shape[1:]) for k, v in obs.items()},
-                action_shape=self.action_shape, num_actions=self.num_actions,
-                num_envs=self.num_envs, device=self.device, domain=self.domain,
-            )
-        return obs
-
     def reset(self, seed: int | None = None) -> Obs:
-        """Start episode k_i of every env i (the counters; 0 after construction): obs (N, ...).
-
-        Sets ``spec``. Each env is reset with ``episode_seed(seed, purpose, i, k_i)``. ``seed`` is
-        a deprecated, ignored argument (episode seeds come from the run seed and the counters).
-        """
-        if seed is not None:
-            warnings.warn("VecEnv.reset(seed=...) is ignored: episode seeds come from the run seed and the "
-                          "episode counters (see reset_episode_counters)", DeprecationWarning, stacklevel=2)
-        if self.kind == "maniskill":
-            obs, _ = self.env.reset(seed=self._seeds(np.arange(self.num_envs)))
-            if self._actions is not None:
-                self._actions = [[] for _ in range(self.num_envs)]
-        else:
-            obs, _ = self.env.reset()
-        return self._set_spec(to_obs_dict(obs, self.device))
+        self._warn_seed(seed)
+        obs, _ = self.env.reset(seed=self._seeds(np.arange(self.num_envs)))
+        if self._actions is not None:
+            self._actions = [[] for _ in range(self.num_envs)]
+        return self.init_spec(to_obs_dict(obs, self.device))
 
     def reset_episode_counters(self) -> None:
-        """Set every env's episode counter k_i to 0 (the next ``reset()`` replays episodes 0)."""
-        if self.kind == "maniskill":
-            self._episode[:] = 0
-        else:
-            self.env.call("set_episode", 0)
+        self._episode[:] = 0
 
     @property
     def episode_counters(self) -> np.ndarray:
-        """(N,) int64 host array: k_i, the index of the episode env i plays now."""
-        if self.kind == "maniskill":
-            return self._episode.copy()
-        return np.asarray(self.env.call("get_episode"), dtype=np.int64)
+        return self._episode.copy()
 
     def state_dict(self) -> dict:
-        """Counters and, per env, the actions since its episode started (CPU tensors; torch.save-able)."""
-        state = {"task": self.task, "num_envs": self.num_envs, "seed": self.seed, "purpose": self.purpose,
-                 "kind": self.kind}
-        if self.kind == "maniskill":
-            state["episode"] = self._episode.tolist()
-            state["actions"] = None if self._actions is None else [
-                torch.stack(a).cpu() if a else torch.zeros(0, *self.action_shape) for a in self._actions]
-        else:
-            replay = self.env.call("replay_state")
-            state["episode"] = [int(k) for k, _ in replay]
-            state["actions"] = [torch.as_tensor(a) for _, a in replay]
-        return state
+        """Counters and, on the CPU sim, the actions since the episode started (CPU tensors)."""
+        return {**self.state_header(), "episode": self._episode.tolist(),
+                "actions": None if self._actions is None else [
+                    torch.stack(a).cpu() if a else torch.zeros(0, *self.action_shape) for a in self._actions]}
 
     def load_state_dict(self, state: dict) -> Obs:
-        """Rebuild every env's current episode from ``state_dict()``; returns the obs to act on next.
+        """Restore the counters and restart every env's current episode k_i from its seeded reset.
 
-        CPU sim: each env is reset with its episode's seed and the saved actions are replayed, so
-        the continuation is bit-exact. GPU batch (best effort): the counters are restored and every
-        env restarts its current episode k_i from its seeded reset (the actions of an unfinished
-        episode are not kept; GPU resets of a whole batch also draw torch randomness batch-wise).
+        CPU sim: the saved actions are then replayed, so the continuation is bit-exact. GPU batch
+        (best effort): the actions of an unfinished episode are not kept; GPU resets of a whole
+        batch also draw torch randomness batch-wise.
         """
-        if not isinstance(state, dict) or "episode" not in state:
-            raise ValueError(f"VecEnv.load_state_dict: expected the dict of VecEnv.state_dict(), got {type(state).__name__}")
-        for key in ("task", "num_envs", "seed", "purpose"):
-            if state.get(key) != getattr(self, key):
-                raise ValueError(f"VecEnv.load_state_dict: state has {key}={state.get(key)!r}, this env has "
-                                 f"{key}={getattr(self, key)!r}")
-        episode = np.asarray(state["episode"], dtype=np.int64)
+        self.check_state(state)
+        self._episode[:] = np.asarray(state["episode"], dtype=np.int64)
         actions = state.get("actions")
-        if self.kind != "maniskill":
-            if actions is None:
-                actions = [torch.zeros(0, *self.action_shape)] * self.num_envs
-            self.env.set_attr("pending_restore", [(int(k), np.asarray(a.cpu().numpy() if torch.is_tensor(a) else a))
-                                                  for k, a in zip(episode, actions)])
-            obs = _stack_obs(list(self.env.call("apply_restore")))
-            return self._set_spec(to_obs_dict(obs, self.device))
-        self._episode[:] = episode
         obs = self.reset()
         if self._actions is None or actions is None:  # GPU batch, or a state saved on the GPU
             return obs
@@ -337,25 +251,6 @@ class VecEnv:
                                    "the state was saved by a different env configuration")
             obs = res.obs
         return obs
-
-    # ------------------------------------------------------------------------------ step
-    def env_action(self, action: torch.Tensor) -> torch.Tensor:
-        """Policy action (N, *A) -> what the env is given: clipped to the Box bounds, or int64 indices."""
-        if self.discrete:
-            return action.long()
-        return torch.maximum(torch.minimum(action, self.action_high), self.action_low)
-
-    def step(self, action: torch.Tensor) -> StepResult:
-        """Step all envs with ``action`` (N, *A) on ``self.device`` (see ``env_action``)."""
-        action = self.env_action(action)
-        if self.kind == "maniskill":
-            return self._step_maniskill(action)
-        return self._step_gym(action)
-
-    def _info_field(self, info: dict, key: str, dtype) -> torch.Tensor | None:
-        if key not in info:
-            return None
-        return torch.as_tensor(info[key], device=self.device).to(dtype).reshape(self.num_envs)
 
     def _reset_done(self, done: torch.Tensor):
         """Seeded reset of the envs where ``done`` (one host sync, only on steps where an episode ended)."""
@@ -390,7 +285,8 @@ class VecEnv:
             obs, _ = self.env.reset(options=dict(env_idx=env_idx))
         return obs
 
-    def _step_maniskill(self, action: torch.Tensor) -> StepResult:
+    # ------------------------------------------------------------------------------ step
+    def step_env(self, action: torch.Tensor) -> StepResult:
         obs, reward, terminated, truncated, info = self.env.step(action.to(self.env.device))
         if self._actions is not None:
             for i in range(self.num_envs):  # CPU sim only (one env): the replay log of state_dict
@@ -410,48 +306,110 @@ class VecEnv:
             obs=obs_d, final_obs=step_obs,
             reward=torch.as_tensor(reward, device=self.device).float().reshape(self.num_envs),
             terminated=terminated, truncated=truncated,
-            success=self._info_field(info, "success", torch.bool),
-            coverage=self._info_field(info, "coverage", torch.float32),
+            info={k: _metric_tensor(info[k], self.num_envs, self.device) for k in self._info_keys if k in info},
         )
 
-    def _step_gym(self, action: torch.Tensor) -> StepResult:
-        # CPU path: gymnasium steps the N envs itself (processes or a loop); numpy at this boundary.
+    def episode_records(self) -> list[dict | None] | None:
+        if not self.has_episode_records:
+            return None
+        return list(self.env.unwrapped.last_episode_records())
+
+    def close(self) -> None:
+        self.env.close()
+
+
+class GymVecEnv(VecEnv):
+    """CPU sim, one ManiSkill env per gymnasium vector-env worker (kinds ``async`` / ``sync``).
+
+    ``vector="sync"``: ``SyncVectorEnv`` (in this process); else ``AsyncVectorEnv`` (one spawned
+    process per env). Each worker is a ``SeededEpisodes`` env (``cvm_bench.agents.env_worker``):
+    seeded resets, private generators and the action log that ``state_dict`` replays.
+    """
+
+    def __init__(self, task: str, num_envs: int = 1, obs_mode: str = "state", vector: str = "auto",
+                 env_kwargs: dict | None = None, device: str = "auto", seed: int = 0, purpose: str = "train",
+                 ignore_terminations: bool = False):
+        super().__init__(task, num_envs=num_envs, obs_mode=obs_mode, vector=vector, env_kwargs=env_kwargs,
+                         device=device, seed=seed, purpose=purpose, ignore_terminations=ignore_terminations)
+        self.kind = "sync" if vector == "sync" else "async"
+        self.sim_backend = "cpu"
+        _read_task(self)
+        fns = [functools.partial(make_cpu_env, task, obs_mode, self.env_kwargs, self.seed, purpose, i,
+                                 self.ignore_terminations, self.kind == "async") for i in range(self.num_envs)]
+        mode = gym.vector.AutoresetMode.SAME_STEP  # gymnasium calls reset(): SeededEpisodes seeds it
+        with _named_build_errors(self):
+            if self.kind == "async":
+                self.env = gym.vector.AsyncVectorEnv(fns, context="spawn", autoreset_mode=mode)
+            else:
+                self.env = gym.vector.SyncVectorEnv(fns, autoreset_mode=mode)
+        self._info_keys = tuple(dict.fromkeys(m.info_key for m in self.metrics))
+        self.init_device("cpu")
+        self.init_action_space(self.env.single_action_space)
+
+    def reset(self, seed: int | None = None) -> Obs:
+        self._warn_seed(seed)
+        obs, _ = self.env.reset()
+        return self.init_spec(to_obs_dict(obs, self.device))
+
+    def reset_episode_counters(self) -> None:
+        self.env.call("set_episode", 0)
+
+    @property
+    def episode_counters(self) -> np.ndarray:
+        return np.asarray(self.env.call("get_episode"), dtype=np.int64)
+
+    def state_dict(self) -> dict:
+        """Counters and, per env, the actions since its episode started (CPU tensors)."""
+        replay = self.env.call("replay_state")
+        return {**self.state_header(), "episode": [int(k) for k, _ in replay],
+                "actions": [torch.as_tensor(a) for _, a in replay]}
+
+    def load_state_dict(self, state: dict) -> Obs:
+        """Each worker resets to its episode's seed and replays the saved actions: bit-exact."""
+        self.check_state(state)
+        episode = np.asarray(state["episode"], dtype=np.int64)
+        actions = state.get("actions")
+        if actions is None:
+            actions = [torch.zeros(0, *self.action_shape)] * self.num_envs
+        self.env.set_attr("pending_restore", [(int(k), np.asarray(a.cpu().numpy() if torch.is_tensor(a) else a))
+                                              for k, a in zip(episode, actions)])
+        obs = _stack_obs(list(self.env.call("apply_restore")))
+        return self.init_spec(to_obs_dict(obs, self.device))
+
+    def step_env(self, action: torch.Tensor) -> StepResult:
+        # gymnasium steps the N envs itself (processes or a loop); numpy at this boundary
         obs, reward, terminated, truncated, info = self.env.step(action.cpu().numpy())
         done = np.logical_or(terminated, truncated)
         final_obs = obs
         if done.any():
             final_obs = _replace_rows(obs, info["final_obs"], done)
-        fields = {}
-        for key in ("success", "coverage"):
-            now = info.get(key)
-            fin = info.get("final_info", {}).get(key)
+        final_info = info.get("final_info", {})
+        metrics = {}
+        for key in self._info_keys:
+            # a finished env's value of this step is in final_info (info holds its reset's)
+            now, fin = info.get(key), final_info.get(key)
             if now is None and fin is None:
-                fields[key] = None
                 continue
-            now = np.zeros(self.num_envs) if now is None else np.asarray(now)
-            fields[key] = np.where(done, fin, now) if fin is not None else now
+            if fin is not None:
+                now = np.where(done, fin, np.zeros_like(fin) if now is None else now)
+            metrics[key] = _metric_tensor(np.asarray(now), self.num_envs, self.device)
         return StepResult(
             obs=to_obs_dict(obs, self.device), final_obs=to_obs_dict(final_obs, self.device),
             reward=torch.as_tensor(np.asarray(reward), device=self.device).float(),
             terminated=torch.as_tensor(np.asarray(terminated), device=self.device).bool(),
             truncated=torch.as_tensor(np.asarray(truncated), device=self.device).bool(),
-            success=None if fields["success"] is None else torch.as_tensor(fields["success"], device=self.device).bool(),
-            coverage=None if fields["coverage"] is None else torch.as_tensor(fields["coverage"], device=self.device).float(),
+            info=metrics,
         )
 
     def episode_records(self) -> list[dict | None] | None:
-        """Per env, the record of its last finished episode (room coverage), or None if the task has none."""
         if not self.has_episode_records:
             return None
-        if self.kind == "maniskill":
-            return list(self.env.unwrapped.last_episode_records())
         out: list[dict | None] = []
         for recs in self.env.call("last_episode_records"):
             out.extend(recs)
         return out
 
     def worker_pids(self) -> list[int]:
-        """Process ids of the async workers (empty for the other kinds)."""
         return [p.pid for p in getattr(self.env, "processes", [])] if self.kind == "async" else []
 
     def close(self) -> None:
@@ -473,6 +431,41 @@ def _replace_rows(obs, final_list: np.ndarray, done: np.ndarray):
     return out
 
 
+# ---------------------------------------------------------------------------------- factory
+def build_vec_env(
+    task: str,
+    num_envs: int = 1,
+    obs_mode: str = "state",
+    sim_backend: str = "auto",
+    vector: str = "auto",
+    env_kwargs: dict | None = None,
+    device: str = "auto",
+    seed: int = 0,
+    purpose: str = "train",
+    ignore_terminations: bool = False,
+) -> VecEnv:
+    """The ``VecEnv`` kind for ``sim_backend`` (resolved), ``num_envs`` and ``vector``, built.
+
+    ``torch`` -> ``vec_torch.TorchVecEnv`` (imported here, and nothing before it touches
+    ManiSkill); the CPU sim with N > 1 or an explicit ``vector`` -> ``GymVecEnv``; otherwise
+    (the GPU sim, or one CPU env) -> ``ManiSkillBatchVecEnv``. The other arguments are the
+    ``VecEnv`` ones, passed on by keyword.
+    """
+    backend = resolve_sim_backend(sim_backend)
+    check_vec_args(obs_mode, vector, purpose, num_envs, seed)
+    kwargs = dict(task=task, num_envs=num_envs, obs_mode=obs_mode, vector=vector, env_kwargs=env_kwargs,
+                  device=device, seed=seed, purpose=purpose, ignore_terminations=ignore_terminations)
+    if backend == "torch":
+        from cvm_bench.agents import vec_torch
+
+        return vec_torch.TorchVecEnv(**kwargs)
+    if backend == "cpu" and (num_envs > 1 or vector != "auto"):
+        return GymVecEnv(**kwargs)
+    if backend != "cpu" and vector != "auto":
+        warnings.warn(f"vector={vector!r} applies to the CPU sim only; {backend} runs one batch", stacklevel=2)
+    return ManiSkillBatchVecEnv(**kwargs, sim_backend=backend)
+
+
 def make_vec_env(cfg, purpose: str = "train", num_envs: int | None = None, device: str | None = None) -> VecEnv:
     """Build the ``VecEnv`` of a ``TrainConfig`` for ``purpose`` (``train`` or ``eval``).
 
@@ -484,7 +477,7 @@ def make_vec_env(cfg, purpose: str = "train", num_envs: int | None = None, devic
     env_kwargs = dict(cfg.env_kwargs)
     if purpose == "eval":
         env_kwargs.update(getattr(cfg, "eval_env_kwargs", None) or {})
-    return VecEnv(
+    return build_vec_env(
         cfg.task, num_envs=cfg.num_envs if num_envs is None else num_envs, obs_mode=cfg.obs_mode,
         sim_backend=cfg.sim_backend, vector=cfg.vector, env_kwargs=env_kwargs, device=device or cfg.device,
         seed=cfg.seed, purpose=purpose, ignore_terminations=bool(cfg.reward_free) and purpose == "train",

@@ -27,6 +27,7 @@ import torch
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import VecEnv, make_vec_env
 from cvm_bench.agents.ppo import derive_seed
+from cvm_bench.metrics import EpisodeStats
 
 AUTO_MAX_EPISODES = 10  # the automatic rule's ceiling on episodes per evaluation
 DEFAULT_HORIZON = 1000  # assumed episode length of a task without a time limit
@@ -99,9 +100,9 @@ class Evaluator:
         The latent z of latent-conditioned methods is the intrinsic module's current z
         (read, not resampled), row i mod N for eval env i, held for the evaluation.
         ``uniform_random``: act uniformly at random instead (the random-policy baseline).
-        Returns (eval/episodes, eval/return, eval/episode_len, eval/success_once,
-        eval/success_at_end, eval/coverage as host floats or None; the room-coverage
-        episode records in episode order).
+        Returns (eval/episodes, eval/return, eval/episode_len and ``eval/<name>`` for each of the
+        env's ``metrics`` (``eval/success_once``, ...; None when the env never reported it), as
+        host floats, averaged over the episodes; the room-coverage episode records in episode order).
         """
         with isolated_global_rngs():
             if self.env is None:
@@ -121,13 +122,10 @@ class Evaluator:
         ar = torch.arange(ne, device=dev)
         quota = ((episodes - ar + ne - 1) // ne).clamp(min=0)  # episodes env i plays
         rounds = int(quota.max())
-        results = {k: torch.zeros((rounds, ne), device=dev) for k in ("return", "length", "success_once",
-                                                                       "success_at_end", "coverage")}
+        stats = EpisodeStats(env.metrics, ne, dev)
+        # per (round, env) the finished episode's value of every column (return, episode_len, metrics)
+        results = {k: torch.zeros((rounds, ne), device=dev) for k in stats.names}
         finished = torch.zeros(ne, dtype=torch.long, device=dev)
-        ret = torch.zeros(ne, device=dev)
-        length = torch.zeros(ne, device=dev)
-        s_once = torch.zeros(ne, dtype=torch.bool, device=dev)
-        has = {"success": False, "coverage": False}
         records: dict[tuple[int, int], dict] = {}
         horizon = env.max_episode_steps or DEFAULT_HORIZON
         check_every = max(1, min(horizon, 64))  # one host sync per chunk of steps, not per step
@@ -150,42 +148,25 @@ class Evaluator:
                 else:
                     action, _, _ = agent.act(obs, z, deterministic=self.cfg.eval_deterministic, generator=gen)
                 res = env.step(action)
-                ret += res.reward
-                length += 1
                 done = res.terminated | res.truncated
                 newly = done & (finished < quota)
                 slot = finished.clamp(max=rounds - 1)
-                if res.success is not None:
-                    has["success"] = True
-                    s_once |= res.success
-                    _put(results["success_at_end"], slot, ar, newly, res.success.float())
-                if res.coverage is not None:
-                    has["coverage"] = True
-                    _put(results["coverage"], slot, ar, newly, res.coverage.float())
-                _put(results["return"], slot, ar, newly, ret)
-                _put(results["length"], slot, ar, newly, length)
-                _put(results["success_once"], slot, ar, newly, s_once.float())
+                for k, v in stats.step(res.reward, res.info, done).items():
+                    _put(results[k], slot, ar, newly, v)
                 if env.has_episode_records and bool(newly.any()):  # room coverage only (CPU, small N)
                     recs = env.episode_records()
                     for i in torch.nonzero(newly).flatten().tolist():
                         records[(int(finished[i]), i)] = recs[i]
                 finished += newly.long()
-                ret *= ~done
-                length *= ~done
-                s_once &= ~done
                 obs = res.obs
         finally:
             if bar is not None:
                 bar.close()
         take = (torch.arange(rounds, device=dev).unsqueeze(1) * ne + ar).flatten() < episodes  # episode order
-        flat = {k: v.flatten()[take] for k, v in results.items()}
+        host = {k: float(v.flatten()[take].mean()) for k, v in results.items()}
         out: dict[str, Any] = {"eval/episodes": episodes}
-        host = {k: float(v.mean()) for k, v in flat.items()}
-        out["eval/return"] = host["return"]
-        out["eval/episode_len"] = host["length"]
-        out["eval/success_once"] = host["success_once"] if has["success"] else None
-        out["eval/success_at_end"] = host["success_at_end"] if has["success"] else None
-        out["eval/coverage"] = host["coverage"] if has["coverage"] else None
+        for k in stats.names:  # a metric the env never reported has no value
+            out[f"eval/{k}"] = host[k] if k in ("return", "episode_len") or k in stats.reported else None
         return out, [records[k] for k in sorted(records)]
 
     def _uniform_action(self, gen: torch.Generator) -> torch.Tensor:

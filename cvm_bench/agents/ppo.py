@@ -13,7 +13,8 @@ One iteration, top to bottom in this file (see ``docs/architecture.md``)::
 Episodes run on across iterations and checkpoints: nothing but the time limit or the task
 ends one (in reward-free runs, only the time limit: the VecEnv ignores terminations). In
 reward-free runs every plug-in sees zero task reward (``batch.rewards`` zeroed), so no
-module learns the task; the task's success is still logged (``train/success_once``).
+module learns the task; the task's metrics are still logged (``train/success_once``, ...:
+``train/<name>`` for each of the env's ``metrics``, averaged over the episodes that ended).
 Evaluation lives in ``agents/evaluation.py`` (its own envs); the run directory, checkpoints
 and logging files in ``agents/rundir.py`` (``train(cfg, out_dir)``). ``PPOTrainer.state_dict``
 holds everything that decides the rest of the run, the training envs' state included.
@@ -38,6 +39,7 @@ from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.networks import ActorCritic
 from cvm_bench.agents.storage import compute_gae, flatten_time
 from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.metrics import EpisodeStats
 
 
 def check_method(method: str) -> str:
@@ -86,17 +88,12 @@ class PPOTrainer:
                                            latent_dim=self.latent_dim, num_values=self.num_values)
         # in reward-free runs the plug-ins see this instead of the task reward (no module learns the task)
         self.zero_rewards = torch.zeros_like(self.batch.rewards)
-        self.episode = self._fresh_episode_stats()
+        # return, length and the task's declared metrics of the episodes in progress, (N,) each
+        self.episode = EpisodeStats(self.env.metrics, cfg.num_envs, self.device)
         self.iteration = 0  # iterations completed
         self.env_steps = 0
         self.time_s = 0.0  # wall time of the run (over resumes)
         self.train_time_s = 0.0  # time spent collecting + updating (SPS denominator)
-
-    def _fresh_episode_stats(self) -> dict[str, torch.Tensor]:
-        """Running sums of the episodes in progress, (N,) each on the env device."""
-        N, dev = self.cfg.num_envs, self.device
-        return {"return": torch.zeros(N, device=dev), "length": torch.zeros(N, device=dev),
-                "success_once": torch.zeros(N, dtype=torch.bool, device=dev)}
 
     @property
     def num_iterations(self) -> int:
@@ -107,8 +104,8 @@ class PPOTrainer:
     def collect(self) -> tuple[RolloutBatch, dict[str, torch.Tensor]]:
         """T steps of N envs into ``self.batch`` (T, N, ...), plus sums over the episodes that ended.
 
-        Sums (0-d tensors on the env device): count, return, episode_len, success_once (tasks
-        with ``info["success"]``), coverage (room coverage). Episodes still running at step
+        Sums (0-d tensors on the env device): count, return, episode_len, and each of the task's
+        metrics (``env.metrics``) that the env reported. Episodes still running at step
         T-1 continue in the next rollout (GAE bootstraps them from V(next_obs[T-1])). The batch's
         tensors are overwritten by the next ``collect`` (plug-ins copy what they keep).
         """
@@ -132,20 +129,9 @@ class PPOTrainer:
                 b.latents[t] = z
             # episode statistics, batched (no host sync)
             done = res.terminated | res.truncated
-            donef = done.float()
-            ep["return"] += res.reward
-            ep["length"] += 1
-            sums["count"] += donef.sum()
-            sums["return"] += (ep["return"] * donef).sum()
-            sums["episode_len"] += (ep["length"] * donef).sum()
-            if res.success is not None:
-                ep["success_once"] |= res.success
-                sums["success_once"] = sums.get("success_once", 0) + (ep["success_once"].float() * donef).sum()
-            if res.coverage is not None:
-                sums["coverage"] = sums.get("coverage", 0) + (res.coverage * donef).sum()
-            ep["return"] *= ~done
-            ep["length"] *= ~done
-            ep["success_once"] &= ~done
+            sums["count"] += done.float().sum()
+            for k, v in ep.step(res.reward, res.info, done).items():  # 0 where no episode ended
+                sums[k] = sums.get(k, 0) + v.sum()
             self.intrinsic.observe_step(done)
             obs = res.obs
         self.obs = obs
@@ -307,8 +293,7 @@ class PPOTrainer:
                                "charts/SPS": self.cfg.batch_size / max(dt, 1e-9)}
         count = host["sum/count"]
         row["train/episodes"] = int(count)
-        keys = ("return", "episode_len", "success_once", "coverage")
-        for k in keys if self.env.has_episode_records or "sum/coverage" in host else keys[:3]:
+        for k in self.episode.names:  # None: no episode ended, or the env never reported the metric
             row[f"train/{k}"] = _finite(host[f"sum/{k}"] / count) if count and f"sum/{k}" in host else None
         for k, v in host.items():
             if not k.startswith("sum/"):
@@ -325,7 +310,7 @@ class PPOTrainer:
             "time_s": self.time_s, "train_time_s": self.train_time_s,
             "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "intrinsic": self.intrinsic.state_dict(), "bonus_normalizer": self.bonus_normalizer.state_dict(),
-            "env": self.env.state_dict(), "episode": {k: v.clone() for k, v in self.episode.items()},
+            "env": self.env.state_dict(), "episode": self.episode.state_dict(),
             "rng": {"torch": torch.get_rng_state(), "cuda": cuda_rng, "numpy": _np_rng_state(),
                     "python": random.getstate(), "generator": self.generator.get_state()},
         }
@@ -340,7 +325,7 @@ class PPOTrainer:
         self.intrinsic.load_state_dict(state["intrinsic"])
         self.bonus_normalizer.load_state_dict(state["bonus_normalizer"])
         self.obs = self.env.load_state_dict(state["env"])  # the episodes in progress, rebuilt exactly
-        self.episode = {k: v.to(self.device) for k, v in state["episode"].items()}
+        self.episode.load_state_dict(state["episode"])
         self.iteration = int(state["iteration"])
         self.env_steps = int(state["env_steps"])
         self.time_s = float(state["time_s"])

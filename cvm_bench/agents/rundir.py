@@ -26,6 +26,7 @@ import subprocess
 import sys
 import time
 import warnings
+from collections.abc import Sequence
 from dataclasses import asdict
 from pathlib import Path
 from typing import Any
@@ -34,10 +35,11 @@ import numpy as np
 import torch
 
 from cvm_bench.agents.config import TrainConfig
-from cvm_bench.agents.envs import max_episode_steps_of, resolve_sim_backend
+from cvm_bench.agents.envs import resolve_sim_backend
 from cvm_bench.agents.evaluation import Evaluator, describe_plan, eval_plan
 from cvm_bench.agents.ppo import PPOTrainer, check_method
 from cvm_bench.io import atomic_torch_save, atomic_write_text
+from cvm_bench.metrics import Metric
 
 CKPT_FORMAT = "cvm-bench-checkpoint"
 CKPT_VERSION = 2
@@ -131,9 +133,15 @@ def _read_rows(path: Path, max_iteration: int) -> list[str]:
     return keep
 
 
-def final_record(cfg: TrainConfig, trainer: PPOTrainer, last_row: dict[str, Any]) -> dict[str, Any]:
-    """The ``final.json`` content: the run's identity and timing, then every ``intrinsic/*`` and
-    ``eval/*`` key of the last metrics row (and ``train/success_once``) as logged."""
+def final_record(cfg: TrainConfig, trainer: PPOTrainer, last_row: dict[str, Any],
+                 metrics: Sequence[Metric] | None = None) -> dict[str, Any]:
+    """The ``final.json`` content: the run's identity and timing, the summary keys (``success_rate``
+    = ``eval/success_once``, ``success_at_end``, ``coverage``, ``return``), ``metrics``: the task's
+    metric declarations (``Metric.to_dict()``; what the leaderboard builds its tables from), then
+    every ``intrinsic/*`` and ``eval/*`` key of the last metrics row (and ``train/success_once``)
+    as logged. ``metrics``: default the training env's (``trainer.env.metrics``), when it has them."""
+    if metrics is None:
+        metrics = getattr(trainer.env, "metrics", None)
     final: dict[str, Any] = {
         "task": cfg.task, "method": cfg.method, "seed": cfg.seed, "total_steps": cfg.total_steps,
         "env_steps": trainer.env_steps,
@@ -145,6 +153,8 @@ def final_record(cfg: TrainConfig, trainer: PPOTrainer, last_row: dict[str, Any]
         "wall_time_s": trainer.time_s,
         "config_hash": cfg.config_hash(),
     }
+    if metrics is not None:
+        final["metrics"] = [m.to_dict() for m in metrics]
     for k, v in last_row.items():
         if k.startswith(("intrinsic/", "eval/")) or k == "train/success_once":
             final[k] = v
@@ -257,17 +267,19 @@ def _run_loop(trainer: PPOTrainer, evaluator: Evaluator, out: Path, progress: bo
             bar.close()
         if writer is not None:
             writer.close()
-    final = final_record(cfg, trainer, last_row)
+    # the offline trainer builds no env: its metrics are the evaluation env's
+    declared = getattr(trainer.env, "metrics", None) or getattr(evaluator.env, "metrics", None)
+    final = final_record(cfg, trainer, last_row, declared)
     atomic_write_text(out / "final.json", json.dumps(final, indent=2) + "\n")
     return final
 
 
 def _eval_horizon(cfg: TrainConfig, trainer) -> int | None:
-    """The evaluation envs' time limit (``eval_env_kwargs`` may change it), else the trainer env's."""
-    try:
-        return max_episode_steps_of(cfg.task, {**cfg.env_kwargs, **cfg.eval_env_kwargs}) or trainer.env.max_episode_steps
-    except KeyError:  # a task module not imported in this process (offline runs build no env)
-        return trainer.env.max_episode_steps
+    """The evaluation envs' time limit: ``max_episode_steps`` of ``eval_env_kwargs`` / ``env_kwargs``,
+    else the trainer env's (which read the task's registered one; no registry look-up here, so a
+    torch-sim run never imports ManiSkill for it)."""
+    limit = {**cfg.env_kwargs, **cfg.eval_env_kwargs}.get("max_episode_steps")
+    return int(limit) if limit is not None else trainer.env.max_episode_steps
 
 
 def _postfix(row: dict[str, Any]) -> dict[str, str]:

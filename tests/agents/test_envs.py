@@ -12,9 +12,17 @@ import time
 import pytest
 import torch
 
-from cvm_bench.agents.envs import VecEnv, check_task, to_obs_dict
+from cvm_bench.agents.envs import (
+    ManiSkillBatchVecEnv,
+    VecEnv,
+    build_vec_env,
+    check_task,
+    resolve_sim_backend,
+    to_obs_dict,
+)
 from cvm_bench.agents.networks import ActorCritic
 from cvm_bench.agents.types import EnvSpec
+from cvm_bench.metrics import SUCCESS_METRICS
 
 # PushCube-v1 state: qpos (9), qvel (9), tcp pose (7), goal position (3), cube pose (7). With zero
 # actions the cube does not move and the goal is fixed within an episode: both change only on reset.
@@ -34,7 +42,7 @@ def _run_to_truncation(env: VecEnv, steps: int):
 
 @pytest.mark.parametrize("vector, num_envs", [("auto", 1), ("sync", 2)])
 def test_final_observation_at_truncation(vector, num_envs):
-    env = VecEnv("PushCube-v1", num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 5})
+    env = build_vec_env("PushCube-v1", num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 5})
     assert env.kind == ("maniskill" if num_envs == 1 else "sync")
     steps = _run_to_truncation(env, 7)
     assert set(env.spec.obs_shapes) == {"state"} and env.spec.num_actions is None and env.spec.action_shape == (8,)
@@ -42,7 +50,7 @@ def test_final_observation_at_truncation(vector, num_envs):
     for t, (obs, res) in enumerate(steps):
         done = res.terminated | res.truncated
         assert done.tolist() == [t == 4] * num_envs, t  # the 5-step time limit, nothing else
-        assert res.reward.shape == (num_envs,) and res.success.shape == (num_envs,)
+        assert res.reward.shape == (num_envs,) and res.info["success"].shape == (num_envs,)
         # the transition's s_{t+1} shows the same goal and cube as s_t, also at the cut
         torch.testing.assert_close(res.final_obs["state"][:, SCENE], obs["state"][:, SCENE], atol=1e-3, rtol=0)
         if t == 4:
@@ -54,14 +62,14 @@ def test_final_observation_at_truncation(vector, num_envs):
 
 
 def test_room_coverage_discrete_actions_coverage_and_records():
-    env = VecEnv("CVM-RoomCoverage-Easy-v1", num_envs=1, env_kwargs={"max_episode_steps": 6})
+    env = build_vec_env("CVM-RoomCoverage-Easy-v1", num_envs=1, env_kwargs={"max_episode_steps": 6})
     obs = env.reset()
     assert env.discrete and env.spec.num_actions == 7 and env.spec.action_shape == ()
     assert obs["state"].dtype == torch.float32 and env.has_episode_records
     covs = []
     for _ in range(6):
         res = env.step(torch.tensor([1]))  # forward
-        covs.append(float(res.coverage[0]))
+        covs.append(float(res.info["coverage"][0]))
     env.close()
     assert res.truncated.all() and covs == sorted(covs) and covs[-1] > 0
     recs = env.episode_records()
@@ -79,7 +87,7 @@ def test_bad_mode_in_env_kwargs_is_a_named_error(bad):
     # ManiSkill raises NotImplementedError / AssertionError for these; the VecEnv boundary names them
     key, value = next(iter(bad.items()))
     with pytest.raises(ValueError, match=f"CVM-RoomCoverage-Easy-v1.*{key}.*{value}"):
-        VecEnv("CVM-RoomCoverage-Easy-v1", num_envs=1, env_kwargs={"layout_seed": 0, **bad})
+        build_vec_env("CVM-RoomCoverage-Easy-v1", num_envs=1, env_kwargs={"layout_seed": 0, **bad})
 
 
 def test_obs_dict_conversion_and_image_networks():
@@ -101,7 +109,7 @@ def test_obs_dict_conversion_and_image_networks():
 
 
 def test_multi_agent_dict_actions_are_flattened():
-    env = VecEnv("TwoRobotPickCube-v1", num_envs=1)
+    env = build_vec_env("TwoRobotPickCube-v1", num_envs=1)
     obs = env.reset()
     assert env.action_shape == (16,) and env.spec.action_dim == 16  # two Pandas x 8
     res = env.step(torch.zeros(1, 16))
@@ -110,7 +118,7 @@ def test_multi_agent_dict_actions_are_flattened():
 
 
 def test_rgb_observations_are_flattened_to_dict_and_feed_the_cnn():
-    env = VecEnv("PushCube-v1", num_envs=1, obs_mode="rgbd")
+    env = build_vec_env("PushCube-v1", num_envs=1, obs_mode="rgbd")
     obs = env.reset()
     res = env.step(torch.zeros(1, 8))
     env.close()
@@ -126,9 +134,9 @@ def test_rgb_observations_are_flattened_to_dict_and_feed_the_cnn():
 
 _WORKER_SCRIPT = """
 import json, sys, time, torch
-from cvm_bench.agents.envs import VecEnv
+from cvm_bench.agents.envs import build_vec_env
 if __name__ == "__main__":
-    env = VecEnv("PushCube-v1", num_envs=2, vector="async", env_kwargs={"max_episode_steps": 10**6})
+    env = build_vec_env("PushCube-v1", num_envs=2, vector="async", env_kwargs={"max_episode_steps": 10**6})
     env.reset()
     print(json.dumps(env.worker_pids()), flush=True)
     # keep the workers busy for minutes: a resume replaying a long episode (an idle worker would
@@ -168,3 +176,52 @@ def test_async_workers_die_with_a_sigkilled_trainer(tmp_path):
     for p in survivors:  # do not leave them replaying for minutes after a failure
         os.kill(p, signal.SIGKILL)
     assert not survivors, f"workers {survivors} outlived their trainer"
+
+
+def test_kinds_are_subclasses_picked_by_the_factory():
+    with pytest.raises(TypeError, match="abstract"):
+        VecEnv("PushCube-v1")  # the contract alone builds nothing
+    assert resolve_sim_backend("torch") == "torch" and resolve_sim_backend("gpu") == "physx_cuda"
+    with pytest.raises(ValueError, match="unknown sim_backend 'tpu'; valid values: auto, cpu, .*torch"):
+        resolve_sim_backend("tpu")
+    env = build_vec_env("PushCube-v1", num_envs=1, env_kwargs={"max_episode_steps": 5}, sim_backend="cpu")
+    try:
+        assert isinstance(env, ManiSkillBatchVecEnv) and env.kind == "maniskill"
+        assert env.metrics == SUCCESS_METRICS  # a ManiSkill built-in declares none: success
+        env.reset()
+        res = env.step(torch.zeros(1, 8))
+        assert set(res.info) == {"success"} and res.info["success"].dtype == torch.bool
+        assert env.state_dict()["kind"] == "maniskill"
+    finally:
+        env.close()
+
+
+_TORCH_DISPATCH = """
+import sys, types
+import cvm_bench.agents
+
+class TorchVecEnv:  # stands in for cvm_bench.agents.vec_torch (another module's job)
+    def __init__(self, **kwargs):
+        self.kwargs = kwargs
+
+fake = types.ModuleType("cvm_bench.agents.vec_torch")
+fake.TorchVecEnv = TorchVecEnv
+sys.modules["cvm_bench.agents.vec_torch"] = fake
+if hasattr(cvm_bench.agents, "vec_torch"):
+    delattr(cvm_bench.agents, "vec_torch")
+from cvm_bench.agents.config import TrainConfig  # sim_backend="torch" is valid
+from cvm_bench.agents.envs import make_vec_env
+
+cfg = TrainConfig(task="CVM-RoomCoverage-Easy-v1", num_envs=3, sim_backend="torch", env_kwargs={"layout_seed": 1},
+                  eval_env_kwargs={"max_episode_steps": 9}, seed=4)
+env = make_vec_env(cfg, purpose="eval")
+print(sorted(env.kwargs.items()), [m for m in ("mani_skill", "sapien") if m in sys.modules])
+"""
+
+
+def test_the_torch_backend_dispatches_to_vec_torch_without_maniskill():
+    out = subprocess.run([sys.executable, "-c", _TORCH_DISPATCH], capture_output=True, text=True, check=True).stdout
+    assert out.strip() == (
+        "[('device', 'auto'), ('env_kwargs', {'layout_seed': 1, 'max_episode_steps': 9}), ('ignore_terminations', False), "
+        "('num_envs', 3), ('obs_mode', 'state'), ('purpose', 'eval'), ('seed', 4), "
+        "('task', 'CVM-RoomCoverage-Easy-v1'), ('vector', 'auto')] []")

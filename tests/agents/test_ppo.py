@@ -13,6 +13,7 @@ from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.ppo import PPOTrainer, check_method
 from cvm_bench.agents.rundir import final_record, load_checkpoint, save_checkpoint
 from cvm_bench.agents.types import EnvSpec
+from cvm_bench.metrics import SUCCESS_METRICS
 
 
 class BanditVecEnv:
@@ -30,6 +31,7 @@ class BanditVecEnv:
         self.target = torch.tensor([0.5, -0.5])
         self.max_episode_steps = 1
         self.has_episode_records = False
+        self.metrics = SUCCESS_METRICS  # info["success"]: the good action
         self.action_low, self.action_high = -torch.ones(2), torch.ones(2)
         self.spec = EnvSpec(obs_shapes={"state": (3,)}, action_shape=() if discrete else (2,),
                             num_actions=num_actions if discrete else None, num_envs=num_envs)
@@ -64,7 +66,7 @@ class BanditVecEnv:
         obs = self._obs()
         ones = torch.ones(self.num_envs, dtype=torch.bool)
         return StepResult(obs=obs, final_obs=obs, reward=reward, terminated=ones, truncated=~ones,
-                          success=success, coverage=None)
+                          info={"success": success})
 
     def episode_records(self):
         return None
@@ -170,6 +172,7 @@ def test_intrinsic_seam_shapes_order_and_reward_free_learning():
     final = final_record(cfg, trainer, {**rows[-1], "eval/success_once": 0.5, "eval/whatever": 2.0})
     assert final["intrinsic/drift"] == 0.25 and final["intrinsic/logdet"] == 3.0 and final["eval/whatever"] == 2.0
     assert final["success_rate"] == 0.5 and "logdet_growth" not in final and "losses/policy_loss" not in final
+    assert final["metrics"] == [m.to_dict() for m in SUCCESS_METRICS]  # the env's declarations, as data
 
 
 @register("test-float-update", description="returns floats from update(), which C1 forbids")

@@ -10,7 +10,7 @@ import pytest
 import torch
 
 from cvm_bench.agents.env_worker import PrivateRng, episode_seed
-from cvm_bench.agents.envs import VecEnv
+from cvm_bench.agents.envs import VecEnv, build_vec_env
 
 HORIZON = 20  # short episodes: the runs below span many auto-resets
 STEPS = 200
@@ -77,7 +77,7 @@ def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
     cut = 2 * HORIZON + 7  # mid-episode, after two auto-resets
     runs, states = {}, {}
     for name, vector in (("sync_a", "sync"), ("sync_b", "sync"), ("async", "async")):
-        env = VecEnv("PushCube-v1", vector=vector, **kw)
+        env = build_vec_env("PushCube-v1", vector=vector, **kw)
         acts = _actions(env, STEPS, 0)
         obs = env.reset()
         runs[name] = _play(env, acts[:cut], obs=obs)
@@ -98,7 +98,7 @@ def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
     # the runs really were random and spanned resets: the reset observations differ per env and episode
     first = torch.stack([runs["sync_a"][t][:, :35] for t in range(HORIZON, STEPS + 1, HORIZON)])
     assert first[:, :, 25:35].flatten(0, 1).unique(dim=0).shape[0] == first.shape[0] * num_envs
-    env = VecEnv("PushCube-v1", vector="sync", **{**kw, "seed": 12})
+    env = build_vec_env("PushCube-v1", vector="sync", **{**kw, "seed": 12})
     other = _play(env, _actions(env, 5, 0), obs=env.reset())
     env.close()
     assert not torch.equal(other[0], runs["sync_a"][0])
@@ -114,7 +114,7 @@ def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task)
         env_kwargs.update(layout_seed=0, reward_mode="dense", image_size=32)
         obs_mode = "depth"
     kw = dict(num_envs=num_envs, vector=vector, obs_mode=obs_mode, env_kwargs=env_kwargs, seed=5)
-    env = VecEnv(task, **kw)
+    env = build_vec_env(task, **kw)
     acts = _actions(env, 2 * HORIZON + 40, 1)
     cut = HORIZON + 7  # mid-episode, after an auto-reset
     env.reset()
@@ -123,7 +123,7 @@ def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task)
     assert state["episode"] == [1] * num_envs and all(len(a) == 7 for a in state["actions"])
     rest = _play(env, acts[cut:])
     env.close()
-    fresh = VecEnv(task, **kw)
+    fresh = build_vec_env(task, **kw)
     obs = fresh.load_state_dict(state)
     assert fresh.spec is not None and set(obs) == set(fresh.spec.obs_shapes)
     assert all(v.shape == (num_envs, *fresh.spec.obs_shapes[k]) for k, v in obs.items())
@@ -131,11 +131,11 @@ def test_state_dict_then_fresh_env_continues_identically(vector, num_envs, task)
     fresh.close()
     assert _same(rest, again)
     with pytest.raises(ValueError, match="state has seed=5, this env has seed=6"):
-        VecEnv(task, **{**kw, "seed": 6}).load_state_dict(state)
+        build_vec_env(task, **{**kw, "seed": 6}).load_state_dict(state)
 
 
 def test_reset_episode_counters_replays_the_same_episodes():
-    env = VecEnv("PushCube-v1", num_envs=2, vector="sync", env_kwargs={"max_episode_steps": 5}, seed=2, purpose="eval")
+    env = build_vec_env("PushCube-v1", num_envs=2, vector="sync", env_kwargs={"max_episode_steps": 5}, seed=2, purpose="eval")
     acts = _actions(env, 12, 3)
     first = _play(env, acts, obs=env.reset())
     assert env.episode_counters.tolist() == [2, 2]
@@ -151,14 +151,14 @@ def test_ignore_terminations_keeps_rewards_and_success_but_not_the_ending(vector
     easy = {"max_episode_steps": 6, "layout_seed": 0, "success_radius": 1000.0, "success_hold_steps": 1}
     results = {}
     for ignore in (False, True):
-        env = VecEnv("CVM-RoomCoverage-Easy-v1", num_envs=num_envs, vector=vector, env_kwargs=easy, seed=1,
+        env = build_vec_env("CVM-RoomCoverage-Easy-v1", num_envs=num_envs, vector=vector, env_kwargs=easy, seed=1,
                      ignore_terminations=ignore)
         env.reset()
         results[ignore] = [env.step(torch.ones(num_envs, dtype=torch.long)) for _ in range(12)]
         env.close()
     kept, cut = results[True], results[False]
     for r in kept + cut:
-        assert r.success.all() and (r.reward == 1.0).all()  # sparse: 1.0 at success, in both modes
+        assert r.info["success"].all() and (r.reward == 1.0).all()  # sparse: 1.0 at success, in both modes
     assert all(r.terminated.all() for r in cut)  # success ends every episode ...
     assert not any(r.terminated.any() for r in kept)  # ... unless terminations are ignored:
     assert [bool(r.truncated.all()) for r in kept] == [t % 6 == 5 for t in range(12)]  # time limit only
@@ -168,7 +168,7 @@ def test_ignore_terminations_keeps_rewards_and_success_but_not_the_ending(vector
 def test_batch_partial_reset_path_is_seeded_per_env_on_the_cpu_sim():
     # the GPU batch's per-env partial reset, run on a one-env CPU batch: the same (env, episode)
     # always starts the same way, another episode starts differently
-    env = VecEnv("PushCube-v1", num_envs=1, env_kwargs={"max_episode_steps": 5}, seed=8)
+    env = build_vec_env("PushCube-v1", num_envs=1, env_kwargs={"max_episode_steps": 5}, seed=8)
     env.reset()
     idx, starts = np.array([0]), []
     for k in (3, 4, 3):
@@ -185,7 +185,7 @@ def test_batch_partial_reset_path_is_seeded_per_env_on_the_cpu_sim():
 ])
 def test_envs_never_draw_from_the_callers_generators(task, vector, num_envs):
     # evaluation envs live in the trainer's process: their resets and steps must not move its streams
-    env = VecEnv(task, num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 4}, seed=1)
+    env = build_vec_env(task, num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 4}, seed=1)
     random.seed(1)
     np.random.seed(1)
     torch.manual_seed(1)
@@ -205,7 +205,7 @@ def test_gpu_batch_resets_draw_a_new_seeded_state_per_env_and_episode():
     kw = dict(num_envs=16, sim_backend="physx_cuda", env_kwargs={"max_episode_steps": 5}, seed=4)
     firsts = []
     for _ in range(2):
-        env = VecEnv("PushCube-v1", **kw)
+        env = build_vec_env("PushCube-v1", **kw)
         assert env.kind == "maniskill"
         obs = [env.reset()["state"]]
         for _ in range(15):

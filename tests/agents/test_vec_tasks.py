@@ -11,7 +11,7 @@ from __future__ import annotations
 import pytest
 import torch
 
-from cvm_bench.agents.envs import VecEnv
+from cvm_bench.agents.envs import GymVecEnv, build_vec_env
 from cvm_bench.tasks import task_ids
 
 TASKS = sorted(t for t in task_ids() if t.startswith("CVM-"))
@@ -24,9 +24,9 @@ STEPS = 4
 
 
 def _step_a_few(task: str, vector: str, num_envs: int) -> None:
-    env = VecEnv(task, num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 3}, seed=0)
+    env = build_vec_env(task, num_envs=num_envs, vector=vector, env_kwargs={"max_episode_steps": 3}, seed=0)
     try:
-        assert env.kind == vector
+        assert env.kind == vector and isinstance(env, GymVecEnv)
         obs = env.reset()
         spec = env.spec
         assert env.discrete or len(spec.action_shape) == 1  # Dict (bimanual) actions arrive flat
@@ -41,7 +41,9 @@ def _step_a_few(task: str, vector: str, num_envs: int) -> None:
             for key, shape in spec.obs_shapes.items():
                 assert res.obs[key].shape == res.final_obs[key].shape == (num_envs, *shape) == obs[key].shape
             assert res.reward.shape == (num_envs,) and torch.isfinite(res.reward).all()
-            assert res.success is None or res.success.shape == (num_envs,)
+            # the declared metrics' info keys, one (N,) value each
+            assert set(res.info) == {m.info_key for m in env.metrics}
+            assert all(v.shape == (num_envs,) for v in res.info.values())
         assert env.episode_counters.tolist() == [1] * num_envs
     finally:
         env.close()
