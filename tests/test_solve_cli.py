@@ -1,4 +1,5 @@
-"""``cvm-bench solve``: the real entry point in a subprocess, one short episode, video + trajectories."""
+"""``cvm-bench solve``: the real entry point in a subprocess, one short episode, video + trajectories; bad input
+in this process."""
 
 from __future__ import annotations
 
@@ -42,12 +43,11 @@ def test_solve_json_video_trajectories(tmp_path):
         assert f["traj_0"]["success"][-1]
 
 
-def test_solve_bad_input(tmp_path):
-    out = _run("CVM-NoSuchTask-v1", "--episodes", "1", tmp_path=tmp_path)
-    assert (
-        out.returncode == 2
-        and "unknown task 'CVM-NoSuchTask-v1'" in out.stderr
-        and "CVM-Grasp-v1" in out.stderr
-    )
-    out = _run("CVM-Grasp-v1", "--episodes", "0", tmp_path=tmp_path)
-    assert out.returncode == 2 and "--episodes must be an int >= 1, got 0" in out.stderr
+def test_solve_bad_input(capsys):
+    from cvm_bench.commands import main
+
+    assert main(["solve", "CVM-NoSuchTask-v1", "--episodes", "1"]) == 2
+    err = capsys.readouterr().err
+    assert "unknown task 'CVM-NoSuchTask-v1'" in err and "CVM-Grasp-v1" in err and len(err.strip().splitlines()) == 1
+    assert main(["solve", "CVM-Grasp-v1", "--episodes", "0"]) == 2
+    assert "--episodes must be an int >= 1, got 0" in capsys.readouterr().err
