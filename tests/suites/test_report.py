@@ -1,10 +1,16 @@
-"""The HTML report in a real headless browser (Debian's chromium), and the plots' arithmetic."""
+"""The HTML report in a real headless browser (Debian's chromium: the suite's one browser launch), and the
+plots' arithmetic. The report of real runs, with coverage maps, is checked file by file in test_runner.py."""
 
 from __future__ import annotations
 
+import importlib.util
+import re
+import shutil
+from pathlib import Path
+
 import numpy as np
 import pytest
-from browser import browser_dom, check_report_in_browser
+from browser import check_report_files, check_report_in_browser
 
 from cvm_bench.commands import main
 from cvm_bench.suites.plots import aggregate_curves
@@ -25,17 +31,36 @@ def test_aggregate_curves_by_hand():
     assert grid.tolist() == [4.0, 6.0, 8.0] and mean == pytest.approx([1.2, 1.3, 1.4])
 
 
-def test_report_loads_in_chromium_with_every_image(tmp_path, make_run, capsys):
+@pytest.fixture(scope="module")
+def report_index(tmp_path_factory):
+    """The report of 3 methods x 2 seeds of fixture runs (written once for this module's tests)."""
+    spec = importlib.util.spec_from_file_location("suites_fixtures", Path(__file__).with_name("conftest.py"))
+    fixtures = importlib.util.module_from_spec(spec)
+    spec.loader.exec_module(fixtures)  # the suites' fixture run folders (make_run is function-scoped)
+    write_run = fixtures.write_run
+    root = tmp_path_factory.mktemp("runs")
     for seed, s in enumerate([0.5, 0.7]):
-        make_run(tmp_path, EASY, "cvm", seed, s, coverage=0.5)
-        make_run(tmp_path, EASY, "ppo", seed, s / 2, coverage=0.3)
-        make_run(tmp_path, EASY, "rnd", seed, s / 3, coverage=0.2)
-    assert main(["report", str(tmp_path)]) == 0
-    assert "4 plots" in capsys.readouterr().out  # success, coverage, log det, drift
-    index = tmp_path / "report" / "index.html"
-    dom = check_report_in_browser(index, tmp_path, {"cvm", "ppo", "rnd"})
+        write_run(root, EASY, "cvm", seed, s, coverage=0.5)
+        write_run(root, EASY, "ppo", seed, s / 2, coverage=0.3)
+        write_run(root, EASY, "rnd", seed, s / 3, coverage=0.2)
+    assert main(["report", str(root)]) == 0
+    return root / "report" / "index.html"
+
+
+def test_report_loads_in_chromium_with_every_image(report_index, tmp_path, capsys):
+    assert len(list((report_index.parent / "plots").glob("*.png"))) == 4  # success, coverage, log det, drift
+    check_report_files(report_index, {"cvm", "ppo", "rnd"})
+    # one launch: every image of the report loads, and a planted missing image is caught (the check can fail)
+    dom = check_report_in_browser(report_index, tmp_path, {"cvm", "ppo", "rnd"})
     assert "Exploration coverage" in dom and "Learning curves" in dom
-    # the check can fail: a missing image is caught
-    next((tmp_path / "report" / "plots").glob("*drift.png")).unlink()
-    dom = browser_dom(index, tmp_path)
-    assert 'data-images-loaded="3/4"' in dom
+    assert len(re.findall(r"<figure class=.plot.>", dom)) == 4
+
+
+def test_report_file_check_can_fail(report_index, tmp_path):
+    report = tmp_path / "report"
+    shutil.copytree(report_index.parent, report)
+    with pytest.raises(AssertionError):
+        check_report_files(report / "index.html", {"cvm", "ppo"})  # a table row more than expected
+    next((report / "plots").glob("*drift.png")).unlink()
+    with pytest.raises(FileNotFoundError):
+        check_report_files(report / "index.html", {"cvm", "ppo", "rnd"})  # a missing image
