@@ -5,31 +5,35 @@
     m.fraction, m.revealed (F, H, W) bool, m.classes (F, H, W) CellClass
     m = CoverageMap.from_record(record)                          # an episode's final map
 
-A thin single-env view of the numpy reference :class:`~cvm_bench.coverage.fog.BatchedCoverage`.
+A thin single-env view of a host coverage backend (:func:`~cvm_bench.coverage.backend.make_coverage`
+without a device: the numpy reference, with its C kernels when they build).
 """
 
 from __future__ import annotations
 
 import numpy as np
 
+from cvm_bench.coverage.backend import make_coverage
 from cvm_bench.coverage.floorplan import FloorPlan
-from cvm_bench.coverage.fog import BatchedCoverage
+from cvm_bench.coverage.fog import ReferenceCoverage
 
 __all__ = ["CoverageMap", "record_trajectory"]
 
 
 class CoverageMap:
-    """The coverage map of one plan (paper eq. 28). See :class:`BatchedCoverage` for N envs.
+    """The coverage map of one plan (paper eq. 28). See :func:`~cvm_bench.coverage.backend.make_coverage`
+    for N envs.
 
     plan: :class:`FloorPlan`; cell_size: metres per cell; fov_deg / max_range: defaults
-    of :meth:`reveal`; sensor_height: metres above the floor of the rays.
+    of :meth:`reveal_path`; sensor_height: metres above the floor of the rays;
+    native: use the C kernels when they build (the same results). ``batch``: the one-env host backend.
     """
 
     def __init__(self, plan: FloorPlan, cell_size: float = 0.05, fov_deg: float = 90.0, max_range: float = 5.0,
-                 sensor_height: float = 0.5):
+                 sensor_height: float = 0.5, native: bool = True):
         self.plan = plan
-        self.batch = BatchedCoverage([plan], cell_size=cell_size, fov_deg=fov_deg, max_range=max_range,
-                                     sensor_height=sensor_height)
+        self.batch: ReferenceCoverage = make_coverage([plan], cell_size=cell_size, fov_deg=fov_deg, max_range=max_range,
+                                                      sensor_height=sensor_height, native=native)
         self.cell_size = self.batch.cell_size
         self.origin = tuple(self.batch.origins[0])
         self.shape = tuple(int(v) for v in self.batch.shapes[0])
@@ -89,8 +93,8 @@ class CoverageMap:
                 np.floor((np.asarray(x) - self.origin[0]) / cs).astype(np.int64))
 
     @classmethod
-    def of_env(cls, batch: BatchedCoverage, i: int) -> CoverageMap:
-        """The map of env i of a (numpy) :class:`BatchedCoverage` (a copy of its current fog)."""
+    def of_env(cls, batch: ReferenceCoverage, i: int) -> CoverageMap:
+        """The map of env i of a host backend (a :class:`ReferenceCoverage` or its C form; a copy of its fog)."""
         m = cls(batch.plans[i], cell_size=batch.cell_size, fov_deg=batch.fov_deg, max_range=batch.max_range,
                 sensor_height=batch.raycaster.sensor_height)
         m.batch.load_fog_state(0, batch.fog_state(i))

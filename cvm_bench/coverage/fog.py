@@ -16,18 +16,28 @@ Both areas count the same cells (class FLOOR of the plan, rasterised at
 ``cell_size``), so a fully seen plan has coverage exactly 1. Coverage never
 decreases: revealing only sets cells.
 
-:class:`BatchedCoverage` keeps N maps (one plan per env) as padded numpy arrays
-and updates all of them per call with vectorised numpy (no loop over envs), the
-per-cell marking in one C pass when :mod:`~cvm_bench.coverage.native` can be built;
-:class:`~cvm_bench.coverage.coverage_map.CoverageMap` is the single-plan form, and
-``BatchedCoverage(..., device=...)`` the torch path (:mod:`fog_torch`).
+:class:`ReferenceCoverage` keeps N maps (one plan per env) as padded numpy arrays
+and updates all of them per call with vectorised numpy (no loop over envs): the
+reference, the oracle the other paths are tested against. :class:`NativeCoverage` is
+the same class with its per-cell loops in the C kernels of
+:mod:`~cvm_bench.coverage.native` (the same results, bit for bit; several times
+faster). Which one, or the torch path (:mod:`fog_torch`), a caller gets is
+:func:`cvm_bench.coverage.backend.make_coverage`'s choice;
+:class:`~cvm_bench.coverage.coverage_map.CoverageMap` is the single-plan form.
+``BatchedCoverage`` is the old name (deprecated; see its docstring).
+
+NativeCoverage lives here rather than in a module of its own because the old name must stay
+importable from this module and build it: a module subclassing ReferenceCoverage would make an
+import cycle with this one.
 """
 
 from __future__ import annotations
 
 import math
+import warnings
 from collections.abc import Sequence
 from dataclasses import dataclass
+from typing import TYPE_CHECKING
 
 import numpy as np
 
@@ -38,21 +48,26 @@ from cvm_bench.coverage.grid import PolarTable, grid_frame, polar_table, rasteri
 from cvm_bench.coverage.native import load as load_native
 from cvm_bench.coverage.raycast import PlanRaycaster, scan_offsets
 
-__all__ = ["BatchedCoverage", "check_sensor", "grid_frame"]
+if TYPE_CHECKING:
+    from cvm_bench.coverage.native import Bound, Kernels
+
+__all__ = ["BatchedCoverage", "NativeCoverage", "ReferenceCoverage", "check_sensor", "grid_frame"]
 
 
 @dataclass
 class _Rays:
     """One wall cast of P poses: what locates their visible cells in a :class:`PolarTable`.
 
-    group, hit: (P, B) table group (sub-position, bin) and float32 wall distance of every bearing bin
-    (hit may be a view with a longer row); scan_hit: (P, K) float32 wall distances of the scan rays, or
-    None; base: (P,) flat index of each sensor's cell; ci, cj, h, w: (P,) that cell and the grid size."""
+    group, hit: (P, B) table group (sub-position, bin) and float32 wall distance of every bearing bin;
+    hit is the first B columns of hit_rows, the whole (P, B [+ K]) C-contiguous float32 cast; scan_hit:
+    (P, K) float32 wall distances of the scan rays, or None; base: (P,) flat index of each sensor's
+    cell; ci, cj, h, w: (P,) that cell and the grid size."""
 
     tab: PolarTable
     rng: float
     group: np.ndarray
     hit: np.ndarray
+    hit_rows: np.ndarray
     scan_hit: np.ndarray | None
     base: np.ndarray
     ci: np.ndarray
@@ -61,46 +76,33 @@ class _Rays:
     w: np.ndarray
 
 
-class BatchedCoverage:
-    """N coverage maps, one per env, each on its own plan; all updated by one vectorised call.
+class ReferenceCoverage:
+    """N coverage maps, one per env, each on its own plan; all updated by one vectorised numpy call.
 
     plans: N :class:`FloorPlan` (any mix of sizes and floor counts; grids are padded).
     cell_size: metres per map cell. fov_deg, max_range: sensor defaults (Habitat's fog of
     war: 90 deg, 5 m). sensor_height: metres above the floor of the horizontal rays.
 
     State (numpy, host memory): ``classes`` and ``floor_mask`` (N, F, H, W) (uint8
-    :class:`CellClass` / bool) and the fog itself; ``revealed`` / ``unseen`` give it as
+    :class:`CellClass` / bool) and ``fog`` (N, F, H, W) uint8 (read-only view: 2 unseen floor,
+    1 unseen stairwell, 0 seen or nothing to see); ``revealed`` / ``unseen`` give it as
     (N, F, H, W) bool (new arrays; :meth:`revealed_env` / :meth:`unseen_floor_env` for one env).
     Env i uses rows/cols below ``shapes[i]`` and floors below ``num_floors[i]``; its grid origin
     is ``origins[i]`` (see :func:`grid_frame`). Metrics (``fraction``, ``revealed_area_m2``, ...)
-    are (N,) / (N, F) float64 numpy arrays. This numpy/open3d implementation is the reference.
+    are (N,) / (N, F) float64 numpy arrays. Inputs may be numpy or torch (any device); outputs
+    follow x: numpy, or torch on x's device. ``device`` is None: the state is on the host.
 
-    device: None (this reference), or a torch device: then the constructor returns a
-    :class:`~cvm_bench.coverage.fog_torch.TorchCoverage`, the same API in torch on that device
-    (inputs and outputs are tensors there; no host sync per step on CUDA). compile: with a
-    device, ``torch.compile`` its wall cast (fast on the CPU after a one-off compile).
+    This is the reference: plain numpy (and open3d's raycast), the oracle of the tests.
+    :class:`NativeCoverage` is it with C loops; :func:`~cvm_bench.coverage.backend.make_coverage`
+    picks.
     """
 
-    def __new__(cls, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False,
-                native: bool = True):
-        check_size("cell_size", cell_size)
-        check_sensor(fov_deg, max_range)
-        if device is None:
-            return super().__new__(cls)
-        # the torch path: a different class, so Python does not call __init__ below on it
-        from cvm_bench.coverage.fog_torch import TorchCoverage
-
-        plans = list(plans)
-        PlanRaycaster.check_plans(plans, sensor_height)
-        return TorchCoverage(plans, cell_size=float(cell_size), fov_deg=float(fov_deg), max_range=float(max_range),
-                             sensor_height=sensor_height, device=device, compile=compile, native=native)
+    device = None  # the Coverage protocol's marker of host (numpy) state
 
     def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
-                 max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False,
-                 native: bool = True):
+                 max_range: float = 5.0, sensor_height: float = 0.5):
         cell_size = check_size("cell_size", cell_size)
-        self._native = load_native() if native else None
+        check_sensor(fov_deg, max_range)
         self.cell_size = float(cell_size)
         self.fov_deg, self.max_range = float(fov_deg), float(max_range)
         self.raycaster = PlanRaycaster(plans, sensor_height=sensor_height)
@@ -121,13 +123,21 @@ class BatchedCoverage:
         self.revealed_cells = np.zeros_like(self.total_cells)
         _, fmax, hmax, wmax = self._fresh.shape
         self._strides = (fmax * hmax * wmax, hmax * wmax, wmax)
-        self._cache: dict = {}  # what _cached builds: table offsets, arrays' addresses, work buffers
+        self._cache: dict = {}  # what _cached builds: table offsets (and NativeCoverage's bound calls)
         self._ox, self._oy = self.origins[:, 0].copy(), self.origins[:, 1].copy()  # (N,) grid origins
         self._h, self._w = self.shapes[:, 0].copy(), self.shapes[:, 1].copy()  # (N,) grid sizes
         self._env_base = np.arange(n, dtype=np.int64) * self._strides[0]  # (N,) flat index of each env's map
 
     def _fresh_state(self, env_idx=slice(None)) -> np.ndarray:
         return np.where(self.floor_mask[env_idx], np.uint8(2), self.seeable[env_idx].astype(np.uint8))
+
+    @property
+    def fog(self) -> np.ndarray:
+        """(N, F, H, W) uint8 the fog itself, a read-only view (live: later reveals show in it): 2 unseen
+        floor, 1 unseen stairwell, 0 seen or nothing to see (the torch path's ``fog``, on the host)."""
+        view = self._fresh.view()
+        view.flags.writeable = False
+        return view
 
     @property
     def unseen(self) -> np.ndarray:
@@ -186,7 +196,8 @@ class BatchedCoverage:
         for i in np.flatnonzero(keep):  # copy the maps of the untouched envs (plan change only)
             h, w = old_shapes[i]
             self._fresh[i, : old_nf[i], :h, :w] = old_fresh[i, : old_nf[i], :h, :w]
-        self.revealed_cells = (self.floor_mask & (self._fresh == 0)).sum(axis=(2, 3)).astype(np.int64)
+        # in place: the array _set_all made (C-contiguous int64) is the one NativeCoverage's calls write
+        self.revealed_cells[:] = (self.floor_mask & (self._fresh == 0)).sum(axis=(2, 3))
 
     @property
     def num_envs(self) -> int:
@@ -203,6 +214,20 @@ class BatchedCoverage:
         self.revealed_cells[idx] = 0
 
     # ------------------------------------------------------------------ reveal
+    def _floors(self, floor, p: int | None = None) -> np.ndarray:
+        """floor as (P,) int64 (None: all 0; P defaults to N)."""
+        if floor is None:
+            return np.zeros(self.num_envs if p is None else p, dtype=np.int64)
+        return to_numpy(floor, np.int64).reshape(-1)
+
+    def _scan_setup(self, num_rays: int, scan_fov_deg: float, scan_max_range: float | None):
+        """(offsets (K,) float64 radians from the heading, clip range) of a scan; ValueError if bad."""
+        rng = self.max_range if scan_max_range is None else float(scan_max_range)
+        if num_rays < 1 or not 0 < scan_fov_deg <= 360 or rng <= 0:
+            raise ValueError(f"scan needs num_rays >= 1, 0 < scan_fov_deg <= 360, scan_max_range > 0; got "
+                             f"{num_rays}, {scan_fov_deg}, {rng}")
+        return scan_offsets(num_rays, scan_fov_deg), rng
+
     def reveal(self, x, y, yaw, floor=None, fov_deg: float | None = None, max_range: float | None = None):
         """Reveal what each env's sensor sees now.
 
@@ -211,8 +236,7 @@ class BatchedCoverage:
         Returns (N,) float32 newly revealed floor area in m^2 (numpy, or a torch tensor on x's
         device when x is a tensor; torch inputs are copied to the host once per call).
         """
-        n = self.num_envs
-        fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
+        fl = self._floors(floor)
         r = self._rays(None, x, y, yaw, fl, fov_deg, max_range)
         return like_input(self._mark(r, fl), x)
 
@@ -223,95 +247,31 @@ class BatchedCoverage:
         Returns (new_area (N,) float32 m^2, scan (N, num_rays) float32 metres clipped to
         scan_max_range, default the coverage max_range); torch tensors on x's device if x is one.
         """
-        rng = self.max_range if scan_max_range is None else float(scan_max_range)
-        if num_rays < 1 or not 0 < scan_fov_deg <= 360 or rng <= 0:
-            raise ValueError(f"scan needs num_rays >= 1, 0 < scan_fov_deg <= 360, scan_max_range > 0; got "
-                             f"{num_rays}, {scan_fov_deg}, {rng}")
-        n = self.num_envs
-        fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
-        offsets = scan_offsets(num_rays, scan_fov_deg)
-        if self._native is not None and isinstance(x, np.ndarray):  # the per-step path, a few C calls
-            out = self._step_native(x, y, yaw, fl, offsets, rng)
-            if out is not None:
-                return out
+        offsets, rng = self._scan_setup(num_rays, scan_fov_deg, scan_max_range)
+        fl = self._floors(floor)
         r = self._rays(None, x, y, yaw, fl, None, None, scan_offsets=offsets)
         new_area = self._mark(r, fl)
         return like_input(new_area, x), like_input(np.minimum(r.scan_hit, rng).astype(np.float32), x)
 
-    def _step_native(self, x, y, yaw, fl, offsets, rng):
-        """reveal_and_scan of numpy poses in three C calls and open3d's cast, the same operations as
-        :meth:`_rays` + :meth:`_mark` (each numpy call costs more than its work at one env); None when
-        a check fails (the general path then raises the error naming the bad value)."""
-        n, k = self.num_envs, len(offsets)
-        xs, ys, yaws = (np.ascontiguousarray(v, np.float64).reshape(-1) for v in (x, y, yaw))
-        if not (xs.shape == ys.shape == yaws.shape == fl.shape == (n,)):
-            return None
-        fl = np.ascontiguousarray(fl)
-        tab = polar_table(self.max_range, self.cell_size)
-        fov = math.radians(self.fov_deg)
-        buf = self._step_buffers(tab, fov, k)
-        b = buf["addr"]
-        ang = yaws[:, None] + offsets[None]
-        sd = buf["scan_dir"]
-        np.cos(ang, out=sd[0])
-        np.sin(ang, out=sd[1])
-        st = self._static_pointers()
-        nb = buf["nb"]
-        _, hw, wmax = self._strides
-        status = self._native.step_rays(n, nb, k, xs.ctypes.data, ys.ctypes.data, yaws.ctypes.data, fl.ctypes.data,
-                                        b["ray_z"], buf["ray_z"].shape[1], b["z"], st[0], st[1], st[2], hw,
-                                        wmax, 1.0 / self.cell_size, tab.SUB, tab.num_bins, tab.dtheta,
-                                        *self._table_pointers(tab, fov), b["scan_dir"], b["scan_dir"] + 8 * n * k,
-                                        b["rays"], b["group"], b["base"], b["ci"], b["cj"])
-        if status:
-            return None
-        hit = np.ascontiguousarray(self.raycaster.cast(buf["rays"]), np.float32)  # (N, B + K)
-        ptr = self._native_pointers(tab)
-        hs = hit.shape[1]
-        h = hit.ctypes.data
-        self._native.reveal_bins(n, nb, b["group"], h, hs, self.max_range, tab.key_stride, ptr[0], None, ptr[1],
-                                 ptr[2], b["base"], ptr[3], ptr[4], b["ci"], b["cj"], st[3], st[4], ptr[5],
-                                 self._fresh_flat.size, b["new"])
-        area, scan = np.empty(n, np.float32), np.empty((n, k), np.float32)
-        cells = self.revealed_cells  # (N, F) int64, C order: set so by _set_all / set_plans
-        self._native.finish_step(n, cells.shape[1], b["new"], fl.ctypes.data, cells.ctypes.data, self.cell_area_m2,
-                                 area.ctypes.data, h, hs, nb, k, rng, scan.ctypes.data)
-        return area, scan
-
-    def _cached(self, key, tab, build):
-        """``build()``, once per ``key`` until :meth:`_set_all` (which replaces the maps these refer to);
-        kept with the polar table it was built for, so a key holding a dead table's reused id is rebuilt."""
-        got = self._cache.get(key)
-        if got is None or got[0] is not tab:
-            got = self._cache[key] = (tab, build())
-        return got[1]
-
-    def _step_buffers(self, tab, fov: float, k: int) -> dict:
-        """The per-step path's work arrays for K scan rays (reused every call) and their addresses."""
-        def build():
-            n, nb = self.num_envs, len(tab.sector(fov))
-            arrays = {"rays": np.empty((n, nb + k, 6), np.float32), "group": np.empty((n, nb), np.int64),
-                      "base": np.empty(n, np.int64), "ci": np.empty(n, np.int64), "cj": np.empty(n, np.int64),
-                      "z": np.empty(n), "new": np.zeros(n, np.int64), "scan_dir": np.empty((2, n, k)),
-                      "ray_z": np.ascontiguousarray(self.raycaster.ray_z_table, np.float64)}
-            return dict(arrays, nb=nb, addr={name: a.ctypes.data for name, a in arrays.items()})
-
-        return self._cached(("step", id(tab), fov, k), tab, build)
-
     def _mark(self, r: _Rays, fl: np.ndarray) -> np.ndarray:
         """Reveal the cells seen from the poses of :meth:`_rays` (pose i in env i) -> (N,) float32 new floor m^2."""
         n = self.num_envs
-        if self._native is not None:
-            new_cells = self._reveal_native(r)
-        else:
-            env, flat = self._enumerate(r)  # a pose sees each cell at most once
-            state = self._fresh_flat[flat]
-            fresh = np.flatnonzero(state)  # most visible cells were seen before: work on the few new ones
-            self._fresh_flat[flat[fresh]] = 0
-            gain = fresh[state[fresh] == 2]  # newly seen floor cells
-            new_cells = np.bincount(env[gain], minlength=n)
+        new_cells = self._clear_cells(r, distinct=True)
         self.revealed_cells[np.arange(n), fl] += new_cells
         return (new_cells * self.cell_area_m2).astype(np.float32)
+
+    def _clear_cells(self, r: _Rays, distinct: bool) -> np.ndarray:
+        """Mark the cells :meth:`_rays`' poses see as seen -> (P,) int64 newly seen floor cells of each pose
+        (poses in order: a cell two poses see counts for the first). distinct: no two poses share a cell
+        (one pose per env; a pose sees each cell at most once), which saves a sort."""
+        pose, flat = self._enumerate(r)
+        state = self._fresh_flat[flat]
+        fresh = np.flatnonzero(state)  # most visible cells were seen before: work on the few new ones
+        if not distinct:  # the first sight of each cell (np.unique's first index; flat is in pose order)
+            fresh = fresh[np.unique(flat[fresh], return_index=True)[1]]
+        self._fresh_flat[flat[fresh]] = 0
+        gain = fresh[state[fresh] == 2]  # newly seen floor cells
+        return np.bincount(pose[gain], minlength=len(r.base))
 
     def reveal_poses(self, envs, x, y, yaw, floor=None, fov_deg: float | None = None,
                      max_range: float | None = None, chunk: int = 256) -> np.ndarray:
@@ -323,20 +283,13 @@ class BatchedCoverage:
         """
         envs = to_numpy(envs, np.int64).reshape(-1)
         xs, ys, yaws = (to_numpy(v, np.float64).reshape(-1) for v in (x, y, yaw))
-        fl = np.zeros(len(envs), dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
+        fl = self._floors(floor, len(envs))
         before = self.revealed_cells.sum(1)
-        fhw, hw, _ = self._strides
-        fmax = self._fresh.shape[1]
         for s in range(0, len(envs), chunk):
             sl = slice(s, s + chunk)
             r = self._rays(envs[sl], xs[sl], ys[sl], yaws[sl], fl[sl], fov_deg, max_range)
-            if self._native is not None:
-                np.add.at(self.revealed_cells, (envs[sl], fl[sl]), self._reveal_native(r))
-                continue
-            _, flat = self._enumerate(r)
-            cells = np.unique(flat[self._fresh_flat[flat] == 2])
-            self._fresh_flat[flat] = 0
-            np.add.at(self.revealed_cells, (cells // fhw, (cells // hw) % fmax), 1)
+            # a visible cell lies on its pose's floor (every cell of the polar table is on the sensor's plane)
+            np.add.at(self.revealed_cells, (envs[sl], fl[sl]), self._clear_cells(r, distinct=False))
         return (self.revealed_cells.sum(1) - before) * self.cell_area_m2
 
     def visible_cells(self, x, y, yaw, floor=None, fov_deg: float | None = None,
@@ -345,8 +298,7 @@ class BatchedCoverage:
 
         Returns (env (V,) int64, flat (V,) int64 index into ``revealed.reshape(-1)``, i.e. into
         (N, F, H, W) arrays)."""
-        n = self.num_envs
-        fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
+        fl = self._floors(floor)
         return self._enumerate(self._rays(None, x, y, yaw, fl, fov_deg, max_range))
 
     def _rays(self, envs, x, y, yaw, fl, fov_deg, max_range, scan_offsets=None) -> _Rays:
@@ -382,9 +334,9 @@ class BatchedCoverage:
         if scan_offsets is not None:
             ang = yaws[:, None] + scan_offsets[None]
             cos, sin = np.concatenate([cos, np.cos(ang)], 1), np.concatenate([sin, np.sin(ang)], 1)
-        hit = self.raycaster.cast_horizontal(xs, ys, z, cos, sin)  # (P, B [+ K]): one cast for all
-        scan_hit = hit[:, nb:] if scan_offsets is not None else None
-        hit = hit[:, :nb]
+        hit_rows = np.ascontiguousarray(self.raycaster.cast_horizontal(xs, ys, z, cos, sin), np.float32)  # one cast
+        scan_hit = hit_rows[:, nb:] if scan_offsets is not None else None
+        hit = hit_rows[:, :nb]
         u = (xs - ox) * (1.0 / self.cell_size)  # position in cells
         v = (ys - oy) * (1.0 / self.cell_size)
         uf, vf = np.floor(u), np.floor(v)
@@ -393,7 +345,7 @@ class BatchedCoverage:
         sub = ((v - vf) * q).astype(np.int64) * (q * tab.num_bins) + ((u - uf) * q).astype(np.int64) * tab.num_bins
         ci, cj = vf.astype(np.int64), uf.astype(np.int64)
         _, hw, wmax = self._strides
-        return _Rays(tab=tab, rng=rng, group=sub[:, None] + bins, hit=hit, scan_hit=scan_hit,
+        return _Rays(tab=tab, rng=rng, group=sub[:, None] + bins, hit=hit, hit_rows=hit_rows, scan_hit=scan_hit,
                      base=env_base + fl * hw + ci * wmax + cj, ci=ci, cj=cj, h=h, w=w)
 
     def _enumerate(self, r: _Rays) -> tuple[np.ndarray, np.ndarray]:
@@ -437,41 +389,13 @@ class BatchedCoverage:
         wmax = self._strides[2]
         return self._cached(("offsets", id(tab)), tab, lambda: (tab.di * wmax + tab.dj).astype(np.int32))  # half the bytes
 
-    def _reveal_native(self, r: _Rays) -> np.ndarray:
-        """Mark the cells :meth:`_rays`' poses see as seen, in one C pass -> (P,) int64 newly seen floor cells
-        of each pose (poses in order: a cell two poses see counts for the first). The same cells as
-        :meth:`_enumerate` (the same sort keys and comparison)."""
-        p = r.group.shape[0]
-        new = np.zeros(p, dtype=np.int64)
-        ptr = self._native_pointers(r.tab)
-        hit = r.hit
-        if hit.dtype != np.float32 or hit.strides[1] != 4:
-            hit = np.ascontiguousarray(hit, dtype=np.float32)
-        arrays = [np.ascontiguousarray(a, np.int64) for a in (r.group, r.base, r.ci, r.cj, r.h, r.w)]  # alive below
-        addr = [a.ctypes.data for a in arrays]
-        self._native.reveal_bins(p, r.group.shape[1], addr[0], hit.ctypes.data, hit.strides[0] // 4, r.rng,
-                                 r.tab.key_stride, ptr[0], None, ptr[1], ptr[2], addr[1], ptr[3], ptr[4], *addr[2:],
-                                 ptr[5], self._fresh_flat.size, new.ctypes.data)
-        return new
-
-    def _native_pointers(self, tab) -> tuple:
-        """Addresses of the arrays the C kernel reads every call (the table's, the fog's), taken once."""
-        def build():
-            arrays = (tab.keys, tab.group_start, self._offsets(tab), tab.di, tab.dj)
-            assert all(a.flags.c_contiguous for a in arrays)
-            return (*(a.ctypes.data for a in arrays), self._fresh_flat.ctypes.data)
-
-        return self._cached(("table", id(tab)), tab, build)
-
-    def _table_pointers(self, tab, fov: float) -> tuple:
-        """Addresses of a field of view's bin offsets and the table's bin directions, taken once."""
-        return self._cached(("fov", id(tab), fov), tab,
-                            lambda: tuple(a.ctypes.data for a in (tab.sector(fov), tab.cos, tab.sin)))
-
-    def _static_pointers(self) -> tuple:
-        """Addresses of the per-env arrays (grid origins x and y, map bases, grid heights and widths), taken once."""
-        return self._cached("static", None, lambda: tuple(a.ctypes.data for a in (self._ox, self._oy, self._env_base,
-                                                                                   self._h, self._w)))
+    def _cached(self, key, tab, build):
+        """``build()``, once per ``key`` until :meth:`_set_all` (which replaces the maps these refer to);
+        kept with the polar table it was built for, so a key holding a dead table's reused id is rebuilt."""
+        got = self._cache.get(key)
+        if got is None or got[0] is not tab:
+            got = self._cache[key] = (tab, build())
+        return got[1]
 
     def goal_visible(self, gx, gy, gfloor, x, y, yaw, floor=None, fov_deg: float | None = None,
                      max_range: float | None = None):
@@ -480,13 +404,13 @@ class BatchedCoverage:
 
         All inputs (N,) -> (visible (N,) bool, bearing (N,) float32 radians in [-pi, pi] of the point from
         the heading (counter-clockwise positive), distance (N,) float32 metres); torch on x's device if x is
-        a tensor. The torch path (``device=...``) has the same method, computed on the device.
+        a tensor. The torch path has the same method, computed on the device.
         """
         n = self.num_envs
         fov = math.radians(self.fov_deg if fov_deg is None else fov_deg)
         rng = self.max_range if max_range is None else float(max_range)
         xs, ys, yaws, gxs, gys = (to_numpy(v, np.float64).reshape(-1) for v in (x, y, yaw, gx, gy))
-        fl = np.zeros(n, dtype=np.int64) if floor is None else to_numpy(floor, np.int64).reshape(-1)
+        fl = self._floors(floor)
         gfl = to_numpy(gfloor, np.int64).reshape(-1)
         if not all(v.shape == (n,) for v in (xs, ys, yaws, gxs, gys, fl, gfl)):
             raise ValueError(f"goal_visible needs (N,) = ({n},) inputs")
@@ -501,7 +425,7 @@ class BatchedCoverage:
 
     def scan(self, x, y, yaw, floor=None, num_rays: int = 32, fov_deg: float = 360.0, max_range: float | None = None):
         """(N, num_rays) float32 horizontal wall distances (see :meth:`PlanRaycaster.scan`)."""
-        fl = np.zeros(self.num_envs, dtype=np.int64) if floor is None else floor
+        fl = self._floors(None) if floor is None else floor  # any array-like: raycaster.scan converts
         return self.raycaster.scan(x, y, yaw, fl, num_rays=num_rays, fov_deg=fov_deg,
                                    max_range=self.max_range if max_range is None else max_range)
 
@@ -540,6 +464,155 @@ class BatchedCoverage:
     def total_area_per_floor_m2(self) -> np.ndarray:
         """(N, F) float64."""
         return self.total_cells * self.cell_area_m2
+
+
+
+class NativeCoverage(ReferenceCoverage):
+    """:class:`ReferenceCoverage` with its per-cell loops in the C kernels of :mod:`~cvm_bench.coverage.native`.
+
+    The same arguments, state and results as the reference, bit for bit (tests/coverage/test_native.py
+    and test_fog.py hold the two together); only the marking of visible cells and the per-step
+    ``reveal_and_scan`` of numpy poses (two C calls around open3d's cast instead of ~60 numpy calls)
+    differ. kernels: the loaded library (default :func:`~cvm_bench.coverage.native.load`'s); RuntimeError
+    when it cannot be built (:func:`~cvm_bench.coverage.backend.make_coverage` then picks the reference).
+    """
+
+    def __init__(self, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
+                 max_range: float = 5.0, sensor_height: float = 0.5, kernels: Kernels | None = None):
+        self.kernels = load_native() if kernels is None else kernels
+        if self.kernels is None:
+            raise RuntimeError("NativeCoverage needs the C kernels of cvm_bench.coverage.native, which are not "
+                               "available here; make_coverage(...) falls back to ReferenceCoverage")
+        super().__init__(plans, cell_size=cell_size, fov_deg=fov_deg, max_range=max_range,
+                         sensor_height=sensor_height)
+
+    def reveal_and_scan(self, x, y, yaw, floor=None, num_rays: int = 32, scan_fov_deg: float = 360.0,
+                        scan_max_range: float | None = None):
+        """As :meth:`ReferenceCoverage.reveal_and_scan`; numpy poses take the per-step path (a few C calls)."""
+        if isinstance(x, np.ndarray):
+            offsets, rng = self._scan_setup(num_rays, scan_fov_deg, scan_max_range)
+            out = self._step(x, y, yaw, floor, offsets, rng)
+            if out is not None:
+                return out
+        return super().reveal_and_scan(x, y, yaw, floor, num_rays=num_rays, scan_fov_deg=scan_fov_deg,
+                                       scan_max_range=scan_max_range)
+
+    def _step(self, x, y, yaw, floor, offsets: np.ndarray, rng: float):
+        """reveal_and_scan of numpy poses in three C calls and open3d's cast, the same operations as
+        :meth:`_rays` + :meth:`_mark` (each numpy call costs more than its work at one env); None when
+        a check fails (the general path then raises the error naming the bad value)."""
+        n, k = self.num_envs, len(offsets)
+        fl = self._floors(floor)
+        xs, ys, yaws = (np.ascontiguousarray(v, np.float64).reshape(-1) for v in (x, y, yaw))
+        if not (xs.shape == ys.shape == yaws.shape == fl.shape == (n,)):
+            return None
+        step = self._step_calls(polar_table(self.max_range, self.cell_size), math.radians(self.fov_deg), k)
+        pose = step["pose"]  # (4, N) the kernels' inputs, bound once: copy the poses in
+        pose[0], pose[1], pose[2] = xs, ys, yaws
+        step["fl"][:] = fl
+        ang = yaws[:, None] + offsets[None]
+        np.cos(ang, out=step["scan_dir"][0])
+        np.sin(ang, out=step["scan_dir"][1])
+        if step["rays"]():  # a non-finite or huge pose, or a floor its plan lacks
+            return None
+        hit = np.ascontiguousarray(self.raycaster.cast(step["ray_buf"]), np.float32)  # (N, B + K)
+        step["reveal"](hit=hit)
+        area, scan = np.empty(n, np.float32), np.empty((n, k), np.float32)  # new: the caller keeps them
+        step["finish"](hit=hit, rng=rng, area=area, scan=scan)
+        return area, scan
+
+    def _step_calls(self, tab: PolarTable, fov: float, k: int) -> dict:
+        """The per-step path's work arrays for K scan rays (reused every call) and its three kernel calls with
+        everything but the cast's hits, the outputs and the scan range bound to them, once."""
+        def build():
+            n, nb = self.num_envs, len(tab.sector(fov))
+            _, hw, wmax = self._strides
+            a = {"pose": np.empty((3, n)), "fl": np.empty(n, np.int64), "ray_buf": np.empty((n, nb + k, 6), np.float32),
+                 "group": np.empty((n, nb), np.int64), "base": np.empty(n, np.int64), "ci": np.empty(n, np.int64),
+                 "cj": np.empty(n, np.int64), "z": np.empty(n), "new": np.zeros(n, np.int64),
+                 "scan_dir": np.empty((2, n, k)), "ray_z": np.ascontiguousarray(self.raycaster.ray_z_table, np.float64)}
+            kern = self.kernels
+            rays = kern.step_rays.bind(
+                P=n, B=nb, K=k, x=a["pose"][0], y=a["pose"][1], yaw=a["pose"][2], fl=a["fl"], ray_z=a["ray_z"],
+                F=a["ray_z"].shape[1], z=a["z"], ox=self._ox, oy=self._oy, env_base=self._env_base, hw=hw, wmax=wmax,
+                inv_cell=1.0 / self.cell_size, q=tab.SUB, nb=tab.num_bins, dtheta=tab.dtheta, sector=tab.sector(fov),
+                cos_t=tab.cos, sin_t=tab.sin, scan_cos=a["scan_dir"][0], scan_sin=a["scan_dir"][1], rays=a["ray_buf"],
+                group=a["group"], base=a["base"], ci=a["ci"], cj=a["cj"])
+            reveal = self._reveal_call(tab).bind(P=n, B=nb, group=a["group"], hs=nb + k, rng=self.max_range,
+                                                  base=a["base"], ci=a["ci"], cj=a["cj"], h=self._h, w=self._w,
+                                                  new_cells=a["new"])
+            finish = kern.finish_step.bind(P=n, F=self.revealed_cells.shape[1], new_cells=a["new"], fl=a["fl"],
+                                           revealed=self.revealed_cells, cell_area=self.cell_area_m2, hs=nb + k,
+                                           off=nb, K=k)
+            return dict(a, rays=rays, reveal=reveal, finish=finish)
+
+        return self._cached(("step", id(tab), fov, k), tab, build)
+
+    def _reveal_call(self, tab: PolarTable) -> Bound:
+        """reveal_bins in key mode (the reference's comparison) with the table's and the fog's arrays bound."""
+        def build():
+            return self.kernels.reveal_bins.bind(
+                stride=tab.key_stride, keys=tab.keys, dist=None, start=tab.group_start, off=self._offsets(tab),
+                di=tab.di, dj=tab.dj, fog=self._fresh_flat, fog_len=self._fresh_flat.size)
+
+        return self._cached(("reveal", id(tab)), tab, build)
+
+    def _clear_cells(self, r: _Rays, distinct: bool) -> np.ndarray:
+        """As the reference's, in one C pass (poses in order, so a cell two poses see counts for the first
+        whether or not they are distinct); the same cells as :meth:`_enumerate`: the same sort keys and
+        comparison."""
+        p = len(r.base)
+        new = np.zeros(p, dtype=np.int64)
+        i64 = (np.ascontiguousarray(a, np.int64) for a in (r.group, r.base, r.ci, r.cj, r.h, r.w))
+        group, base, ci, cj, h, w = i64
+        self._reveal_call(r.tab)(P=p, B=group.shape[1], group=group, hit=r.hit_rows, hs=r.hit_rows.shape[1],
+                                 rng=r.rng, base=base, ci=ci, cj=cj, h=h, w=w, new_cells=new)
+        return new
+
+
+class _OldConstructor(type):
+    """The metaclass of the old name :class:`BatchedCoverage`: calling it picks a backend as
+    :func:`~cvm_bench.coverage.backend.make_coverage` does (with a DeprecationWarning), and isinstance /
+    issubclass test for the host reference, NativeCoverage included (what the old class was)."""
+
+    def __call__(cls, plans: Sequence[FloorPlan], cell_size: float = 0.05, fov_deg: float = 90.0,
+                 max_range: float = 5.0, sensor_height: float = 0.5, device=None, compile: bool = False,
+                 native: bool = True):
+        warnings.warn("BatchedCoverage(...) is deprecated: use cvm_bench.coverage.make_coverage(...), the same "
+                      "arguments (device=None: the host reference, with its C kernels when they build)",
+                      DeprecationWarning, stacklevel=2)
+        kw = dict(cell_size=cell_size, fov_deg=fov_deg, max_range=max_range, sensor_height=sensor_height)
+        if device is None:
+            kernels = load_native() if native else None
+            return ReferenceCoverage(plans, **kw) if kernels is None else NativeCoverage(plans, **kw, kernels=kernels)
+        # make_coverage's torch branch (backend imports this module, so this one cannot import it back)
+        from cvm_bench.coverage.fog_torch import TorchCoverage
+
+        kw["cell_size"] = check_size("cell_size", cell_size)
+        check_sensor(fov_deg, max_range)
+        plans = list(plans)
+        PlanRaycaster.check_plans(plans, sensor_height)
+        return TorchCoverage(plans, **kw, device=device, compile=compile, native=native)
+
+    def __instancecheck__(cls, obj) -> bool:
+        return isinstance(obj, ReferenceCoverage)
+
+    def __subclasscheck__(cls, sub) -> bool:
+        return issubclass(sub, ReferenceCoverage)
+
+
+class BatchedCoverage(metaclass=_OldConstructor):
+    """Deprecated: the old name, kept until every caller uses
+    :func:`~cvm_bench.coverage.backend.make_coverage`.
+
+    ``BatchedCoverage(plans, ..., device=None, compile=False, native=True)`` returns what
+    ``make_coverage`` with the same arguments returns (a :class:`NativeCoverage`, a
+    :class:`ReferenceCoverage` or, with a device, a
+    :class:`~cvm_bench.coverage.fog_torch.TorchCoverage`) and warns; ``isinstance(x,
+    BatchedCoverage)`` is ``isinstance(x, ReferenceCoverage)``. It is no class of its own: nothing
+    is ever an instance of exactly it.
+    """
+
 
 
 def check_sensor(fov_deg: float, max_range: float) -> None:

@@ -1,7 +1,8 @@
 """Fog of war and wall raycasts in torch on the env device: all N envs in one batched call.
 
-The same coverage as the numpy/open3d reference (:class:`~cvm_bench.coverage.fog.BatchedCoverage`
-without a device, which stays the oracle the tests hold this against), computed from tensors:
+The same coverage as the numpy/open3d reference (:class:`~cvm_bench.coverage.fog.ReferenceCoverage`,
+which stays the oracle the tests hold this against), computed from tensors; what
+:func:`~cvm_bench.coverage.backend.make_coverage` gives for a device:
 
 - walls: each floor's walls are axis-aligned boxes, so a ray's wall distance is a batched 2-D
   ray-vs-box (slab) test against the (N, M) boxes of the pose's floor, ``min`` over boxes;
@@ -42,7 +43,7 @@ __all__ = ["TorchCoverage"]
 
 
 class TorchCoverage:
-    """N coverage maps on ``device``; the device path of ``BatchedCoverage(..., device=...)``.
+    """N coverage maps on ``device``; the torch path of ``make_coverage(..., device=...)``.
 
     plans, cell_size, fov_deg, max_range, sensor_height: as the reference. State (torch on
     ``device``): ``classes`` (N, F, H, W) uint8 CellClass, ``floor_mask`` (N, F, H, W) bool,
@@ -162,6 +163,10 @@ class TorchCoverage:
                  "start": torch.from_numpy(tab.group_start).to(dev), "off": torch.from_numpy(off).to(dev),
                  "cos": torch.from_numpy(tab.cos).to(dev, torch.float32),
                  "sin": torch.from_numpy(tab.sin).to(dev, torch.float32)}
+            if self._native is not None:  # float mode (the torch code's dist <= hit), the table bound once
+                t["reveal_bins"] = self._native.reveal_bins.bind(
+                    stride=tab.key_stride, keys=None, dist=t["dist"], start=t["start"], off=t["off"], di=None, dj=None,
+                    ci=None, cj=None, h=None, w=None)
             if self.dense:
                 length = int(counts.max())
                 slot = np.arange(len(groups)) - tab.group_start[groups]
@@ -208,8 +213,8 @@ class TorchCoverage:
             out = torch.empty_like(cos)
             n, r = cos.shape
             work = torch.empty(2 * r, dtype=torch.float32)
-            self._native.slab_cast(n, r, boxes.shape[1], px.data_ptr(), py.data_ptr(), cos.data_ptr(), sin.data_ptr(),
-                                   boxes.data_ptr(), out.data_ptr(), work.data_ptr())
+            self._native.slab_cast(P=n, R=r, M=boxes.shape[1], px=px, py=py, cs=cos, sn=sin, boxes=boxes, out=out,
+                                   work=work)
             return out
         return self._slab(xs.float(), ys.float(), cos.float(), sin.float(), self.walls[self._arange, fl],
                           per_box=None if self._slab is slab_distances else False)
@@ -283,10 +288,8 @@ class TorchCoverage:
             new_cells = torch.zeros(n, dtype=torch.long)
             group, hit = group.contiguous(), hit.float().contiguous()
             base = base.contiguous()
-            self._native.reveal_bins(n, nb, group.data_ptr(), hit.data_ptr(), nb, rng, tab.key_stride, None,
-                                     t["dist"].data_ptr(), t["start"].data_ptr(), t["off"].data_ptr(), base.data_ptr(),
-                                     *([None] * 6), self._fog_flat.data_ptr(), self._fog_flat.numel(),
-                                     new_cells.data_ptr())
+            t["reveal_bins"](P=n, B=nb, group=group, hit=hit, hs=nb, rng=rng, base=base, fog=self._fog_flat,
+                             fog_len=self._fog_flat.numel(), new_cells=new_cells)
             self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)
             return (new_cells * self.cell_area_m2).float(), scan_hit
         start = t["start"][group]

@@ -1,9 +1,10 @@
-"""Native CPU kernels of the coverage maps: the per-cell loops in C, compiled once, loaded with ctypes.
+"""Native CPU kernels of the coverage maps: the per-cell loops in C (``native.c``), compiled once,
+loaded with ctypes behind typed bindings.
 
 The coverage paths' numpy and torch code marks ~1,800 cells per pose with a dozen full-array
 passes (enumerate, gather, test, scatter, count). On the CPU that caps coverage near 15k
 env-steps/s at 512 envs, and at one env the ~60 small numpy calls of a step cost more than their
-work. The functions here do the same work in one pass each:
+work. The kernels of ``native.c`` do the same work in one pass each:
 
 - ``reveal_bins``: for every (pose, bearing bin), the visible prefix of the bin's distance-sorted
   cell list (a binary search against the bin's wall distance), each of those cells cleared in the
@@ -11,19 +12,28 @@ work. The functions here do the same work in one pass each:
   own: the numpy reference's sort keys (``group * key_stride + min(hit, range)``, float64, as its
   ``searchsorted``) or the torch path's float32 ``dist <= hit``; so a path gives the same cells,
   bit for bit, with or without this module (tests/coverage/test_native.py holds them together).
-- ``step_rays``: the per-step checks and sensor heights of the reference, then (``polar_rays``) its
-  ray directions (the field of view's bearing bins), table groups and sensor cells, the same double
-  operations as its numpy code; ``finish_step``: the counters, areas and the scan clip. The
-  per-step ``reveal_and_scan`` of numpy poses is these two and ``reveal_bins`` around open3d's cast;
+- ``step_rays``: the per-step checks and sensor heights of the reference, then its ray directions
+  (the field of view's bearing bins), table groups and sensor cells, the same double operations as
+  its numpy code; ``finish_step``: the counters, areas and the scan clip. The per-step
+  ``reveal_and_scan`` of :class:`~cvm_bench.coverage.fog.NativeCoverage` is these two and
+  ``reveal_bins`` around open3d's cast;
 - ``slab_cast``: the torch path's 2-D ray-vs-box wall cast (kernels.slab_distances), the same
   float32 operations in the same order.
 
-The source, ``native.c`` next to this module (package data), is compiled on first use with the
-system C compiler (``$CC``, else ``cc``; see the flags in ``native.c``) into
-``$CVM_BENCH_CACHE/native`` (default ``~/.cache/cvm_bench``), named by a hash of the source, the
-flags and the platform; a second process reuses it. Without a compiler, or with ``CVM_BENCH_NATIVE=0``,
-:func:`load` returns None and the coverage paths run their numpy / torch code (a warning says
-why, once). Nothing is downloaded.
+Bindings: :data:`SIGNATURES` gives every exported function's return type and parameters (name and
+ctypes type, arrays as typed pointers with their direction); :func:`load` sets each function's
+``argtypes`` / ``restype`` from it, after checking it against the prototypes in ``native.c`` (a
+parameter moved on one side only is an error naming it, never a silent misread). A
+:class:`Kernel` takes keyword arguments only and turns numpy arrays and CPU torch tensors into
+pointers after checking their dtype, layout and (for outputs) writability; :meth:`Kernel.bind`
+does that once for the arguments that stay fixed across calls (tables, maps, work buffers), so a
+per-step call converts only the few that change.
+
+The source is compiled on first use with the system C compiler (``$CC``, else ``cc``; see the
+flags in ``native.c``) into ``$CVM_BENCH_CACHE/native`` (default ``~/.cache/cvm_bench``), named by
+a hash of the source, the flags and the platform; a second process reuses it. Without a compiler,
+or with ``CVM_BENCH_NATIVE=0``, :func:`load` returns None and the coverage paths run their numpy /
+torch code (a warning says why, once). Nothing is downloaded.
 """
 
 from __future__ import annotations
@@ -32,6 +42,7 @@ import ctypes
 import hashlib
 import os
 import platform
+import re
 import shlex
 import shutil
 import subprocess
@@ -40,10 +51,67 @@ import tempfile
 import warnings
 from importlib import resources
 from pathlib import Path
+from typing import NamedTuple
 
-__all__ = ["FLAGS", "library_path", "load", "source"]
+import numpy as np
+
+__all__ = ["SIGNATURES", "Array", "BindingError", "Bound", "Kernel", "Kernels", "check_signatures", "library_path",
+           "load", "source"]
 
 FLAGS = ("-O3", "-std=c99", "-ffp-contract=off", "-shared", "-fPIC")
+
+
+class Array(NamedTuple):
+    """An array parameter: ``pointer`` (``ctypes.POINTER(ctype)``) to ``ctype`` elements; ``writes``: the
+    kernel writes through it (not ``const`` in C), so a read-only array is refused."""
+
+    ctype: type
+    writes: bool
+    pointer: type
+
+
+_i64, _f64, _f32, _i32, _u8 = ctypes.c_int64, ctypes.c_double, ctypes.c_float, ctypes.c_int32, ctypes.c_uint8
+
+
+def _in(t) -> Array:
+    return Array(t, False, ctypes.POINTER(t))
+
+
+def _out(t) -> Array:
+    return Array(t, True, ctypes.POINTER(t))
+
+
+# name: (restype, ((parameter, ctypes scalar type or Array), ...)), in native.c's order
+SIGNATURES: dict[str, tuple[type | None, tuple[tuple[str, type | Array], ...]]] = {
+    "reveal_bins": (None, (
+        ("P", _i64), ("B", _i64), ("group", _in(_i64)), ("hit", _in(_f32)), ("hs", _i64), ("rng", _f64),
+        ("stride", _f64), ("keys", _in(_f64)), ("dist", _in(_f32)), ("start", _in(_i64)), ("off", _in(_i32)),
+        ("base", _in(_i64)), ("di", _in(_i32)), ("dj", _in(_i32)), ("ci", _in(_i64)), ("cj", _in(_i64)),
+        ("h", _in(_i64)), ("w", _in(_i64)), ("fog", _out(_u8)), ("fog_len", _i64), ("new_cells", _out(_i64)))),
+    "step_rays": (_i64, (
+        ("P", _i64), ("B", _i64), ("K", _i64), ("x", _in(_f64)), ("y", _in(_f64)), ("yaw", _in(_f64)),
+        ("fl", _in(_i64)), ("ray_z", _in(_f64)), ("F", _i64), ("z", _out(_f64)), ("ox", _in(_f64)),
+        ("oy", _in(_f64)), ("env_base", _in(_i64)), ("hw", _i64), ("wmax", _i64), ("inv_cell", _f64), ("q", _i64),
+        ("nb", _i64), ("dtheta", _f64), ("sector", _in(_i64)), ("cos_t", _in(_f64)), ("sin_t", _in(_f64)),
+        ("scan_cos", _in(_f64)), ("scan_sin", _in(_f64)), ("rays", _out(_f32)), ("group", _out(_i64)),
+        ("base", _out(_i64)), ("ci", _out(_i64)), ("cj", _out(_i64)))),
+    "finish_step": (None, (
+        ("P", _i64), ("F", _i64), ("new_cells", _out(_i64)), ("fl", _in(_i64)), ("revealed", _out(_i64)),
+        ("cell_area", _f64), ("area", _out(_f32)), ("hit", _in(_f32)), ("hs", _i64), ("off", _i64), ("K", _i64),
+        ("rng", _f64), ("scan", _out(_f32)))),
+    "slab_cast": (None, (
+        ("P", _i64), ("R", _i64), ("M", _i64), ("px", _in(_f32)), ("py", _in(_f32)), ("cs", _in(_f32)),
+        ("sn", _in(_f32)), ("boxes", _in(_f32)), ("out", _out(_f32)), ("work", _out(_f32)))),
+}
+
+_C_TYPES = {"int64_t": _i64, "double": _f64, "float": _f32, "int32_t": _i32, "uint8_t": _u8}
+_NUMPY = {_i64: np.dtype(np.int64), _f64: np.dtype(np.float64), _f32: np.dtype(np.float32),
+          _i32: np.dtype(np.int32), _u8: np.dtype(np.uint8)}
+_TORCH: dict = {}  # the same for torch dtypes, filled on the first tensor (torch is not imported here)
+
+
+class BindingError(TypeError):
+    """:data:`SIGNATURES` and ``native.c`` disagree (a programming error: never a reason to fall back)."""
 
 
 def source() -> str:
@@ -51,17 +119,169 @@ def source() -> str:
     return resources.files(__package__).joinpath("native.c").read_text()
 
 
+def _prototypes(src: str) -> dict[str, tuple[type | None, list[tuple[str, type | Array]]]]:
+    """The exported (non-static) function definitions of ``src``: name -> (restype, parameters), in the
+    same form as :data:`SIGNATURES`. Knows the few C types the kernels use, nothing more."""
+    out = {}
+    src = re.sub(r"/\*.*?\*/", " ", src, flags=re.S)
+    for m in re.finditer(r"^(static\s+)?(\w+)\s+(\w+)\s*\(([^)]*)\)\s*\{", src, flags=re.M):
+        if m.group(1):
+            continue
+        ret, name, params = m.group(2), m.group(3), []
+        for decl in m.group(4).split(","):
+            p = re.fullmatch(r"\s*(const\s+)?(\w+)\s*(\*?)\s*(\w+)\s*", decl)
+            if p is None or p.group(2) not in _C_TYPES:
+                raise BindingError(f"native.c: {name}: cannot read parameter {decl.strip()!r}")
+            t = _C_TYPES[p.group(2)]
+            params.append((p.group(4), (_out(t) if not p.group(1) else _in(t)) if p.group(3) else t))
+        out[name] = (None if ret == "void" else _C_TYPES[ret], params)
+    return out
 
-_P = ctypes.c_void_p
-_I = ctypes.c_int64
-_D = ctypes.c_double
-_SIGNATURES = {
-    "reveal_bins": [_I, _I, _P, _P, _I, _D, _D, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _P, _I, _P],
-    "step_rays": [_I, _I, _I, _P, _P, _P, _P, _P, _I, _P, _P, _P, _P, _I, _I, _D, _I, _I, _D, _P, _P, _P, _P, _P, _P,
-                  _P, _P, _P, _P],
-    "finish_step": [_I, _I, _P, _P, _P, _D, _P, _P, _I, _I, _I, _D, _P],
-    "slab_cast": [_I, _I, _I, _P, _P, _P, _P, _P, _P, _P],
-}
+
+def check_signatures(src: str) -> None:
+    """Raise :class:`BindingError` unless :data:`SIGNATURES` declares exactly the exported functions of
+    ``src``, each with its return type and its parameters' names, types, directions and order."""
+    def show(t):
+        if isinstance(t, Array):
+            return f"{'' if t.writes else 'const '}{t.ctype.__name__} *"
+        return "void" if t is None else t.__name__
+
+    found = _prototypes(src)
+    if set(found) != set(SIGNATURES):
+        raise BindingError(f"native.c exports {sorted(found)} but the bindings declare {sorted(SIGNATURES)}")
+    for name, (ret, params) in SIGNATURES.items():
+        c_ret, c_params = found[name]
+        if c_ret is not ret:
+            raise BindingError(f"{name} returns {show(c_ret)} in native.c, {show(ret)} in the bindings")
+        if len(c_params) != len(params):
+            raise BindingError(f"{name} takes {len(c_params)} parameters in native.c, {len(params)} in the bindings")
+        for i, ((cn, ct), (pn, pt)) in enumerate(zip(c_params, params)):
+            if cn != pn or ct != pt:
+                raise BindingError(f"{name} parameter {i}: native.c has {show(ct)} {cn}, the bindings "
+                                   f"{show(pt)} {pn}")
+
+
+def _torch_dtype(ctype):
+    """The torch dtype of a ctypes element type; only asked with a tensor in hand (so torch is imported)."""
+    if not _TORCH:
+        torch = sys.modules["torch"]
+        _TORCH.update({_i64: torch.int64, _f64: torch.float64, _f32: torch.float32, _i32: torch.int32,
+                       _u8: torch.uint8})
+    return _TORCH[ctype]
+
+
+def _pointer(kernel: str, name: str, spec: Array, value):
+    """``value``'s first element as a ``spec.ctype`` object sharing its memory (None: NULL), which ctypes
+    passes by reference to the typed pointer parameter: a numpy array or a CPU torch tensor,
+    C-contiguous, of spec's element type, writable when the kernel writes through it; anything else
+    raises TypeError. (A typed object, not an address: ctypes itself refuses one of another element
+    type; and ``from_buffer`` / ``from_address`` cost a fraction of ``ndarray.ctypes.data_as``.) The
+    caller keeps ``value`` alive while the pointer is in use."""
+    if value is None:
+        return None
+    if type(value) is np.ndarray or isinstance(value, np.ndarray):  # the exact type first: the cheap test
+        flags = value.flags
+        if value.dtype != _NUMPY[spec.ctype] or not flags.c_contiguous or (spec.writes and not flags.writeable):
+            raise TypeError(f"{kernel}({name}=...) needs a C-contiguous{' writable' if spec.writes else ''} "
+                            f"{_NUMPY[spec.ctype]} array, got {value.dtype} with c_contiguous={flags.c_contiguous}, "
+                            f"writeable={flags.writeable}")
+        if flags.writeable and value.size:
+            return spec.ctype.from_buffer(value)  # keeps value alive
+        return spec.ctype.from_address(value.ctypes.data)  # read-only or empty: from_buffer refuses these
+    torch = sys.modules.get("torch")  # a tensor means torch is imported; this module never imports it
+    if torch is not None and isinstance(value, torch.Tensor):
+        want = _TORCH.get(spec.ctype) or _torch_dtype(spec.ctype)
+        if value.dtype is not want or not value.is_contiguous() or not value.is_cpu:  # dtypes are singletons
+            raise TypeError(f"{kernel}({name}=...) needs a contiguous CPU {want} tensor, got {value.dtype} on "
+                            f"{value.device} (contiguous={value.is_contiguous()})")
+        return spec.ctype.from_address(value.data_ptr())
+    raise TypeError(f"{kernel}({name}=...) needs a numpy array or a torch tensor, got {type(value).__name__}")
+
+
+def _mismatch(kernel: str, want, got) -> TypeError:
+    missing, extra = sorted(set(want) - set(got)), sorted(set(got) - set(want))
+    return TypeError(f"{kernel}(): missing arguments {missing}, unknown or already bound {extra}")
+
+
+class Kernel:
+    """One C function of ``native.c`` with its declared types; call it with keyword arguments only.
+
+    ``kernel(P=..., group=array, ...)``: every parameter named, arrays as numpy arrays or CPU torch
+    tensors (checked by :func:`_pointer`: dtype, layout, writability), scalars as Python numbers.
+    Returns the C return value (None for void). :meth:`bind` fixes some arguments once.
+    """
+
+    def __init__(self, fn, name: str, restype, params):
+        self.name = name
+        self.params = tuple(params)
+        self.names = frozenset(n for n, _ in self.params)
+        # per parameter: its Array (converted by _pointer) or None for a scalar (passed as it is: ctypes
+        # refuses a float for an integer, or a pointer for a number)
+        self.arrays = tuple(t if isinstance(t, Array) else None for _, t in self.params)
+        fn.argtypes = [t.pointer if isinstance(t, Array) else t for _, t in self.params]
+        fn.restype = restype
+        self.fn = fn  # the ctypes function, typed
+
+    def __call__(self, **kwargs):
+        if kwargs.keys() != self.names:
+            raise _mismatch(self.name, self.names, kwargs)
+        name = self.name
+        return self.fn(*[kwargs[n] if a is None else _pointer(name, n, a, kwargs[n])
+                         for (n, _), a in zip(self.params, self.arrays)])
+
+    def bind(self, **fixed) -> Bound:
+        """A :class:`Bound` call with ``fixed`` arguments converted now; the others are given per call."""
+        return Bound(self, fixed)
+
+
+class Bound:
+    """A :class:`Kernel` call with some arguments fixed (converted once, their arrays kept alive here).
+    Calling it with exactly the remaining ones, by keyword, runs the kernel; :meth:`bind` fixes more.
+    A missing, repeated or unknown argument raises TypeError."""
+
+    def __init__(self, kernel: Kernel, fixed: dict, parent: Bound | None = None):
+        self.kernel = kernel
+        # args: the converted argument list (None at free slots); keep: the arrays the fixed pointers point into
+        self.args = [None] * len(kernel.params) if parent is None else list(parent.args)
+        self.keep = {} if parent is None else dict(parent.keep)
+        free = {n: i for i, (n, _) in enumerate(kernel.params)} if parent is None else dict(parent.free)
+        for name, value in fixed.items():
+            i = free.pop(name, None)
+            if i is None:
+                raise TypeError(f"{kernel.name}() has no parameter {name!r} left to bind")
+            a = kernel.arrays[i]
+            self.args[i] = value if a is None else _pointer(kernel.name, name, a, value)
+            self.keep[name] = value
+        self.free = free  # name -> slot of the arguments each call gives
+        self._slots = tuple((i, n, kernel.arrays[i]) for n, i in free.items())
+
+    def bind(self, **more) -> Bound:
+        """This call with ``more`` arguments fixed as well (the ones fixed here are not converted again)."""
+        return Bound(self.kernel, more, self)
+
+    def __call__(self, **kwargs):
+        if kwargs.keys() != self.free.keys():
+            raise _mismatch(self.kernel.name, self.free, kwargs)
+        args = self.args.copy()
+        name = self.kernel.name
+        for i, n, a in self._slots:
+            args[i] = kwargs[n] if a is None else _pointer(name, n, a, kwargs[n])
+        return self.kernel.fn(*args)
+
+
+class Kernels:
+    """The loaded library: one :class:`Kernel` attribute per function of :data:`SIGNATURES`."""
+
+    reveal_bins: Kernel
+    step_rays: Kernel
+    finish_step: Kernel
+    slab_cast: Kernel
+
+    def __init__(self, lib: ctypes.CDLL, path: Path):
+        self.path = path
+        for name, (ret, params) in SIGNATURES.items():
+            setattr(self, name, Kernel(getattr(lib, name), name, ret, params))
+
 
 _state: dict = {}
 
@@ -94,22 +314,21 @@ def _compile(path: Path) -> None:
         os.replace(out, path)  # atomic: another process sees no library or the whole one
 
 
-def load():
-    """The ctypes library of the kernels, compiled on first use; None when disabled
-    (``CVM_BENCH_NATIVE=0``) or when it cannot be built (a warning says why, once per process)."""
+def load() -> Kernels | None:
+    """The kernels, compiled on first use; None when disabled (``CVM_BENCH_NATIVE=0``) or when they cannot
+    be built (a warning says why, once per process). Raises :class:`BindingError` when the bindings and
+    ``native.c`` disagree."""
     if os.environ.get("CVM_BENCH_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
         return None
     if "lib" in _state:
         return _state["lib"]
+    check_signatures(source())  # outside the try below: a binding bug must not pass as a missing compiler
     lib = None
     try:
         path = library_path()
         if not path.exists():
             _compile(path)
-        lib = ctypes.CDLL(str(path))
-        for name, args in _SIGNATURES.items():
-            fn = getattr(lib, name)
-            fn.argtypes, fn.restype = args, (_I if name == "step_rays" else None)
+        lib = Kernels(ctypes.CDLL(str(path)), path)
     except (OSError, RuntimeError) as e:
         warnings.warn(f"cvm_bench.coverage.native: the C kernels are not available ({e}); coverage runs "
                       f"its numpy / torch code, several times slower", RuntimeWarning, stacklevel=2)

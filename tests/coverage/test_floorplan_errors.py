@@ -6,7 +6,7 @@ import math
 import numpy as np
 import pytest
 
-from cvm_bench.coverage import BatchedCoverage, CoverageMap, Door, FloorPlan, Room
+from cvm_bench.coverage import CoverageMap, Door, FloorPlan, Room, make_coverage
 
 
 def good_dict():
@@ -64,7 +64,8 @@ def test_non_finite_or_non_positive_sizes(bad):
         with pytest.raises(ValueError, match=field):
             FloorPlan.from_rectangles([(0, 0, 4, 3)], **{field: bad})
     for make in (lambda: CoverageMap(FloorPlan.single_room(3.0, 3.0), cell_size=bad),
-                 lambda: BatchedCoverage([FloorPlan.single_room(3.0, 3.0)], cell_size=bad),
+                 lambda: make_coverage([FloorPlan.single_room(3.0, 3.0)], cell_size=bad),
+                 lambda: make_coverage([FloorPlan.single_room(3.0, 3.0)], cell_size=bad, device="cpu"),
                  lambda: FloorPlan.from_occupancy(np.ones((5, 5)), bad),
                  lambda: FloorPlan.single_room(3.0, 3.0).cell_classes(bad, (0.0, 0.0), (4, 4))):
         with pytest.raises(ValueError, match="cell_size"):

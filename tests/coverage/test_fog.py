@@ -1,11 +1,12 @@
-"""Coverage maps against areas computed with a pencil (paper eq. 28)."""
+"""Coverage maps against areas computed with a pencil (paper eq. 28), on every backend: the numpy
+reference, its C kernels (NativeCoverage), the torch path (exact and dense enumeration)."""
 
 import math
 
 import numpy as np
 import pytest
 
-from cvm_bench.coverage import BatchedCoverage, CoverageMap, FloorPlan
+from cvm_bench.coverage import CoverageMap, FloorPlan, NativeCoverage, ReferenceCoverage, make_coverage
 
 
 @pytest.fixture(scope="module")
@@ -20,8 +21,7 @@ class TorchMap:
         import torch
 
         self.torch = torch
-        self.b = BatchedCoverage([plan], device="cpu", **kw)
-        self.b.dense = dense
+        self.b = make_coverage([plan], device="cpu", dense=dense, **kw)
         self.plan, self.cell_size, self.origin = plan, self.b.cell_size, tuple(self.b.origins[0])
         f, (h, w) = plan.num_floors, self.b.shapes[0]
         self.classes = self.b.classes[0, :f, :h, :w].numpy()
@@ -41,12 +41,26 @@ class TorchMap:
     total_area_m2 = property(lambda self: float(self.b.total_area_m2[0]))
 
 
-@pytest.fixture(params=["numpy", "torch", "torch-dense"])
+@pytest.fixture(params=["reference", "native", "torch", "torch-dense"])
 def Map(request):
-    """The map class under test: the numpy reference, or the torch path (exact or dense enumeration)."""
-    if request.param == "numpy":
-        return CoverageMap
+    """The map class under test: the numpy reference, with its C kernels, or the torch path (exact or
+    dense enumeration)."""
+    if request.param in ("reference", "native"):
+        native = request.param == "native"
+
+        def make(plan, **kw):
+            m = CoverageMap(plan, native=native, **kw)
+            assert type(m.batch) is (NativeCoverage if native else ReferenceCoverage)
+            return m
+
+        return make
     return lambda plan, **kw: TorchMap(plan, dense=request.param == "torch-dense", **kw)
+
+
+@pytest.fixture(params=[False, True], ids=["reference", "native"])
+def native(request):
+    """Whether the host backend under test runs its C kernels (NativeCoverage) or is the plain reference."""
+    return request.param
 
 
 def two_rooms(doors):
@@ -113,9 +127,9 @@ def test_doorway_reveals_only_the_visible_wedge(Map):
     assert (~in_b & (x < 3.95)).sum() * m.cell_size**2 == pytest.approx(1.95**2, rel=0.02)
 
 
-def test_coverage_is_monotone_and_reveal_returns_the_increment():
+def test_coverage_is_monotone_and_reveal_returns_the_increment(native):
     plan = FloorPlan.generate("1F6R-easy", 0)
-    m = CoverageMap(plan)
+    m = CoverageMap(plan, native=native)
     rng = np.random.default_rng(0)
     prev = 0.0
     for _ in range(20):
@@ -130,13 +144,13 @@ def test_coverage_is_monotone_and_reveal_returns_the_increment():
     assert 0.0 < m.fraction <= 1.0
 
 
-def test_batched_with_n_different_plans_matches_single_maps(square):
+def test_batched_with_n_different_plans_matches_single_maps(square, native):
     plans = [square, FloorPlan.single_room(3.0, 5.0), FloorPlan.generate("2F18R-hard", 1),
              FloorPlan.generate("1F9R-medium", 2)]
     n = len(plans)
-    b = BatchedCoverage(plans, fov_deg=90.0, max_range=5.0)
+    b = make_coverage(plans, fov_deg=90.0, max_range=5.0, native=native)
     rng = np.random.default_rng(1)
-    singles = [CoverageMap(p) for p in plans]
+    singles = [CoverageMap(p, native=native) for p in plans]
     for _ in range(3):
         rooms = [int(rng.choice(p.room_indices())) for p in plans]
         pts = [p.sample_point(r, rng) for p, r in zip(plans, rooms)]
@@ -154,15 +168,15 @@ def test_batched_with_n_different_plans_matches_single_maps(square):
     assert np.isnan(b.fraction_per_floor[0, 1]) and not np.isnan(b.fraction_per_floor[2, 1])
 
 
-def test_reveal_poses_equals_sequential_reveals_and_reset_clears_one_env():
+def test_reveal_poses_equals_sequential_reveals_and_reset_clears_one_env(native):
     plan = FloorPlan.generate("1F6R-easy", 3)
     rng = np.random.default_rng(2)
     pts = np.array([plan.sample_point(int(rng.choice(plan.room_indices())), rng) for _ in range(12)])
     yaw = rng.uniform(-math.pi, math.pi, 12)
-    seq = CoverageMap(plan)
+    seq = CoverageMap(plan, native=native)
     for (x, y), a in zip(pts, yaw):
         seq.reveal(x, y, a)
-    b = BatchedCoverage([plan, plan])
+    b = make_coverage([plan, plan], native=native)
     area = b.reveal_poses(np.zeros(12, int), pts[:, 0], pts[:, 1], yaw)
     assert area[0] == pytest.approx(seq.revealed_area_m2) and area[1] == 0.0
     assert np.array_equal(b.revealed[0], seq.revealed)
@@ -173,9 +187,9 @@ def test_reveal_poses_equals_sequential_reveals_and_reset_clears_one_env():
     assert np.array_equal(b.unseen_floor_env(1), b.floor_mask[1] & ~b.revealed[1])
 
 
-def test_torch_inputs_give_torch_outputs_and_bad_inputs_raise(square):
+def test_torch_inputs_give_torch_outputs_and_bad_inputs_raise(square, native):
     import torch
-    b = BatchedCoverage([square, square])
+    b = make_coverage([square, square], native=native)
     new = b.reveal(torch.tensor([2.0, 1.0]), torch.tensor([2.0, 1.0]), torch.tensor([0.0, 1.0]),
                    torch.zeros(2, dtype=torch.long))
     assert isinstance(new, torch.Tensor) and new.shape == (2,) and bool((new > 0).all())
@@ -189,9 +203,9 @@ def test_torch_inputs_give_torch_outputs_and_bad_inputs_raise(square):
         CoverageMap(square).reveal(2.0, 2.0, 0.0, fov_deg=400.0)
 
 
-def test_set_plans_replaces_one_env_and_keeps_the_others_maps(square):
+def test_set_plans_replaces_one_env_and_keeps_the_others_maps(square, native):
     import torch
-    b = BatchedCoverage([square, square])
+    b = make_coverage([square, square], native=native)
     b.reveal(np.array([2.0, 1.0]), np.array([2.0, 1.0]), np.zeros(2))
     kept = b.revealed[1].copy()
     big = FloorPlan.generate("2F18R-hard", 0)  # larger grid and two floors: the arrays grow
@@ -202,3 +216,4 @@ def test_set_plans_replaces_one_env_and_keeps_the_others_maps(square):
     x, y = big.sample_point(big.room_indices(floor=1)[0], np.random.default_rng(0))
     new = b.reveal(np.array([x, 1.0]), np.array([y, 1.0]), np.zeros(2), np.array([1, 0]))
     assert new[0] > 0 and b.fraction_per_floor[0, 1] > 0 and b.fraction_per_floor[0, 0] == 0
+

@@ -1,4 +1,4 @@
-"""The torch coverage path (BatchedCoverage(..., device=...)) against the numpy/open3d reference."""
+"""The torch coverage path (make_coverage(..., device=...)) against the numpy/open3d reference."""
 
 import math
 
@@ -6,7 +6,8 @@ import numpy as np
 import pytest
 import torch
 
-from cvm_bench.coverage import TIERS, BatchedCoverage, FloorPlan
+from cvm_bench.coverage import TIERS, FloorPlan, make_coverage
+from cvm_bench.coverage.fog_torch import TorchCoverage
 
 N_ENVS, N_STEPS = 50, 20  # 1000 random poses per tier
 
@@ -32,10 +33,9 @@ def test_dense_enumeration_of_the_cuda_path_matches_on_the_cpu_too():
 
 
 def check_against_reference(tier_plans, dense):
-    ref = BatchedCoverage(tier_plans)
-    dev = BatchedCoverage(tier_plans, device="cpu")
-    dev.dense = dense
-    assert not isinstance(dev, BatchedCoverage) and dev.device.type == "cpu"
+    ref = make_coverage(tier_plans)
+    dev = make_coverage(tier_plans, device="cpu", dense=dense)
+    assert isinstance(dev, TorchCoverage) and dev.device.type == "cpu" and dev.dense == dense
     rng = np.random.default_rng(0)
     for _ in range(N_STEPS):
         x, y, yaw, fl = random_poses(tier_plans, rng)
@@ -63,7 +63,7 @@ def test_goal_visibility_on_both_paths():
     n = len(goals)
     want_vis = np.array([True, False, True, False, False])
     want_bearing = np.arctan2(goals[:, 1] - 2.0, goals[:, 0] - 2.0)
-    for cov in (BatchedCoverage([plan] * n, fov_deg=120.0), BatchedCoverage([plan] * n, fov_deg=120.0, device="cpu")):
+    for cov in (make_coverage([plan] * n, fov_deg=120.0), make_coverage([plan] * n, fov_deg=120.0, device="cpu")):
         t = torch.tensor
         vis, bearing, dist = cov.goal_visible(t(goals[:, 0]), t(goals[:, 1]), t([0] * n), t([2.0] * n),
                                               t([2.0] * n), t([0.0] * n), t([0] * n))
@@ -71,7 +71,7 @@ def test_goal_visibility_on_both_paths():
         np.testing.assert_allclose(bearing.numpy(), want_bearing, atol=1e-5)
         np.testing.assert_allclose(dist.numpy(), np.hypot(goals[:, 0] - 2, goals[:, 1] - 2), atol=1e-5)
     hard = FloorPlan.generate("2F18R-hard", 0)
-    cov = BatchedCoverage([hard], device="cpu")
+    cov = make_coverage([hard], device="cpu")
     x, y = hard.sample_point(hard.room_indices(floor=0)[0], np.random.default_rng(0))
     vis, _, _ = cov.goal_visible(t([x + 0.5]), t([y]), t([1]), t([x]), t([y]), t([0.0]), t([0]))
     assert not bool(vis[0])  # on another floor: never seen
@@ -79,7 +79,7 @@ def test_goal_visibility_on_both_paths():
 
 def test_torch_reset_set_plans_and_bad_inputs():
     square = FloorPlan.single_room(4.0, 4.0)
-    b = BatchedCoverage([square, square], device="cpu")
+    b = make_coverage([square, square], device="cpu")
     t = torch.tensor
     b.reveal(t([2.0, 1.0]), t([2.0, 1.0]), t([0.0, 0.0]))
     kept = b.revealed[1].clone()
@@ -97,14 +97,14 @@ def test_torch_reset_set_plans_and_bad_inputs():
     with pytest.raises(ValueError, match="shape"):
         b.reveal(t([2.0]), t([2.0]), t([0.0]))
     with pytest.raises(ValueError, match="cell_size"):
-        BatchedCoverage([square], cell_size=math.nan, device="cpu")
+        make_coverage([square], cell_size=math.nan, device="cpu")
 
 
 @pytest.mark.gpu
 def test_cuda_path_matches_the_reference_without_host_syncs():
     plans = [FloorPlan.generate("2F18R-hard", s) for s in range(64)]
-    ref = BatchedCoverage(plans)
-    dev = BatchedCoverage(plans, device="cuda")
+    ref = make_coverage(plans)
+    dev = make_coverage(plans, device="cuda")
     assert dev.dense
     rng = np.random.default_rng(1)
     poses = [[torch.tensor(v, device="cuda") for v in random_poses(plans, rng)] for _ in range(10)]

@@ -1,13 +1,18 @@
 """The C kernels of cvm_bench.coverage.native give each coverage path the same cells, areas and
-distances, bit for bit, as that path's own numpy / torch code; and a machine without them still works."""
+distances, bit for bit, as that path's own numpy / torch code (NativeCoverage against ReferenceCoverage,
+the torch path with and without them); their bindings match native.c and refuse a misplaced argument;
+and a machine without them still works."""
 
+import ctypes
+import fnmatch
 import math
+from pathlib import Path
 
 import numpy as np
 import pytest
 import torch
 
-from cvm_bench.coverage import TIERS, BatchedCoverage, FloorPlan, native
+from cvm_bench.coverage import TIERS, FloorPlan, NativeCoverage, ReferenceCoverage, make_coverage, native
 from cvm_bench.coverage.kernels import slab_distances
 
 N_ENVS, N_STEPS = 24, 12
@@ -33,8 +38,8 @@ def test_the_kernels_build_here():
 @pytest.mark.parametrize("tier", list(TIERS))
 def test_reference_gives_the_same_cells_with_and_without_the_kernels(tier):
     plans = [FloorPlan.generate(tier, s) for s in range(N_ENVS)]
-    fast, slow = BatchedCoverage(plans), BatchedCoverage(plans, native=False)
-    assert fast._native is not None and slow._native is None
+    fast, slow = make_coverage(plans), make_coverage(plans, native=False)
+    assert type(fast) is NativeCoverage and type(slow) is ReferenceCoverage
     rng = np.random.default_rng(1)
     for step in range(N_STEPS):
         pose = random_poses(plans, rng, outside=2 if step % 3 == 0 else 0)
@@ -79,14 +84,25 @@ def test_reference_gives_the_same_cells_with_and_without_the_kernels(tier):
     args = (envs, xs, ys, rng.uniform(-math.pi, math.pi, 24), np.repeat(pts[3][:4], 6))
     np.testing.assert_array_equal(fast.reveal_poses(*args, chunk=7), slow.reveal_poses(*args, chunk=7))
     np.testing.assert_array_equal(fast.revealed, slow.revealed)
+    np.testing.assert_array_equal(fast.revealed_cells, slow.revealed_cells)
     assert fast.revealed_area_m2[:4].min() > 0
+    # new plans for some envs (the maps, and the arrays the kernels were bound to, are rebuilt): still equal
+    new = [FloorPlan.generate(tier, 100 + s) for s in range(3)]
+    for cov in (fast, slow):
+        cov.set_plans(new, env_idx=np.array([1, 5, 9]))
+    for _ in range(2):
+        pose = random_poses(fast.plans, rng)
+        for u, v in zip(fast.reveal_and_scan(*pose, num_rays=4), slow.reveal_and_scan(*pose, num_rays=4)):
+            np.testing.assert_array_equal(u, v)
+    np.testing.assert_array_equal(fast.revealed_cells, slow.revealed_cells)
+    np.testing.assert_array_equal(fast.fog, slow.fog)
 
 
 @pytest.mark.parametrize("tier", ["1F6R-easy", "2F18R-hard"])
 def test_torch_path_gives_the_same_cells_with_and_without_the_kernels(tier):
     plans = [FloorPlan.generate(tier, s) for s in range(N_ENVS)]
-    fast = BatchedCoverage(plans, device="cpu")
-    slow = BatchedCoverage(plans, device="cpu", native=False)
+    fast = make_coverage(plans, device="cpu")
+    slow = make_coverage(plans, device="cpu", native=False)
     assert fast._native is not None and slow._native is None
     rng = np.random.default_rng(2)
     for _ in range(N_STEPS):
@@ -117,8 +133,8 @@ def test_slab_cast_is_the_torch_kernel_bit_for_bit():
     boxes[:, -2:] = math.nan  # padding rows of floors with fewer walls
     boxes[0, 0] = torch.tensor([float(px[0]) - 1, float(py[0]) - 1, float(px[0]) + 1, float(py[0]) + 1])  # inside
     out, work = torch.empty(n, r), torch.empty(2 * r)
-    lib.slab_cast(n, r, m, px.data_ptr(), py.data_ptr(), cos.contiguous().data_ptr(), sin.contiguous().data_ptr(),
-                  boxes.contiguous().data_ptr(), out.data_ptr(), work.data_ptr())
+    lib.slab_cast(P=n, R=r, M=m, px=px, py=py, cs=cos.contiguous(), sn=sin.contiguous(), boxes=boxes.contiguous(),
+                  out=out, work=work)
     for per_box in (False, True):
         torch.testing.assert_close(out, slab_distances(px, py, cos, sin, boxes, per_box=per_box), rtol=0, atol=0)
     assert (out[0] == 0).all() and torch.isinf(out).any() and torch.isfinite(out).any()
@@ -139,12 +155,11 @@ def test_reveal_bins_never_touches_memory_outside_the_fog():
     for key_mode in (False, True):
         fog[:] = 2
         new = np.zeros(1, np.int64)
-        lib.reveal_bins(1, 1, group.ctypes.data, hit.ctypes.data, 1, 5.0, 10.0,
-                        keys.ctypes.data if key_mode else None, None if key_mode else dist.ctypes.data,
-                        start.ctypes.data, off.ctypes.data, base.ctypes.data,
-                        *((zeros32.ctypes.data, zeros32.ctypes.data, on_grid.ctypes.data, on_grid.ctypes.data,
-                           size.ctypes.data, size.ctypes.data) if key_mode else [None] * 6),
-                        fog.ctypes.data, fog.size, new.ctypes.data)
+        checks = dict(di=zeros32, dj=zeros32, ci=on_grid, cj=on_grid, h=size, w=size) if key_mode else \
+            dict.fromkeys(("di", "dj", "ci", "cj", "h", "w"))
+        lib.reveal_bins(P=1, B=1, group=group, hit=hit, hs=1, rng=5.0, stride=10.0, keys=keys if key_mode else None,
+                        dist=None if key_mode else dist, start=start, off=off, base=base, **checks, fog=fog,
+                        fog_len=fog.size, new_cells=new)
         assert new[0] == 1 and fog[3] == 0 and (np.delete(fog, 3) == 2).all()
         assert (big[:4] == 2).all() and (big[12:] == 2).all(), big
 
@@ -153,7 +168,9 @@ def test_without_the_kernels_coverage_still_works(monkeypatch, tmp_path):
     monkeypatch.setenv("CVM_BENCH_NATIVE", "0")
     assert native.load() is None
     plan = [FloorPlan.generate("1F6R-easy", 0)]
-    assert BatchedCoverage(plan)._native is None and BatchedCoverage(plan, device="cpu")._native is None
+    assert type(make_coverage(plan)) is ReferenceCoverage and make_coverage(plan, device="cpu")._native is None
+    with pytest.raises(RuntimeError, match="not available"):
+        NativeCoverage(plan)
     # no compiler: one warning naming why, then the numpy / torch code
     monkeypatch.setenv("CVM_BENCH_NATIVE", "1")
     monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path))
@@ -161,6 +178,98 @@ def test_without_the_kernels_coverage_still_works(monkeypatch, tmp_path):
     monkeypatch.setattr(native, "_state", {})
     with pytest.warns(RuntimeWarning, match="no-such-cc|not available"):
         assert native.load() is None
-    cov = BatchedCoverage(plan)
+    cov = make_coverage(plan)
+    assert type(cov) is ReferenceCoverage
     x, y = plan[0].sample_point(0, np.random.default_rng(0))
     assert cov.reveal([x], [y], [0.0])[0] > 0 and not list(tmp_path.glob("native/*.so"))
+
+
+def test_the_library_is_compiled_once_into_the_cache(monkeypatch, tmp_path):
+    monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path))
+    monkeypatch.setattr(native, "_state", {})
+    lib = native.load()
+    assert lib is not None and lib.path == native.library_path() and lib.path.parent == tmp_path / "native"
+    monkeypatch.setattr(native, "_state", {})  # a new process: finds the library, compiles nothing
+
+    def no_compile(path):
+        raise AssertionError("compiled again")
+
+    monkeypatch.setattr(native, "_compile", no_compile)
+    assert native.load() is not None
+
+
+def test_the_bindings_match_native_c():
+    src = native.source()
+    assert src == (Path(native.__file__).parent / "native.c").read_text()
+    native.check_signatures(src)
+    lib = native.load()
+    for name, (ret, params) in native.SIGNATURES.items():
+        fn = getattr(lib, name).fn
+        assert fn.restype is ret and len(fn.argtypes) == len(params)
+        for t, (_, spec) in zip(fn.argtypes, params):
+            assert t is (spec.pointer if isinstance(spec, native.Array) else spec)  # typed, never c_void_p
+            assert t is not ctypes.c_void_p
+
+
+@pytest.mark.parametrize("edit, names", [
+    (("const float *hit, int64_t hs,", "int64_t hs, const float *hit,"), "reveal_bins parameter 3"),  # moved
+    (("int64_t hs, double rng,", "int64_t hs, float rng,"), "reveal_bins parameter 5"),  # retyped
+    (("const double *ray_z,", "double *ray_z,"), "step_rays parameter 7"),  # lost its const
+    (("float *out, float *work)", "float *out)"), "slab_cast takes 9"),  # removed
+    (("int64_t *ci, int64_t *cj)\n{\n    for", "int64_t *ci, int64_t *j)\n{\n    for"), "step_rays parameter 28"),
+    (("#include <math.h>", "#include <math.h>\nvoid extra(int64_t n) { (void)n; }"), "exports"),  # unbound
+])
+def test_a_one_sided_edit_of_native_c_stops_the_load(edit, names):
+    src = native.source()
+    assert edit[0] in src
+    with pytest.raises(native.BindingError, match=names):
+        native.check_signatures(src.replace(edit[0], edit[1], 1))
+
+
+def test_a_misplaced_argument_fails_loudly():
+    lib = native.load()
+    fog, new = np.zeros(4, np.uint8), np.zeros(1, np.int64)
+    group, start, off = np.zeros(1, np.int64), np.array([0, 1], np.int64), np.zeros(1, np.int32)
+    hit, base = np.ones(1, np.float32), np.zeros(1, np.int64)
+    args = dict(P=1, B=1, group=group, hit=hit, hs=1, rng=5.0, stride=10.0, keys=None, dist=np.zeros(1, np.float32),
+                start=start, off=off, base=base, di=None, dj=None, ci=None, cj=None, h=None, w=None, fog=fog,
+                fog_len=fog.size, new_cells=new)
+    lib.reveal_bins(**args)
+    assert new[0] == 0 and fog[0] == 0
+    with pytest.raises(TypeError, match="float32"):  # an array of the wrong dtype
+        lib.reveal_bins(**{**args, "hit": np.ones(1)})
+    with pytest.raises(TypeError, match="writable"):  # a read-only output
+        ro = np.zeros(1, np.int64)
+        ro.flags.writeable = False
+        lib.reveal_bins(**{**args, "new_cells": ro})
+    with pytest.raises(TypeError, match="C-contiguous"):
+        lib.reveal_bins(**{**args, "fog": np.zeros(8, np.uint8)[::2]})
+    with pytest.raises(TypeError, match="torch.int64"):
+        lib.reveal_bins(**{**args, "base": torch.zeros(1, dtype=torch.int32)})
+    with pytest.raises(TypeError, match="missing arguments \\['fog_len'\\]"):
+        lib.reveal_bins(**{k: v for k, v in args.items() if k != "fog_len"})
+    with pytest.raises(TypeError, match="'hits'"):
+        lib.reveal_bins(**args, hits=hit)
+    # positional calls of the typed ctypes function: an integer for a pointer or a pointer for an integer
+    ptr = [lib.reveal_bins.bind(**args).args]
+    swapped = list(ptr[0])
+    swapped[3], swapped[4] = swapped[4], swapped[3]  # hit <-> hs
+    with pytest.raises(ctypes.ArgumentError):
+        lib.reveal_bins.fn(*swapped)
+    bound = lib.reveal_bins.bind(**{k: v for k, v in args.items() if k not in ("hit", "new_cells")})
+    bound(hit=hit, new_cells=new)
+    with pytest.raises(TypeError, match="already bound"):
+        bound(hit=hit, new_cells=new, fog=fog)
+    with pytest.raises(TypeError, match="no parameter 'fog' left"):
+        bound.bind(fog=fog)
+
+
+def test_native_c_ships_as_package_data():
+    try:
+        import tomllib
+    except ModuleNotFoundError:  # Python 3.10
+        import tomli as tomllib
+
+    root = Path(__file__).resolve().parents[2]
+    patterns = tomllib.loads((root / "pyproject.toml").read_text())["tool"]["setuptools"]["package-data"]["cvm_bench"]
+    assert any(fnmatch.fnmatch("coverage/native.c", p) for p in patterns), patterns

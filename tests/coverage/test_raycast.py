@@ -5,7 +5,7 @@ import math
 import numpy as np
 import pytest
 
-from cvm_bench.coverage import BatchedCoverage, FloorPlan, PlanRaycaster
+from cvm_bench.coverage import FloorPlan, PlanRaycaster, make_coverage
 from cvm_bench.coverage.raycast import scan_offsets
 
 
@@ -26,7 +26,7 @@ def test_scan_distances_to_the_walls_of_a_room_for_n_envs():
 
 def test_scan_through_a_doorway_and_on_the_upper_floor():
     p = FloorPlan.generate("2F18R-hard", 2)
-    b = BatchedCoverage([p, p])
+    b = make_coverage([p, p])
     rp = p.ramps[0]
     (_, _), (hx, hy) = rp.end_points()
     # on floor 1 at the top of the ramp, looking back down it (-y): the hole's far wall is a ramp-length away
@@ -74,7 +74,7 @@ def test_reveal_and_scan_equals_reveal_then_scan():
     rooms = [plans[0].room_indices()[0], plans[1].room_indices(floor=1)[0]]
     pts = np.array([p.sample_point(r, rng) for p, r in zip(plans, rooms)])
     yaw, floor = np.array([0.4, -2.0]), np.array([0, 1])
-    a, b = BatchedCoverage(plans), BatchedCoverage(plans)
+    a, b = make_coverage(plans), make_coverage(plans)
     new_a = a.reveal(pts[:, 0], pts[:, 1], yaw, floor)
     scan_a = a.scan(pts[:, 0], pts[:, 1], yaw, floor, num_rays=16, fov_deg=180.0, max_range=4.0)
     new_b, scan_b = b.reveal_and_scan(pts[:, 0], pts[:, 1], yaw, floor, num_rays=16, scan_fov_deg=180.0,

@@ -92,8 +92,8 @@ def test_from_record_rebuilds_the_map_of_the_replayed_trajectory():
     full = CoverageMap.from_record(rec)
     assert full.fraction > part.fraction
     # a map copied out of a batch through the public fog state equals the original
-    from cvm_bench.coverage import BatchedCoverage
-    b = BatchedCoverage([FloorPlan.single_room(3.0, 3.0), plan])
+    from cvm_bench.coverage import make_coverage
+    b = make_coverage([FloorPlan.single_room(3.0, 3.0), plan])
     b.load_fog_state(1, full.batch.fog_state(0))
     assert np.array_equal(CoverageMap.of_env(b, 1).revealed, full.revealed) and b.fraction[1] == pytest.approx(full.fraction)
     with pytest.raises(ValueError, match="non-finite"):
