@@ -1,7 +1,7 @@
 """The coverage map of one plan (paper eq. 28), and rebuilding it from an episode record.
 
-    m = CoverageMap(plan, cell_size=0.05)
-    m.reveal(x, y, yaw, fov_deg=90.0, max_range=5.0, floor=0)   # -> newly revealed m^2
+    m = CoverageMap(plan, cell_size=0.05, fov_deg=90.0, max_range=5.0)
+    m.reveal(x, y, yaw, floor=0)                                 # -> newly revealed m^2 (the map's sensor)
     m.fraction, m.revealed (F, H, W) bool, m.classes (F, H, W) CellClass
     m = CoverageMap.from_record(record)                          # an episode's final map
 
@@ -24,8 +24,8 @@ class CoverageMap:
     """The coverage map of one plan (paper eq. 28). See :func:`~cvm_bench.coverage.backend.make_coverage`
     for N envs.
 
-    plan: :class:`FloorPlan`; cell_size: metres per cell; fov_deg / max_range: defaults
-    of :meth:`reveal_path`; sensor_height: metres above the floor of the rays;
+    plan: :class:`FloorPlan`; cell_size: metres per cell; fov_deg / max_range: the sensor's defaults
+    (of :meth:`reveal` and :meth:`reveal_path`); sensor_height: metres above the floor of the rays;
     native: use the C kernels when they build (the same results). ``batch``: the one-env host backend.
     """
 
@@ -38,10 +38,10 @@ class CoverageMap:
         self.origin = tuple(self.batch.origins[0])
         self.shape = tuple(int(v) for v in self.batch.shapes[0])
 
-    def reveal(self, x: float, y: float, yaw: float, fov_deg: float = 90.0, max_range: float = 5.0,
+    def reveal(self, x: float, y: float, yaw: float, fov_deg: float | None = None, max_range: float | None = None,
                floor: int = 0) -> float:
         """Reveal the floor cells seen from (x, y) heading yaw (radians) on ``floor``; returns the newly
-        revealed floor area in m^2."""
+        revealed floor area in m^2. fov_deg / max_range: None -> the map's (given at construction)."""
         if not 0 <= int(floor) < self.plan.num_floors:
             raise ValueError(f"floor {floor} is not in 0..{self.plan.num_floors - 1}")
         new = self.batch.reveal(np.array([x], float), np.array([y], float), np.array([yaw], float),

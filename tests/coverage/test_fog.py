@@ -27,7 +27,7 @@ class TorchMap:
         self.classes = self.b.classes[0, :f, :h, :w].numpy()
         self._crop = (f, h, w)
 
-    def reveal(self, x, y, yaw, fov_deg=90.0, max_range=5.0, floor=0):
+    def reveal(self, x, y, yaw, fov_deg=None, max_range=None, floor=0):
         t = self.torch.tensor
         return float(self.b.reveal(t([x]), t([y]), t([yaw]), t([floor]), fov_deg=fov_deg, max_range=max_range)[0])
 
@@ -217,3 +217,14 @@ def test_set_plans_replaces_one_env_and_keeps_the_others_maps(square, native):
     new = b.reveal(np.array([x, 1.0]), np.array([y, 1.0]), np.zeros(2), np.array([1, 0]))
     assert new[0] > 0 and b.fraction_per_floor[0, 1] > 0 and b.fraction_per_floor[0, 0] == 0
 
+
+def test_coverage_map_reveals_with_the_sensor_it_was_built_with(square, native):
+    # reveal() without fov_deg / max_range uses the constructor's, not 90 deg / 5 m of its own
+    wide = CoverageMap(square, fov_deg=360.0, max_range=3.0, native=native)
+    wide.reveal(2.0, 2.0, 0.0)
+    assert wide.fraction == pytest.approx(1.0, abs=1e-3)  # all round, past the corners: everything
+    short = CoverageMap(square, fov_deg=90.0, max_range=1.0, native=native)
+    short.reveal(2.0, 2.0, 0.0)
+    assert short.fraction == pytest.approx((math.pi / 4) / 16.0, rel=0.03)  # a quarter disc of radius 1 m
+    short.reveal(2.0, 2.0, math.pi, max_range=1.5)  # an argument still overrides the map's sensor
+    assert short.fraction == pytest.approx((math.pi / 4 + math.pi * 1.5**2 / 4) / 16.0, rel=0.03)
