@@ -1,7 +1,9 @@
-"""Episode metrics as data (cvm_bench.metrics): the accumulator's aggregates and the declarations."""
+"""Episode metrics as data (cvm_bench.metrics): the accumulator's aggregates, the declarations, and a
+metric declared by a task alone reaching the evaluator, final.json and the leaderboard."""
 
 from __future__ import annotations
 
+import json
 import sys
 
 import pytest
@@ -92,3 +94,56 @@ def test_the_metrics_module_imports_no_torch_and_no_maniskill():
     code = "import sys, cvm_bench.metrics; print(sorted(m for m in ('torch', 'mani_skill', 'sapien') if m in sys.modules))"
     out = subprocess.run([sys.executable, "-c", code], capture_output=True, text=True, check=True).stdout
     assert out.strip() == "[]"
+
+
+# --- a metric declared by a task alone reaches every consumer -------------------------------
+TEST_TASK = "CVMTest-PushCubeReach-v1"
+REACH = Metric("tcp_to_cube", "mean", higher_is_better=False, doc="mean distance of the gripper to the cube (m)")
+
+
+@pytest.fixture(scope="module")
+def reach_task():
+    """PushCube-v1 with one more declared metric, registered in ManiSkill's registry (this test's only code)."""
+    from mani_skill.envs.tasks.tabletop.push_cube import PushCubeEnv
+    from mani_skill.utils.registration import REGISTERED_ENVS, register_env
+
+    if TEST_TASK not in REGISTERED_ENVS:
+        @register_env(TEST_TASK, max_episode_steps=10)
+        class PushCubeReachEnv(PushCubeEnv):
+            EPISODE_METRICS = (*SUCCESS_METRICS, REACH)
+
+            def evaluate(self):
+                return {**super().evaluate(),
+                        "tcp_to_cube": torch.linalg.norm(self.agent.tcp.pose.p - self.obj.pose.p, dim=1)}
+
+    return TEST_TASK
+
+
+def test_a_metric_added_to_a_task_reaches_the_logs_final_json_and_the_leaderboard(tmp_path, reach_task):
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.agents.rundir import train
+    from cvm_bench.suites import leaderboard, results
+
+    cfg = TrainConfig(task=reach_task, num_envs=1, num_steps=10, total_steps=20, num_minibatches=1, update_epochs=1,
+                      hidden_dim=8, hidden_layers=1, tensorboard=False, sim_backend="cpu", eval_episodes=2)
+    final = train(cfg, tmp_path / "run", progress=False)
+    rows = [json.loads(line) for line in (tmp_path / "run" / "metrics.jsonl").read_text().splitlines()]
+    assert all(0 < r["train/tcp_to_cube"] < 1 for r in rows)  # one 10-step episode per iteration
+    assert 0 < rows[-1]["eval/tcp_to_cube"] < 1 and final["eval/tcp_to_cube"] == rows[-1]["eval/tcp_to_cube"]
+    assert final["metrics"][-1] == REACH.to_dict()
+
+    # a second method whose gripper stays closer: it ranks first, the metric being lower-is-better
+    other = tmp_path / "other"
+    other.mkdir()
+    for name in ("config.json", "final.json"):
+        data = json.loads((tmp_path / "run" / name).read_text())
+        data["method"] = "rnd"
+        data["eval/tcp_to_cube"] = final["eval/tcp_to_cube"] / 2
+        (other / name).write_text(json.dumps(data))
+    tables = leaderboard.build_tables(results.pool(results.load_runs(tmp_path).finished))
+    table = next(t for t in tables if t.key.startswith("tcp-to-cube"))
+    assert table.title.startswith(REACH.doc) and table.columns == [reach_task, "Average"]
+    assert [(r.method, r.rank) for r in table.rows] == [("rnd", 1), ("ppo", 2)]
+    assert table.rows[1].cells[0].stat.mean == pytest.approx(final["eval/tcp_to_cube"])
+    assert table.rows[0].cells[0].bold and "lower is better" in table.caption
+    assert [t.key.split("-")[0] for t in tables if not t.key.startswith("throughput")] == ["success", "tcp"]

@@ -2,8 +2,11 @@
 
 ``build_tables(groups, throughput=...)`` turns pooled runs (``results.pool``)
 into ``Table`` objects; ``render(tables, fmt)`` prints them as Markdown, CSV
-(one tidy row per cell) or HTML. Methods are ranked by their mean success over
-the task columns they have; the best mean of each column is bold.
+(one tidy row per cell) or HTML. The metric tables are data: each metric the runs declare
+(final.json's ``"metrics"``, see ``cvm_bench.metrics``) with ``table=True`` gets one, laid out by
+``METRIC_TABLES`` (the paper's success and coverage tables) or ``metric_table_spec``'s default.
+Methods are ranked by their mean over the task columns they have, in the metric's direction; the
+best mean of each column is bold.
 """
 
 from __future__ import annotations
@@ -17,7 +20,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-from cvm_bench.suites.results import ADHOC_SUITE, Group, Stat, stat
+from cvm_bench.metrics import SUCCESS_METRICS, Metric
+from cvm_bench.suites.results import ADHOC_SUITE, LEGACY_METRICS, Group, Stat, stat, union_metrics
 
 # Paper column order (Table 2) and short names; other tasks follow, sorted.
 TASK_ORDER = ("CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1",
@@ -103,13 +107,15 @@ def _bold_best(rows: list[Row], n_cols: int, higher_is_better: bool = True) -> N
                 r.cells[j].bold = True
 
 
-def _rank(rows: list[Row], n_cols: int) -> list[Row]:
-    """Sort rows by the mean of their column means (descending), set ``rank`` (ties share a rank)."""
+def _rank(rows: list[Row], n_cols: int, higher_is_better: bool = True) -> list[Row]:
+    """Sort rows by the mean of their column means (best first), set ``rank`` (ties share a rank)."""
+    worst = -math.inf if higher_is_better else math.inf
+
     def avg(r: Row) -> float:
         vals = [c.stat.mean for c in r.cells[:n_cols] if c.stat is not None]
-        return sum(vals) / len(vals) if vals else -math.inf
+        return sum(vals) / len(vals) if vals else worst
 
-    rows.sort(key=lambda r: (-avg(r), r.method))
+    rows.sort(key=lambda r: (-avg(r) if higher_is_better else avg(r), r.method))
     prev, rank = None, 0
     for i, r in enumerate(rows):
         a = avg(r)
@@ -132,65 +138,107 @@ def _suite_title(suite: str, reward_free: bool, groups: list[Group] = ()) -> str
     return f" ({', '.join(parts)})" if parts else ""
 
 
-def success_table(groups: list[Group], suite: str, reward_free: bool) -> Table:
-    """Final-evaluation success rate, mean ± std over seeds, per task (Table 2; Table 3 for ablation suites)."""
-    tasks = sorted({g.task for g in groups}, key=task_sort_key)
-    labels = sorted({g.label for g in groups})
-    by = {(g.task, g.label): g for g in groups}
+@dataclass(frozen=True)
+class MetricTable:
+    """How a declared metric (``cvm_bench.metrics.Metric``) becomes a table: data, one per metric.
+
+    The metric gives the values (``RunRecord.metric``) and the direction (``higher_is_better``:
+    ranking and bold); this gives the presentation. ``caption`` is formatted with ``which``
+    (``Table 2``/``Table 3``), ``budget`` (the runs' budgets), ``unit`` (env steps or gradient
+    updates), ``doc`` (the metric's), ``name`` and ``order`` ("higher" or "lower").
+    """
+
+    key: str                       # the table key's prefix: "<key>-<suite>-<sup|rf>"
+    title: str
+    caption: str
+    scale: float = 1.0             # 100.0 for a fraction shown in percent
+    unit: str = ""                 # the Cell unit: "%" or ""
+    spread: str = "std"            # the task cells' spread: "std" or "sem"
+    summary: str = "Average"       # the last column's header
+    per_seed_summary: bool = False  # last column: mean over tasks per seed, then over seeds (± its spread);
+    #                                 else the mean of the row's task columns
+    all_tasks: bool = False        # a column for every task of the suite, not only the ones that report it
+
+
+_GENERIC_CAPTION = ("{doc}: the final evaluation's `{name}` per run, mean ± std over seeds; {budget} {unit} per "
+                    "run. Methods ranked by their average over tasks ({order} is better; last column); the best "
+                    "entry of each column is bold.")
+
+METRIC_TABLES: dict[str, MetricTable] = {
+    "success_once": MetricTable(
+        key="success", title="Success rate", scale=100.0, unit="%", all_tasks=True,
+        caption=("{which}-style: final-evaluation success rate (success once per episode), mean ± std over "
+                 "seeds; {budget} {unit} per run. Methods ranked by their average over tasks (last column); "
+                 "the best entry of each column is bold.")),
+    "coverage": MetricTable(
+        key="coverage", title="Exploration coverage", scale=100.0, unit="%", spread="sem",
+        summary="Mean over tiers", per_seed_summary=True,
+        caption=("Fig. 6/9-style: map revealed (%) in the final evaluation, mean ± standard error over seeds; "
+                 "the last column averages the tiers per seed (only seeds that ran every tier).")),
+}
+"""The paper's tables (Table 2/3, Fig. 6/9) by metric name; any other metric gets ``metric_table_spec``'s default."""
+
+
+def metric_table_spec(metric: Metric) -> MetricTable:
+    """The presentation of ``metric``'s table: the paper's (``METRIC_TABLES``), else its raw values, mean ± std."""
+    if metric.name in METRIC_TABLES:
+        return METRIC_TABLES[metric.name]
+    return MetricTable(key=metric.name.replace("_", "-"), title=metric.doc or metric.name, caption=_GENERIC_CAPTION)
+
+
+def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Metric) -> Table | None:
+    """The table of one declared metric over the suite's groups; None when no run reports it."""
+    spec = metric_table_spec(metric)
+    reporting = [g for g in groups if any(r.metric(metric.name) is not None for r in g.runs)]
+    shown = groups if spec.all_tasks else reporting
+    if not shown:
+        return None
+    tasks = sorted({g.task for g in shown}, key=task_sort_key)
+    labels = sorted({g.label for g in shown})
+    by = {(g.task, g.label): g for g in shown}
     rows = []
     for label in labels:
-        cells = [Cell(by[(t, label)].stat("success_rate", 100.0) if (t, label) in by else None) for t in tasks]
-        means = [c.stat.mean for c in cells if c.stat is not None]
-        avg = Cell(Stat(mean=sum(means) / len(means), std=None, n=len(means)) if means else None, spread=None,
-                   show_n=False)
-        rows.append(Row(method=label, cells=cells + [avg]))
-    _rank(rows, len(tasks))
-    _bold_best(rows, len(tasks) + 1)
-    which = "Table 3" if suite == "ablations" else "Table 2"
-    budget = sorted({g.runs[0].config.get("total_steps") for g in groups})
-    unit = "gradient updates" if _offline(groups) else "env steps"
+        cells = [Cell(by[(t, label)].metric_stat(metric.name, spec.scale) if (t, label) in by else None,
+                      unit=spec.unit, spread=spec.spread) for t in tasks]
+        if spec.per_seed_summary:
+            # mean over tasks per seed, then over seeds (so its error bar is across runs, as in Fig. 6)
+            per_seed: dict[int, list[float]] = {}
+            for t in tasks:
+                for r in by[(t, label)].runs if (t, label) in by else []:
+                    if r.metric(metric.name) is not None:
+                        per_seed.setdefault(r.seed, []).append(spec.scale * r.metric(metric.name))
+            complete = [sum(v) / len(v) for v in per_seed.values() if len(v) == len(tasks)]
+            cells.append(Cell(stat(complete), unit=spec.unit, spread=spec.spread))
+        else:
+            means = [c.stat.mean for c in cells if c.stat is not None]
+            cells.append(Cell(Stat(mean=sum(means) / len(means), std=None, n=len(means)) if means else None,
+                              unit=spec.unit, spread=None, show_n=False))
+        rows.append(Row(method=label, cells=cells))
+    _rank(rows, len(tasks), metric.higher_is_better)
+    _bold_best(rows, len(tasks) + 1, metric.higher_is_better)
+    budget = sorted({g.runs[0].config.get("total_steps") for g in shown})
+    caption = spec.caption.format(
+        which="Table 3" if suite == "ablations" else "Table 2", budget=", ".join(f"{b:,}" for b in budget),
+        unit="gradient updates" if _offline(shown) else "env steps", doc=metric.doc or metric.name,
+        name=metric.name, order="higher" if metric.higher_is_better else "lower")
     return Table(
-        key=f"success-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
-        title=f"Success rate{_suite_title(suite, reward_free, groups)}",
-        caption=(f"{which}-style: final-evaluation success rate (success once per episode), mean ± std over "
-                 f"seeds; {', '.join(f'{b:,}' for b in budget)} {unit} per run. Methods ranked by their "
-                 f"average over tasks (last column); the best entry of each column is bold."),
-        columns=[short_task(t) for t in tasks] + ["Average"],
+        key=f"{spec.key}-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
+        title=f"{spec.title}{_suite_title(suite, reward_free, groups)}",
+        caption=caption,
+        columns=[short_task(t) for t in tasks] + [spec.summary],
         rows=rows,
     )
+
+
+def success_table(groups: list[Group], suite: str, reward_free: bool) -> Table:
+    """Final-evaluation success rate, mean ± std over seeds, per task (Table 2; Table 3 for ablation suites)."""
+    return metric_table(groups, suite, reward_free, SUCCESS_METRICS[0])
 
 
 def coverage_table(groups: list[Group], suite: str, reward_free: bool) -> Table | None:
     """Map revealed (%) per navigation tier, mean ± standard error over seeds, and the mean over tiers (Fig. 6/9)."""
-    cov_groups = [g for g in groups if any(r.final.get("coverage") is not None for r in g.runs)]
-    if not cov_groups:
-        return None
-    tasks = sorted({g.task for g in cov_groups}, key=task_sort_key)
-    labels = sorted({g.label for g in cov_groups})
-    by = {(g.task, g.label): g for g in cov_groups}
-    rows = []
-    for label in labels:
-        cells = [Cell(by[(t, label)].stat("coverage", 100.0) if (t, label) in by else None, spread="sem")
-                 for t in tasks]
-        # Mean over tiers per seed, then over seeds (so its error bar is across runs, as in Fig. 6).
-        per_seed: dict[int, list[float]] = {}
-        for t in tasks:
-            for r in by[(t, label)].runs if (t, label) in by else []:
-                if r.final.get("coverage") is not None:
-                    per_seed.setdefault(r.seed, []).append(100.0 * r.final["coverage"])
-        complete = [sum(v) / len(v) for v in per_seed.values() if len(v) == len(tasks)]
-        cells.append(Cell(stat(complete), spread="sem"))
-        rows.append(Row(method=label, cells=cells))
-    _rank(rows, len(tasks))
-    _bold_best(rows, len(tasks) + 1)
-    return Table(
-        key=f"coverage-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
-        title=f"Exploration coverage{_suite_title(suite, reward_free, groups)}",
-        caption=("Fig. 6/9-style: map revealed (%) in the final evaluation, mean ± standard error over seeds; "
-                 "the last column averages the tiers per seed (only seeds that ran every tier)."),
-        columns=[short_task(t) for t in tasks] + ["Mean over tiers"],
-        rows=rows,
-    )
+    coverage = next(m for m in LEGACY_METRICS if m.name == "coverage")
+    return metric_table(groups, suite, reward_free, coverage)
 
 
 def throughput_table_from_json(data: dict, source: str = "") -> Table:
@@ -270,15 +318,16 @@ def load_throughput_files(root: str | Path) -> list[tuple[Path, dict]]:
 
 
 def build_tables(groups: list[Group], throughput: list[tuple[Path, dict]] = ()) -> list[Table]:
-    """Success and coverage tables per (suite, regime), then throughput tables."""
+    """Per (suite, regime), one table per declared metric with ``table=True`` (the runs' declarations,
+    in order: success, then coverage for room coverage, then any other), then throughput tables."""
     tables: list[Table] = []
     keys = sorted({(g.suite, g.reward_free) for g in groups})
     for suite, rf in keys:
         gs = [g for g in groups if g.suite == suite and g.reward_free == rf]
-        tables.append(success_table(gs, suite, rf))
-        cov = coverage_table(gs, suite, rf)
-        if cov is not None:
-            tables.append(cov)
+        for metric in union_metrics(r for g in gs for r in g.runs):
+            t = metric_table(gs, suite, rf, metric) if metric.table else None
+            if t is not None:
+                tables.append(t)
     for path, data in throughput:
         tables.append(throughput_table_from_json(data, source=path.name))
     if not throughput:

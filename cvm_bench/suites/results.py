@@ -11,6 +11,11 @@ the other records still load; a corrupt ``metrics.jsonl`` line is a warning
 naming the file and the line (the run keeps its final.json numbers). ``pool(records)`` groups finished runs by
 (suite, regime, task, label) and refuses (``PoolingError``) to pool runs whose
 budgets or configs differ, naming the field and the runs.
+
+Metrics: a record's ``metrics`` are the task's declarations (``cvm_bench.metrics.Metric``) that
+final.json holds under ``"metrics"`` (``LEGACY_METRICS`` for records written before it), and
+``RunRecord.metric(name)`` is the final evaluation's value (``eval/<name>``; an older record's
+summary key, e.g. ``success_rate``, when it lacks that key).
 """
 
 from __future__ import annotations
@@ -23,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from cvm_bench import io
+from cvm_bench.metrics import SUCCESS_METRICS, Metric, as_metrics
 
 FINAL_REQUIRED = {"task": str, "method": str, "seed": int, "total_steps": int}
 FINAL_NUMBERS = ("success_rate", "sps")  # required keys, a number or null (no evaluation / no timing)
@@ -40,6 +46,12 @@ BOOKKEEPING_FIELDS = frozenset({
 # Fields every method of one task column must share: the budget and the task configuration.
 TASK_FIELDS = ("total_steps", "env_kwargs", "eval_env_kwargs", "num_envs", "eval_episodes", "reward_free", "regime")
 ADHOC_SUITE = "(runs)"
+LEGACY_METRICS: tuple[Metric, ...] = (
+    *SUCCESS_METRICS, Metric("coverage", "final", True, "map revealed by the episode's end"))
+"""The metrics of a final.json written before the records declared them (coverage: room coverage only)."""
+SUMMARY_KEYS = {"success_once": "success_rate"}
+"""final.json's summary key of a metric, read for a record without the metric's ``eval/<name>`` key
+(other metrics: the key named like the metric, e.g. ``coverage``)."""
 
 
 class RecordError(ValueError):
@@ -164,6 +176,19 @@ class RunRecord:
         except (OSError, ValueError, KeyError, TypeError):
             return None
 
+    @property
+    def metrics(self) -> tuple[Metric, ...]:
+        """The task's metric declarations as final.json records them (``LEGACY_METRICS`` when it does not)."""
+        declared = (self.final or {}).get("metrics")
+        return LEGACY_METRICS if declared is None else as_metrics(declared, where=str(self.path / "final.json"))
+
+    def metric(self, name: str) -> float | None:
+        """The final evaluation's value of metric ``name`` (see the module docstring); None without one."""
+        final = self.final or {}
+        key = f"eval/{name}"
+        v = final[key] if key in final else final.get(SUMMARY_KEYS.get(name, name))
+        return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
+
     def curves(self) -> dict[str, list[float]]:
         p = self.path / "metrics.jsonl"
         return read_curves(p) if p.exists() else {}
@@ -207,6 +232,16 @@ def load_run(path: str | Path) -> RunRecord:
             v = final.get(k)
             if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
                 raise RecordError(fin_path, f"{k!r} must be a number or null, got {v!r}")
+        declared = LEGACY_METRICS
+        if final.get("metrics") is not None:
+            try:
+                declared = as_metrics(final["metrics"], where="'metrics'")
+            except ValueError as e:
+                raise RecordError(fin_path, str(e)) from None
+        for m in declared:
+            v = final.get(f"eval/{m.name}")
+            if v is not None and (not isinstance(v, (int, float)) or isinstance(v, bool)):
+                raise RecordError(fin_path, f"'eval/{m.name}' must be a number or null, got {v!r}")
         if final["success_rate"] is not None and not 0.0 <= final["success_rate"] <= 1.0:
             raise RecordError(fin_path, f"'success_rate' must lie in [0, 1], got {final['success_rate']!r}")
         for k in ("task", "method", "seed"):
@@ -340,11 +375,32 @@ class Group:
         return self.runs[0].regime
 
     def stat(self, key: str, scale: float = 1.0) -> Stat | None:
-        vals = [r.final.get(key) for r in self.runs]
-        s = stat(v for v in vals if isinstance(v, (int, float)))
-        if s is None:
-            return None
-        return Stat(mean=s.mean * scale, std=None if s.std is None else s.std * scale, n=s.n)
+        """Over the runs: final.json's ``key`` times ``scale``."""
+        return _scaled(stat(v for v in (r.final.get(key) for r in self.runs) if isinstance(v, (int, float))), scale)
+
+    def metric_stat(self, name: str, scale: float = 1.0) -> Stat | None:
+        """Over the runs: the final evaluation's metric ``name`` (``RunRecord.metric``) times ``scale``."""
+        return _scaled(stat(r.metric(name) for r in self.runs), scale)
+
+    @property
+    def metrics(self) -> tuple[Metric, ...]:
+        """The metrics the runs declare, in declaration order (the first run's declaration of a name wins)."""
+        return union_metrics(self.runs)
+
+
+def _scaled(s: Stat | None, scale: float) -> Stat | None:
+    if s is None:
+        return None
+    return Stat(mean=s.mean * scale, std=None if s.std is None else s.std * scale, n=s.n)
+
+
+def union_metrics(runs: Iterable[RunRecord]) -> tuple[Metric, ...]:
+    """Every metric some run declares, first-seen order (the first declaration of a name wins)."""
+    out: dict[str, Metric] = {}
+    for r in runs:
+        for m in r.metrics:
+            out.setdefault(m.name, m)
+    return tuple(out.values())
 
 
 def pool(records: Iterable[RunRecord]) -> list[Group]:

@@ -196,3 +196,28 @@ def test_intrinsic_diagnostics_read_from_new_and_old_final_keys(tmp_path, make_r
     (bad / "final.json").write_text(json.dumps(fin))
     with pytest.raises(results.RecordError, match="'intrinsic/drift' must be a number"):
         results.load_run(bad)
+
+
+def test_declared_metrics_become_tables_ranked_in_their_direction(tmp_path, make_run):
+    # final.json as the trainer writes it now: the declarations plus eval/<name> for each
+    declared = [{"name": "success_once", "aggregate": "any", "key": "success"},
+                {"name": "collisions", "aggregate": "mean", "higher_is_better": False, "doc": "Collisions per step"},
+                {"name": "hidden", "aggregate": "max", "table": False}]
+    for method, value in (("cvm", 0.2), ("ppo", 0.1)):
+        d = make_run(tmp_path, GRASP, method, 0, 0.5)
+        final = json.loads((d / "final.json").read_text())
+        final.update({"metrics": declared, "eval/success_once": 0.5, "eval/collisions": value, "eval/hidden": 1.0})
+        (d / "final.json").write_text(json.dumps(final))
+    tables = _tables(tmp_path)
+    assert [t.key for t in tables if not t.key.startswith("throughput")] == ["success-runs-sup", "collisions-runs-sup"]
+    coll = tables[1]
+    assert coll.title == "Collisions per step" and "lower is better" in coll.caption
+    assert [(r.method, r.rank, r.cells[0].stat.mean, r.cells[0].bold) for r in coll.rows] == [
+        ("ppo", 1, 0.1, True), ("cvm", 2, 0.2, False)]
+    # a declaration that is not one is named with its file
+    bad = tmp_path / f"{GRASP}__ppo__s0" / "final.json"
+    final = json.loads(bad.read_text())
+    final["metrics"] = [{"name": "collisions", "aggregate": "median"}]
+    bad.write_text(json.dumps(final))
+    loaded = results.load_runs(tmp_path)
+    assert [e.path for e in loaded.errors] == [bad] and "aggregate='median'" in str(loaded.errors[0])
