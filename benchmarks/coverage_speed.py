@@ -1,10 +1,11 @@
 """Env-steps/s of room coverage alone (numpy reference vs torch), and its share of a CPU navigation step.
 
-Part 1, coverage alone: ``BatchedCoverage.reveal_and_scan`` (the per-step call of the
-room-coverage task: fog-of-war reveal plus a 32-ray depth scan) at N = 1, 64, 512, 4096 envs
-for the numpy/open3d reference and the torch path (``device="cpu"`` with torch and open3d on
-one thread; ``device="cuda"`` too when a GPU is present), each with and without the C kernels
-of ``cvm_bench.coverage.native`` ("+C": the same cells, bit for bit), side by side in one run. The plans
+Part 1, coverage alone: ``reveal_and_scan`` (the per-step call of the room-coverage task:
+fog-of-war reveal plus a 32-ray depth scan) at N = 1, 64, 512, 4096 envs for every backend of
+``make_coverage``: the numpy/open3d reference (``device=None``) and the torch path (``device="cpu"``
+with torch and open3d on one thread; ``device="cuda"`` too when a GPU is present), each with and
+without the C kernels of ``cvm_bench.coverage.native`` ("+C": ``NativeCoverage`` for the reference;
+the same cells, bit for bit), side by side in one run. The plans
 are a pool of 64 generated layouts (env i gets layout i % 64); every call gets new random
 poses, as a moving robot would. Reported: env-steps/s = N * calls / seconds, where seconds are
 this process's CPU time on the host paths (process_time: on a shared, busy machine, waiting for
@@ -101,7 +102,7 @@ def _threads(n: int) -> None:
 def coverage_alone(envs: list[int], calls: int, tier: str, seed: int, only=None) -> list[dict]:
     """Rows {impl, device, num_envs, env_steps_per_s, ms_per_call} for every N and implementation
     (only: a set of (impl, device) pairs to measure, e.g. {("torch", "cuda")}; None: all)."""
-    from cvm_bench.coverage import BatchedCoverage, FloorPlan
+    from cvm_bench.coverage import FloorPlan, make_coverage, native
 
     pool = [FloorPlan.generate(tier, s) for s in range(64)]
     # (name, device, torch.compile, C kernels): "+C" rows use cvm_bench.coverage.native (same cells)
@@ -121,10 +122,10 @@ def coverage_alone(envs: list[int], calls: int, tier: str, seed: int, only=None)
             fl = np.array([p.rooms[r].floor for p, r in zip(plans, rooms[k])])
             poses.append((xy[:, 0], xy[:, 1], rng.uniform(-np.pi, np.pi, n), fl))
         for impl, device, compiled, kernels in impls:
-            cov = BatchedCoverage(plans, device=device, compile=compiled, native=kernels)
-            if kernels and cov._native is None:
+            if kernels and native.load() is None:
                 print(f"coverage alone  N={n:5d}  {impl:13s} skipped: the C kernels are not available", flush=True)
                 continue
+            cov = make_coverage(plans, device=device, compile=compiled, native=kernels)
             args = poses if device is None else [tuple(torch.as_tensor(v, device=device) for v in p) for p in poses]
             t0 = time.perf_counter()
             cov.reveal_and_scan(*args[0])  # builds scenes / tables (and compiles)

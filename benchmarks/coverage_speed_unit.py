@@ -18,7 +18,7 @@ import time
 
 import numpy as np
 
-from cvm_bench.coverage import TIERS, BatchedCoverage, FloorPlan
+from cvm_bench.coverage import TIERS, FloorPlan, make_coverage
 
 
 def poses(plans, count: int, rng: np.random.Generator) -> np.ndarray:
@@ -36,7 +36,7 @@ def poses(plans, count: int, rng: np.random.Generator) -> np.ndarray:
 
 def measure(tier: str, n: int, calls: int, cell_size: float, seed: int) -> dict:
     plans = [FloorPlan.generate(tier, s) for s in range(n)]
-    cov = BatchedCoverage(plans, cell_size=cell_size)
+    cov = make_coverage(plans, cell_size=cell_size)  # the host reference, with its C kernels when they build
     pts = poses(plans, calls, np.random.default_rng(seed))
     fl = pts[..., 3].astype(np.int64)
     cov.reveal(pts[0, :, 0], pts[0, :, 1], pts[0, :, 2], fl[0])  # builds scenes and tables
