@@ -4,12 +4,16 @@
 ``episodes`` seeded episodes and writes, in ``out_dir``::
 
     trajectories.h5     ManiSkill trajectory layout: traj_<i>/{obs/<key>, actions, rewards,
-                        terminated, truncated, success}; obs holds T+1 rows (the reset
-                        observation first), the others T rows
+                        terminated, truncated, success, <metric key>...}; obs holds T+1 rows
+                        (the reset observation first), the others T rows; one (T,) row per
+                        info key of the task's declared metrics (``cvm_bench.metrics``)
     trajectories.json   {"env_info": {"env_id", "env_kwargs", "max_episode_steps"},
                         "episodes": [{"episode_id", "episode_seed", "reset_kwargs",
-                        "control_mode", "elapsed_steps", "success", ...}]}
-    card.json           the dataset card: task, solver, seeds, noise, success rate, size (MB)
+                        "control_mode", "elapsed_steps", "success", "metrics", ...}]}
+                        (``metrics``: the episode's value of each declared metric, summed up
+                        by the same ``EpisodeStats`` as the trainers' logs)
+    card.json           the dataset card: task, solver, seeds, noise, success rate, size (MB),
+                        ``metrics`` (each metric's mean over the episodes)
     shards/ep_<i>.npz   one file per finished episode: what makes collection resumable
 
 Observation keys follow the trainers' ``VecEnv`` (``state`` float32, ``rgb``/``depth``
@@ -130,18 +134,27 @@ class _Recorder:
 
     Noise (``level`` in [0, 1]): continuous actions get Gaussian noise of std ``level`` x half
     the Box range, clipped to the Box; a discrete action is replaced by a uniform one with
-    probability ``level``. The executed (noisy) action is what is recorded.
+    probability ``level``. The executed (noisy) action is what is recorded, with every step's
+    values of the task's declared metrics (``cvm_bench.metrics``), which an ``EpisodeStats``
+    sums up as the trainers' logs and evaluator do.
     """
 
     def __init__(self, env, level: float, rng: np.random.Generator):
         import gymnasium as gym
 
+        from cvm_bench.metrics import declared_metrics
+
         self.env, self.level, self.rng = env, float(level), rng
         space = getattr(env, "single_action_space", None) or env.unwrapped.single_action_space
         self.discrete = isinstance(space, gym.spaces.Discrete)
         self.space = space
+        self.metrics = declared_metrics(type(env.unwrapped))
+        # "success" always: ManiSkill's trajectory layout has it
+        self.keys = tuple(dict.fromkeys(("success", *(m.info_key for m in self.metrics))))
         self.obs: list[dict] = []
-        self.actions, self.rewards, self.term, self.trunc, self.success, self.coverage = [], [], [], [], [], []
+        self.actions, self.rewards, self.term, self.trunc = [], [], [], []
+        self.info: dict[str, list] = {}
+        self.stats = None
 
     def __getattr__(self, name):  # everything else (unwrapped, action_space, ...) is the env's
         return getattr(self.env, name)
@@ -151,14 +164,20 @@ class _Recorder:
         self.obs.append({k: _np(v) for k, v in obs.items()})
 
     def reset(self, *args, **kwargs):
+        from cvm_bench.metrics import EpisodeStats
+
         obs, info = self.env.reset(*args, **kwargs)
         self.obs.clear()
-        for lst in (self.actions, self.rewards, self.term, self.trunc, self.success, self.coverage):
+        for lst in (self.actions, self.rewards, self.term, self.trunc):
             lst.clear()
+        self.info = {}
+        self.stats = EpisodeStats(self.metrics, 1)  # one env, on the CPU
         self._record_obs(obs)
         return obs, info
 
     def step(self, action):
+        import torch
+
         a = np.asarray(action.detach().cpu().numpy() if hasattr(action, "detach") else action)
         if self.discrete:
             a = a.reshape(-1)[:1].astype(np.int64)
@@ -179,25 +198,52 @@ class _Recorder:
         self.rewards.append(np.float32(_np(reward)))
         self.term.append(bool(_np(terminated)))
         self.trunc.append(bool(_np(truncated)))
-        self.success.append(bool(_np(info["success"])) if "success" in info else False)
-        if "coverage" in info:
-            self.coverage.append(float(_np(info["coverage"])))
+        now = {k: _np(info[k]) for k in self.keys if k in info}
+        self.info.setdefault("success", []).append(bool(now.get("success", False)))
+        for k, v in now.items():
+            if k != "success":
+                self.info.setdefault(k, []).append(v)
+        # the episode is the solver's whole run (it may step past a time limit): ended in episode()
+        self.stats.update(torch.as_tensor(self.rewards[-1]).reshape(1),
+                          {k: torch.as_tensor(v).reshape(1) for k, v in now.items()})
         self._record_obs(obs)
         return obs, reward, terminated, truncated, info
 
-    def episode(self) -> dict[str, np.ndarray]:
-        """The recorded episode as arrays: obs/<key> (T+1, ...), actions (T, A), rewards, flags (T,)."""
+    def episode(self) -> tuple[dict[str, np.ndarray], dict[str, float | None]]:
+        """The recorded episode as arrays: obs/<key> (T+1, ...), actions (T, A), rewards, flags and
+        each metric key's values (T,) (bool flags, else float32); and the episode's metric values."""
+        import torch
+
         out = {f"obs/{k}": np.stack([o[k] for o in self.obs]) for k in self.obs[0]}
         out["actions"] = np.stack(self.actions)
         out["rewards"] = np.asarray(self.rewards, dtype=np.float32)
         out["terminated"] = np.asarray(self.term, dtype=bool)
         out["truncated"] = np.asarray(self.trunc, dtype=bool)
-        out["success"] = np.asarray(self.success, dtype=bool)
-        if self.coverage:
-            out["coverage"] = np.asarray(self.coverage, dtype=np.float32)
+        for k, vals in self.info.items():
+            arr = np.asarray(vals)
+            out[k] = arr if arr.dtype == bool else arr.astype(np.float32)
         if "obs/state" in out:
             out["obs/state"] = out["obs/state"].astype(np.float32)
-        return out
+        ended = self.stats.end(torch.ones(1, dtype=torch.bool))
+        values = {m.name: _finite(float(ended[m.name][0])) if m.name in ended else None for m in self.metrics}
+        return out, values
+
+
+def _finite(x: float) -> float | None:
+    """A JSON-safe number: NaN and inf become None."""
+    return x if np.isfinite(x) else None
+
+
+def _legacy_metrics(arrays: dict[str, np.ndarray]) -> dict[str, float]:
+    """A shard recorded before the metrics were data: its success (any step, last step) and coverage."""
+    out = {"success_once": float(arrays["success"].any()), "success_at_end": float(arrays["success"][-1])}
+    if "coverage" in arrays:
+        out["coverage"] = float(arrays["coverage"][-1])
+    return out
+
+
+def _mean(xs: list[float]) -> float | None:
+    return sum(xs) / len(xs) if xs else None
 
 
 def _write_npz(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
@@ -321,9 +367,10 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seeds:
             rng = np.random.default_rng([seed, i, 7919])
             rec = _Recorder(env, noise, rng)
             result = solve_episode(rec, seeds[i])
-            arrays = rec.episode()
+            arrays, values = rec.episode()
             meta = {"episode_id": i, "episode_seed": seeds[i], "action_space": _space_info(rec.space),
-                    "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()}}
+                    "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()},
+                    "metrics": values}
             _write_npz(shards / f"ep_{i:06d}.npz", arrays, meta)
     finally:
         env.close()
@@ -342,6 +389,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
     import h5py
 
     entries, successes, steps, coverages = [], [], 0, []
+    metric_values: dict[str, list[float | None]] = {}
     buf = io.BytesIO()
     with h5py.File(buf, "w") as f:
         for i in range(episodes):
@@ -363,6 +411,10 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
             if "coverage" in arrays:
                 entry["coverage"] = float(arrays["coverage"][-1])
                 coverages.append(entry["coverage"])
+            # the episode's declared metrics (a shard written before them: its success and coverage)
+            entry["metrics"] = meta["metrics"] if "metrics" in meta else _legacy_metrics(arrays)
+            for name, v in entry["metrics"].items():
+                metric_values.setdefault(name, []).append(v)
             entries.append(entry)
     from cvm_bench.agents.envs import max_episode_steps_of
 
@@ -378,6 +430,8 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
         "action_noise": params["action_noise"], "obs_mode": params["obs_mode"], "env_kwargs": params["env_kwargs"],
         "action_space": action_space, "num_actions": action_space.get("num_actions"), "transitions": steps, "success_rate": sum(successes) / episodes,
         "coverage": (sum(coverages) / len(coverages)) if coverages else None, "size_mb": round(size, 3),
+        # per declared metric, the mean over the episodes that have a value (None: none has)
+        "metrics": {name: _mean([v for v in vals if v is not None]) for name, vals in metric_values.items()},
     }
     atomic_write_json(out / CARD_NAME, card)
     return card

@@ -31,6 +31,10 @@ def test_maniskill_reads_the_grasp_dataset(grasp_dataset):
     # the solver solves Grasp: the card's success rate is the episodes' own success flags
     assert card["success_rate"] == np.mean([e["success"] for e in meta["episodes"]]) >= 0.9
     assert card["task"] == "CVM-Grasp-v1" and card["seeds"] == [0, 7] and card["size_mb"] > 0
+    # the task's declared metrics, summed up per episode by the trainers' accumulator
+    assert [e["metrics"]["success_once"] for e in meta["episodes"]] == [float(e["success"]) for e in meta["episodes"]]
+    assert card["metrics"]["success_once"] == card["success_rate"] and set(card["metrics"]) == {
+        "success_once", "success_at_end"}
     assert "solve_grasp" in card["solver"]
 
 
@@ -40,6 +44,15 @@ def test_discrete_navigation_dataset(nav_dataset):
     assert d.discrete and spec.num_actions == 7 and spec.domain == "navigation"
     assert d.actions.dtype.is_floating_point is False and int(d.actions.max()) < 7
     assert d.num_transitions == 3 * 40 and bool(d.truncated[d.starts + d.lengths - 1].all())
+    # room coverage's metrics: per-step rows in the h5, the episode's final values in the json
+    meta = json.loads((nav_dataset / "trajectories.json").read_text())
+    card = json.loads((nav_dataset / "card.json").read_text())
+    with h5py.File(nav_dataset / "trajectories.h5") as f:
+        for i, e in enumerate(meta["episodes"]):
+            assert f[f"traj_{i}/revealed_area_m2"].shape == (40,)
+            assert e["metrics"]["coverage"] == e["coverage"] == pytest.approx(float(f[f"traj_{i}/coverage"][-1]))
+            assert e["metrics"]["revealed_area_m2"] == pytest.approx(float(f[f"traj_{i}/revealed_area_m2"][-1]))
+    assert card["metrics"]["coverage"] == pytest.approx(card["coverage"]) and card["metrics"]["revealed_area_m2"] > 0
     # s_{t+1} of a transition is s_t of the next one inside a trajectory
     i = int(d.starts[1]) + 5
     idx = np.array([i])
