@@ -269,11 +269,8 @@ class TorchCamera:
         if self._native is None:
             return slab_distances(px, py, cos, sin, walls)
         d, (n, s) = torch.empty_like(cos), cos.shape
-        fn, work = self._native.slab_cast, torch.empty(2 * s, dtype=torch.float32)
-        if hasattr(fn, "bind"):  # native.Kernel: keyword arguments
-            fn(P=n, R=s, M=walls.shape[1], px=px, py=py, cs=cos, sn=sin, boxes=walls, out=d, work=work)
-        else:  # a bare ctypes function of pointers
-            fn(n, s, walls.shape[1], *(a.data_ptr() for a in (px, py, cos, sin, walls, d, work)))
+        self._native.slab_cast(P=n, R=s, M=walls.shape[1], px=px, py=py, cs=cos, sn=sin, boxes=walls, out=d,
+                               work=torch.empty(2 * s, dtype=torch.float32))
         return d
 
     def _columns(self, x, y, z, yaw):
