@@ -111,7 +111,8 @@ class TrainConfig:
     eval_env_kwargs: dict = field(default_factory=dict)
     """Keys of ``env_kwargs`` that differ for the evaluation envs (``env_kwargs`` updated with these)."""
     obs_mode: str = "state"
-    """ManiSkill obs_mode: ``state``, ``rgb``, ``depth``, ``rgbd`` (images are flattened to rgb/depth keys)."""
+    """ManiSkill obs_mode: ``state``, ``rgb``, ``depth``, ``rgbd`` (images are flattened to rgb/depth keys);
+    ``egocentric`` (``sim_backend="torch"`` only): the visual modes' vector part, no camera image."""
     sim_backend: str = "auto"
     """``auto`` (physx_cuda when CUDA is available, else cpu), ``cpu``, ``physx_cuda``/``gpu``, or ``torch``
     (the batched torch simulator, ``cvm_bench.agents.vec_torch``)."""
@@ -208,7 +209,7 @@ class TrainConfig:
             if not ok:
                 raise ValueError(f"TrainConfig.{name}={getattr(self, name)!r} is out of range; valid: {valid}")
         choices = {
-            "preset": ("auto", *PRESETS), "obs_mode": ("state", "rgb", "depth", "rgbd"),
+            "preset": ("auto", *PRESETS), "obs_mode": ("state", "rgb", "depth", "rgbd", "egocentric"),
             "sim_backend": ("auto", "cpu", "physx_cpu", "gpu", "physx_cuda", "cuda", "torch"),
             "regime": ("online", "offline"),
             "vector": ("auto", "async", "sync"), "bootstrap_at_done": ("truncated", "always"),
@@ -379,14 +380,20 @@ def check_kwargs(cfg: TrainConfig) -> None:
                              f"valid: {', '.join(sorted(params)) or '(none)'}")
         check_value(f"TrainConfig.method_kwargs[{k!r}] of {cfg.method!r}", v, params[k])
 
-    from mani_skill.utils.registration import REGISTERED_ENVS
+    if cfg.sim_backend == "torch":  # the torch simulator's class: no ManiSkill import
+        from cvm_bench.sim import task_class
 
-    from cvm_bench.tasks import load_task_modules
+        env_params, _ = _init_parameters(task_class(cfg.task))
+        env_var_kw = False  # its **unsupported only collects names to refuse
+    else:
+        from mani_skill.utils.registration import REGISTERED_ENVS
 
-    load_task_modules()
-    if cfg.task not in REGISTERED_ENVS:
-        return  # a task outside ManiSkill's registry: the trainer's check_task names the valid ones
-    env_params, env_var_kw = _init_parameters(REGISTERED_ENVS[cfg.task].cls)
+        from cvm_bench.tasks import load_task_modules
+
+        load_task_modules()
+        if cfg.task not in REGISTERED_ENVS:
+            return  # a task outside ManiSkill's registry: the trainer's check_task names the valid ones
+        env_params, env_var_kw = _init_parameters(REGISTERED_ENVS[cfg.task].cls)
     env_params.update({"max_episode_steps": int, "disable_env_checker": bool})  # gym.make's own keywords
     for field_name in ("env_kwargs", "eval_env_kwargs"):
         for k, v in (getattr(cfg, field_name, {}) or {}).items():

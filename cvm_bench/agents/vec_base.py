@@ -23,7 +23,7 @@ from cvm_bench.metrics import Metric
 
 __all__ = ["OBS_MODES", "VECTOR_MODES", "StepResult", "VecEnv", "check_vec_args"]
 
-OBS_MODES = ("state", "rgb", "depth", "rgbd")
+OBS_MODES = ("state", "rgb", "depth", "rgbd", "egocentric")  # egocentric: the torch simulator's image-free mode
 VECTOR_MODES = ("auto", "async", "sync")
 
 

@@ -179,7 +179,7 @@ def test_success_when_the_goal_is_under_the_rover():
     goal = torch.cat([u._pose[:, :2], u._pose[:, 3:4]], 1)
     goal[1, 0] += 3.0  # env 1's goal is far away
     u.set_goal(goal)
-    for t in range(3):
+    for _t in range(3):
         _, rew, term, _, info = env.step(torch.zeros(2, dtype=torch.long))
     assert term.tolist() == [True, False] and rew.tolist() == [1.0, 0.0]
     assert u.last_episode_records()[0]["success"] is True  # auto-reset recorded it
