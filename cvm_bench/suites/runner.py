@@ -200,7 +200,8 @@ def check_cpu_sized(suite: Suite, gpus: int) -> None:
     if gpus > 0:
         return
     limit = 8 * (os.cpu_count() or 1)
-    big = max((s.config.get("num_envs", 1) for s in suite.runs()), default=1)
+    # the torch simulator batches its envs in one process: any N fits a CPU
+    big = max((s.config.get("num_envs", 1) for s in suite.runs() if s.config.get("sim_backend") != "torch"), default=1)
     if big > limit:
         raise ValueError(
             f"suite {suite.name!r} runs {big} envs per run, sized for GPU simulation, but this machine has no "
