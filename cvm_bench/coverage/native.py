@@ -108,6 +108,7 @@ _C_TYPES = {"int64_t": _i64, "double": _f64, "float": _f32, "int32_t": _i32, "ui
 _NUMPY = {_i64: np.dtype(np.int64), _f64: np.dtype(np.float64), _f32: np.dtype(np.float32),
           _i32: np.dtype(np.int32), _u8: np.dtype(np.uint8)}
 _TORCH: dict = {}  # the same for torch dtypes, filled on the first tensor (torch is not imported here)
+_TENSOR_TYPE: list = [None]  # torch.Tensor once a tensor was seen: the exact-type test of _pointer
 
 
 class BindingError(TypeError):
@@ -176,10 +177,18 @@ def _pointer(kernel: str, name: str, spec: Array, value):
     C-contiguous, of spec's element type, writable when the kernel writes through it; anything else
     raises TypeError. (A typed object, not an address: ctypes itself refuses one of another element
     type; and ``from_buffer`` / ``from_address`` cost a fraction of ``ndarray.ctypes.data_as``.) The
-    caller keeps ``value`` alive while the pointer is in use."""
+    caller keeps ``value`` alive while the pointer is in use. Runs for every array argument of every
+    call: the exact types are tested first, and each branch is inline."""
     if value is None:
         return None
-    if type(value) is np.ndarray or isinstance(value, np.ndarray):  # the exact type first: the cheap test
+    tp = type(value)
+    if tp is _TENSOR_TYPE[0] or (tp is not np.ndarray and _is_tensor(value)):
+        want = _TORCH.get(spec.ctype) or _torch_dtype(spec.ctype)
+        if value.dtype is not want or not value.is_contiguous() or not value.is_cpu:  # dtypes are singletons
+            raise TypeError(f"{kernel}({name}=...) needs a contiguous CPU {want} tensor, got {value.dtype} on "
+                            f"{value.device} (contiguous={value.is_contiguous()})")
+        return spec.ctype.from_address(value.data_ptr())
+    if tp is np.ndarray or isinstance(value, np.ndarray):
         flags = value.flags
         if value.dtype != _NUMPY[spec.ctype] or not flags.c_contiguous or (spec.writes and not flags.writeable):
             raise TypeError(f"{kernel}({name}=...) needs a C-contiguous{' writable' if spec.writes else ''} "
@@ -188,14 +197,16 @@ def _pointer(kernel: str, name: str, spec: Array, value):
         if flags.writeable and value.size:
             return spec.ctype.from_buffer(value)  # keeps value alive
         return spec.ctype.from_address(value.ctypes.data)  # read-only or empty: from_buffer refuses these
-    torch = sys.modules.get("torch")  # a tensor means torch is imported; this module never imports it
-    if torch is not None and isinstance(value, torch.Tensor):
-        want = _TORCH.get(spec.ctype) or _torch_dtype(spec.ctype)
-        if value.dtype is not want or not value.is_contiguous() or not value.is_cpu:  # dtypes are singletons
-            raise TypeError(f"{kernel}({name}=...) needs a contiguous CPU {want} tensor, got {value.dtype} on "
-                            f"{value.device} (contiguous={value.is_contiguous()})")
-        return spec.ctype.from_address(value.data_ptr())
-    raise TypeError(f"{kernel}({name}=...) needs a numpy array or a torch tensor, got {type(value).__name__}")
+    raise TypeError(f"{kernel}({name}=...) needs a numpy array or a torch tensor, got {tp.__name__}")
+
+
+def _is_tensor(value) -> bool:
+    """Whether value is a torch tensor (then torch is imported: this module never imports it)."""
+    torch = sys.modules.get("torch")
+    if torch is None or not isinstance(value, torch.Tensor):
+        return False
+    _TENSOR_TYPE[0] = torch.Tensor  # the exact-type test of _pointer from now on
+    return True
 
 
 def _mismatch(kernel: str, want, got) -> TypeError:
