@@ -1,1 +1,1 @@
-"""PPO agent, networks, rollout storage and intrinsic rewards."""
+"""The learners (not robots: ManiSkill's `agents` are robots): PPO, networks, GAE, evaluation, intrinsic rewards."""

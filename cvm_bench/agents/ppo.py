@@ -35,9 +35,9 @@ from torch import nn
 from cvm_bench.agents import intrinsic as intrinsic_registry
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import VecEnv, make_vec_env
+from cvm_bench.agents.gae import compute_gae, flatten_time
 from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.networks import ActorCritic
-from cvm_bench.agents.storage import compute_gae, flatten_time
 from cvm_bench.agents.types import RolloutBatch
 from cvm_bench.metrics import EpisodeStats
 

@@ -281,7 +281,7 @@ def test_uniform_random_evaluation_baseline():
 @pytest.mark.parametrize("mode", ["truncated", "always"])
 def test_bootstrap_at_done_modes(mode):
     """Bandit steps all terminate: 'truncated' never bootstraps them, 'always' bootstraps V(final obs)."""
-    from cvm_bench.agents.storage import compute_gae
+    from cvm_bench.agents.gae import compute_gae
 
     cfg = bandit_cfg(bootstrap_at_done=mode)
     trainer = PPOTrainer(cfg, env=BanditVecEnv())

@@ -9,12 +9,12 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import LatentSchedule, TrainedReward, mask_after_end
 from cvm_bench.agents.intrinsic.covariance import CVMBonus
 from cvm_bench.agents.intrinsic.encoders import ENCODERS, DriftProbe
 from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.networks import encode_chunked
-from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 _BONUSES = ("cvm", "ld", "ds")

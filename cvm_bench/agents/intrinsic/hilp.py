@@ -32,6 +32,7 @@ import math
 
 import torch
 
+from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import (
     LatentSchedule,
     TrainedReward,
@@ -41,7 +42,6 @@ from cvm_bench.agents.intrinsic.base import (
 )
 from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.networks import encode_chunked, make_phi
-from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 

@@ -28,6 +28,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import (
     LatentSchedule,
     TrainedReward,
@@ -37,7 +38,6 @@ from cvm_bench.agents.intrinsic.base import (
 )
 from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.networks import encode_chunked, make_phi
-from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 

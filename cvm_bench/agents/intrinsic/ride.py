@@ -23,11 +23,11 @@ from __future__ import annotations
 import torch
 import torch.nn.functional as F
 
+from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
 from cvm_bench.agents.intrinsic.encoders import ForwardDynamics, InverseDynamics
 from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.networks import encode_chunked, make_phi
-from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 

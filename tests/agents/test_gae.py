@@ -3,7 +3,7 @@
 import pytest
 import torch
 
-from cvm_bench.agents.storage import compute_gae, flatten_time
+from cvm_bench.agents.gae import compute_gae, flatten_time
 from cvm_bench.agents.types import RolloutBatch
 
 
