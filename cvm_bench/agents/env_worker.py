@@ -1,6 +1,7 @@
 """The env side of the CPU vector envs: episode seeds, per-env generators, the worker wrapper.
 
-``episode_seed(run_seed, purpose, i, k)`` is THE seed of env i's k-th episode (a pure function).
+``episode_seed(run_seed, purpose, i, k)`` is THE seed of env i's k-th episode (a pure function;
+``cvm_bench.seeding.host_episode_seed``, where every seed and RNG-state helper lives).
 ``make_cpu_env`` builds one CPU ManiSkill env as a gymnasium vector env worker runs it (in a
 spawned process for ``AsyncVectorEnv``, in the trainer's process for ``SyncVectorEnv``):
 
@@ -19,71 +20,22 @@ and ``async`` give the same numbers. It logs the actions since the episode's res
 from __future__ import annotations
 
 import contextlib
-import ctypes
-import multiprocessing
-import os
-import random
-import signal
-import sys
-import warnings
 
 import gymnasium as gym
 import numpy as np
-import torch
 
-PURPOSES = ("train", "eval")
-_M64 = np.uint64(0xFFFFFFFFFFFFFFFF)
+from cvm_bench.process import die_with_parent
+from cvm_bench.seeding import (
+    PURPOSE_CODES,
+    host_episode_seed,
+    rng_state,
+    seed_globals,
+    set_rng_state,
+    worker_seed,
+)
 
-
-def _u64(x) -> np.ndarray:
-    return np.asarray(x, dtype=np.int64).astype(np.uint64)
-
-
-def _splitmix64(x: np.ndarray) -> np.ndarray:
-    """The splitmix64 finaliser on uint64 arrays (wrapping arithmetic)."""
-    with np.errstate(over="ignore"):
-        x = x + np.uint64(0x9E3779B97F4A7C15)
-        x = (x ^ (x >> np.uint64(30))) * np.uint64(0xBF58476D1CE4E5B9)
-        x = (x ^ (x >> np.uint64(27))) * np.uint64(0x94D049BB133111EB)
-        return x ^ (x >> np.uint64(31))
-
-
-def _hash31(*words) -> np.ndarray:
-    h = np.zeros(np.broadcast(*[np.asarray(w) for w in words]).shape, dtype=np.uint64)
-    for w in words:
-        h = _splitmix64(h ^ _u64(w))
-    return (h >> np.uint64(33)).astype(np.int64)  # 31 bits: what ManiSkill's own seeds use
-
-
-def _purpose_code(purpose: str) -> int:
-    if purpose not in PURPOSES:
-        raise ValueError(f"unknown purpose {purpose!r}; valid values: {', '.join(PURPOSES)}")
-    return PURPOSES.index(purpose)
-
-
-def episode_seed(run_seed: int, purpose: str, env_index, episode):
-    """Seed in [0, 2**31) of env ``env_index``'s ``episode``-th episode (0-based) of a run.
-
-    A pure function of its arguments; ``env_index`` and ``episode`` may be int arrays
-    (broadcast; returns an int64 array), else returns an int. ``purpose``: ``train``/``eval``.
-    """
-    code = _purpose_code(purpose)
-    for name, v in (("env_index", env_index), ("episode", episode)):
-        if np.any(np.asarray(v) < 0):
-            raise ValueError(f"episode_seed: {name}={v!r} must be >= 0")
-    out = _hash31(run_seed, code, env_index, episode)
-    return int(out) if out.ndim == 0 else out
-
-
-def worker_seed(run_seed: int, purpose: str, env_index: int) -> int:
-    """Seed of env ``env_index``'s private python/numpy/torch generators (distinct from episode seeds)."""
-    return int(_hash31(run_seed, 16 + _purpose_code(purpose), env_index))
-
-
-def batch_seed(seeds) -> int:
-    """One seed in [0, 2**31) from a set of episode seeds (order-independent; no Python loop)."""
-    seeds = np.atleast_1d(np.asarray(seeds))
-    return int(_hash31(np.bitwise_xor.reduce(_splitmix64(_u64(seeds))).astype(np.int64), len(seeds)))
+PURPOSES = tuple(PURPOSE_CODES)  # "train", "eval": the purpose words of episode_seed
+episode_seed = host_episode_seed  # THE episode seed, defined with every other seed in cvm_bench.seeding
 
 
 class PrivateRng:
@@ -98,22 +50,18 @@ class PrivateRng:
     def __init__(self, seed: int, dedicated: bool = False):
         self.dedicated = dedicated
         outer = None if dedicated else self._get()
-        random.seed(seed)
-        np.random.seed(seed % 2**32)
-        torch.manual_seed(seed)
+        seed_globals(seed)
         if not dedicated:
             self.state = self._get()
             self._set(outer)
 
     @staticmethod
     def _get():
-        return random.getstate(), np.random.get_state(), torch.get_rng_state()
+        return rng_state(cuda=False)  # a CPU env's draws: python, numpy, torch CPU
 
     @staticmethod
     def _set(state) -> None:
-        random.setstate(state[0])
-        np.random.set_state(state[1])
-        torch.set_rng_state(state[2])
+        set_rng_state(state)
 
     @contextlib.contextmanager
     def active(self):
@@ -127,27 +75,6 @@ class PrivateRng:
         finally:
             self.state = self._get()
             self._set(outer)
-
-
-def die_with_parent() -> None:
-    """In a spawned worker on Linux: the kernel SIGKILLs this process when its parent exits.
-
-    ``prctl(PR_SET_PDEATHSIG, SIGKILL)`` through ctypes; a no-op on other platforms and in the
-    main process. The signal follows the parent THREAD that spawned the worker, so build async
-    vector envs from a thread that lives as long as they do (the main thread).
-    """
-    parent = multiprocessing.parent_process()
-    if not sys.platform.startswith("linux") or parent is None:
-        return
-    try:
-        libc = ctypes.CDLL(None, use_errno=True)
-        if libc.prctl(1, int(signal.SIGKILL), 0, 0, 0) != 0:  # 1 = PR_SET_PDEATHSIG
-            warnings.warn(f"prctl(PR_SET_PDEATHSIG) failed: {os.strerror(ctypes.get_errno())}", stacklevel=2)
-    except (OSError, AttributeError) as e:
-        warnings.warn(f"prctl(PR_SET_PDEATHSIG) unavailable: {e}", stacklevel=2)
-        return
-    if os.getppid() != parent.pid:  # the parent died before prctl took effect
-        os._exit(1)
 
 
 class SeededEpisodes(gym.Wrapper):
@@ -235,7 +162,7 @@ def make_cpu_env(task: str, obs_mode: str, env_kwargs: dict, run_seed: int, purp
 
     ``worker_process``: this runs in a spawned worker (die with the parent process).
     """
-    if worker_process:
+    if worker_process:  # the kernel kills this worker when the trainer that spawned it dies
         die_with_parent()
     from mani_skill.utils.wrappers.gymnasium import CPUGymWrapper
 

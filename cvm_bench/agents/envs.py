@@ -42,17 +42,12 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-from cvm_bench.agents.env_worker import (
-    PURPOSES,
-    SeededEpisodes,
-    batch_seed,
-    episode_seed,
-    make_cpu_env,
-    wrap_maniskill,
-)
+from cvm_bench.agents.env_worker import PURPOSES, SeededEpisodes, make_cpu_env, wrap_maniskill
 from cvm_bench.agents.types import Obs
 from cvm_bench.agents.vec_base import StepResult, VecEnv, check_vec_args
 from cvm_bench.metrics import Metric, declared_metrics
+from cvm_bench.seeding import batch_seed
+from cvm_bench.seeding import host_episode_seed as episode_seed
 
 __all__ = ["OBS_KEYS", "GymVecEnv", "ManiSkillBatchVecEnv", "SeededEpisodes", "StepResult", "VecEnv",
            "build_vec_env", "check_task", "episode_seed", "make_vec_env", "resolve_sim_backend", "task_metrics",

@@ -31,7 +31,6 @@ optimisers, RNG generators and Python values go through ``get_extra_state`` /
 
 from __future__ import annotations
 
-import contextlib
 import copy
 import dataclasses
 from typing import Any
@@ -40,9 +39,10 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.mixture import PolicyMixtureBuffer
-from cvm_bench.agents.storage import flatten_time
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
+from cvm_bench.seeding import seeded
 
 
 class IntrinsicReward(nn.Module):
@@ -104,14 +104,6 @@ def mask_after_end(bonus: torch.Tensor, dones: torch.Tensor) -> torch.Tensor:
 
 
 # ----------------------------------------------------------------------------- helpers
-@contextlib.contextmanager
-def seeded(seed: int):
-    """Draw network initialisations from ``seed`` without touching the global torch RNG."""
-    with torch.random.fork_rng(devices=[]):
-        torch.manual_seed(int(seed))
-        yield
-
-
 def check_positive(**values: float) -> None:
     """ValueError naming the first value that is not > 0."""
     for name, v in values.items():
