@@ -50,8 +50,11 @@ NOT_HASHED = ("checkpoint_every", "keep_checkpoints")
 
 
 def preset_for_task(task: str) -> str:
-    """The preset a task uses with ``preset="auto"``: room coverage -> habitat, else maniskill."""
-    return "habitat" if "RoomCoverage" in task else "maniskill"
+    """The preset a task uses with ``preset="auto"``: its class's ``PRESET`` (room coverage: habitat;
+    manipulation and ManiSkill's tasks: maniskill; :func:`cvm_bench.tasks.task_fact`)."""
+    from cvm_bench.tasks import task_fact
+
+    return task_fact(task, "PRESET")
 
 
 @dataclass(frozen=True)

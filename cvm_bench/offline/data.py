@@ -17,6 +17,7 @@ import torch
 
 from cvm_bench.agents.types import EnvSpec, Obs, RolloutBatch
 from cvm_bench.offline.datasets import CARD_NAME, H5_NAME, JSON_NAME
+from cvm_bench.tasks import task_fact
 
 
 @dataclass
@@ -61,7 +62,7 @@ class OfflineData:
     def spec(self, num_envs: int, device: torch.device | str = "cpu") -> EnvSpec:
         """The EnvSpec of the dataset's observations and actions for a batch of ``num_envs`` columns."""
         obs_shapes = {k: tuple(v.shape[1:]) for k, v in self.frames.items()}
-        domain = "navigation" if "RoomCoverage" in self.card["task"] else "manipulation"
+        domain = task_fact(self.card["task"], "domain")
         if self.discrete:
             n = int(self.card.get("num_actions") or int(self.actions.max()) + 1)
             return EnvSpec(obs_shapes, (), n, num_envs, torch.device(device), domain)

@@ -46,21 +46,12 @@ VERSION = 1
 H5_NAME, JSON_NAME, CARD_NAME = "trajectories.h5", "trajectories.json", "card.json"
 OBS_MODES = ("state", "rgb", "depth", "rgbd")
 
-# The paper's dataset sizes (Tables 6 and 7): teleoperated trajectories per navigation tier,
-# expert demonstrations per manipulation task.
-DEFAULT_EPISODES: dict[str, int] = {
-    "CVM-RoomCoverage-Easy-v1": 150,
-    "CVM-RoomCoverage-Medium-v1": 170,
-    "CVM-RoomCoverage-Hard-v1": 200,
-    "CVM-Grasp-v1": 100,
-    "CVM-Handover-v1": 150,
-    "CVM-TargetedHandover-v1": 200,
-}
-
-
 def default_episodes(task: str) -> int:
-    """The paper's count for ``task`` (Tables 6/7), 100 for a task the paper does not list."""
-    return DEFAULT_EPISODES.get(task, 100)
+    """The task class's ``DATASET_EPISODES``: the paper's count (Tables 6/7: teleoperated trajectories per
+    navigation tier, expert demonstrations per manipulation task), 100 for a task without one."""
+    from cvm_bench.tasks import task_fact
+
+    return int(task_fact(task, "DATASET_EPISODES"))
 
 
 def datasets_root() -> Path:
@@ -280,7 +271,7 @@ def collect(
 ) -> dict:
     """Roll out the solver of ``task`` for ``episodes`` episodes into ``out_dir``; returns the card.
 
-    episodes: default the paper's count (:data:`DEFAULT_EPISODES`). out_dir: default
+    episodes: default the paper's count (:func:`default_episodes`). out_dir: default
     :func:`default_dataset_dir`. Episode i uses seed ``seed + i``. ``env_kwargs`` are added to
     the solver's own ``gym.make`` kwargs (e.g. ``max_episode_steps``, ``camera_size``).
     ``episode_seeds``: explicit reset seeds, one per episode, instead of ``seed + i`` (e.g. demos of

@@ -22,25 +22,21 @@ from typing import Any
 
 from cvm_bench.metrics import SUCCESS_METRICS, Metric
 from cvm_bench.suites.results import ADHOC_SUITE, LEGACY_METRICS, Group, Stat, stat, union_metrics
+from cvm_bench.tasks import cvm_task_ids, task_fact
 
-# Paper column order (Table 2) and short names; other tasks follow, sorted.
-TASK_ORDER = ("CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1",
-              "CVM-Grasp-v1", "CVM-Handover-v1", "CVM-TargetedHandover-v1")
-TASK_SHORT = {
-    "CVM-RoomCoverage-Easy-v1": "Nav-easy", "CVM-RoomCoverage-Medium-v1": "Nav-medium",
-    "CVM-RoomCoverage-Hard-v1": "Nav-hard", "CVM-Grasp-v1": "Grasp", "CVM-Handover-v1": "Handover",
-    "CVM-TargetedHandover-v1": "Targeted Handover",
-}
 BASELINE_METHOD = "ppo"  # plain PPO: the throughput baseline
 FORMATS = ("md", "csv", "html")
 
 
 def task_sort_key(task: str) -> tuple:
-    return (TASK_ORDER.index(task), "") if task in TASK_ORDER else (len(TASK_ORDER), task)
+    """Columns in the paper's order (Table 2: :func:`cvm_bench.tasks.cvm_task_ids`), other tasks after, sorted."""
+    order = cvm_task_ids()
+    return (order.index(task), "") if task in order else (len(order), task)
 
 
 def short_task(task: str) -> str:
-    return TASK_SHORT.get(task, task)
+    """A task's column name: its class's ``LEADERBOARD_COLUMN``, else its id."""
+    return task_fact(task, "LEADERBOARD_COLUMN") or task
 
 
 @dataclass

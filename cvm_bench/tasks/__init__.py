@@ -10,11 +10,16 @@ lazy specs are put back: :func:`restore_lazy_specs`). The lazy entry point choos
 (room coverage; no SAPIEN import), anything else the ManiSkill env; :func:`time_limit` gives
 either its batched time limit. So the first env and every later one are built the same way.
 
-ManiSkill's registry is the truth about which tasks exist: ``task_ids()`` reads it. The only
-hand-kept table is ``LAZY_TASKS`` (id -> module, horizon), needed to register before the
-modules are imported; ``tests/test_foundation.py`` holds it equal to the registry.
+ManiSkill's registry is the truth about which tasks exist: ``task_ids()`` reads it. A task's facts
+(horizon, domain, solver, preset, dataset size, leaderboard column: :mod:`cvm_bench.tasks.facts`) are
+class attributes; :func:`task_facts` gives the class that holds them, for a cvm-bench id its SAPIEN-free
+facts class (the torch simulator's tasks need no ManiSkill), for any other ManiSkill's registered class.
+``LAZY_TASKS`` (id -> module, horizon), needed to register before the modules are imported, is read
+from the facts classes' source (:func:`cvm_bench.tasks.facts.static_facts`); ``tests/test_foundation.py``
+holds it equal to the registry.
 
-A new task: a module with an ``@register_env`` class, plus its line in ``LAZY_TASKS``.
+A new task: a module with an ``@register_env`` class that inherits its facts class, plus that class's
+line in :data:`cvm_bench.tasks.facts.FACT_CLASSES`.
 """
 
 from __future__ import annotations
@@ -24,15 +29,12 @@ import warnings
 from functools import partial
 from typing import Any
 
-LAZY_TASKS: dict[str, tuple[str, int]] = {
-    # id: (module that registers it, max_episode_steps of its @register_env)
-    "CVM-Grasp-v1": ("cvm_bench.tasks.grasp", 100),
-    "CVM-Handover-v1": ("cvm_bench.tasks.handover", 200),
-    "CVM-TargetedHandover-v1": ("cvm_bench.tasks.targeted_handover", 250),
-    "CVM-RoomCoverage-Easy-v1": ("cvm_bench.tasks.room_coverage", 3000),
-    "CVM-RoomCoverage-Medium-v1": ("cvm_bench.tasks.room_coverage", 3000),
-    "CVM-RoomCoverage-Hard-v1": ("cvm_bench.tasks.room_coverage", 3000),
-}
+from cvm_bench.tasks.facts import FACT_CLASSES, TaskFacts, load_facts_class, static_facts
+
+LAZY_TASKS: dict[str, tuple[str, int]] = {f["UID"]: (f["MANISKILL_MODULE"], f["MAX_EPISODE_STEPS"])
+                                          for f in static_facts()}
+"""id -> (module that registers it, its horizon), from the facts classes (no import of their modules)."""
+_FACTS_OF: dict[str, str] = {f["UID"]: ref for f, ref in zip(static_facts(), FACT_CLASSES)}
 SIM_BACKENDS = ("auto", "cpu", "physx_cpu", "gpu", "cuda", "physx_cuda", "torch")
 """The ``sim_backend`` values ``gym.make`` takes for a CVM id (ManiSkill's names, and the torch simulator)."""
 TASK_MODULES: tuple[str, ...] = tuple(dict.fromkeys(m for m, _ in LAZY_TASKS.values()))
@@ -83,6 +85,36 @@ def task_id_of(cls: type) -> str:
         if spec.cls is cls:
             return uid
     raise ValueError(f"{cls.__name__} is not a registered ManiSkill task")
+
+
+def cvm_task_ids() -> tuple[str, ...]:
+    """The cvm-bench task ids in the paper's column order (Table 2), read without importing any task module."""
+    return tuple(LAZY_TASKS)
+
+
+def task_facts(task_id: str) -> type | None:
+    """The class holding ``task_id``'s facts (:class:`cvm_bench.tasks.facts.TaskFacts` names them).
+
+    A cvm-bench id: its SAPIEN-free facts class (imports no ManiSkill; the room tiers' import torch), which
+    both backends' task classes inherit. Any other id: ManiSkill's registered class (imports ManiSkill), or
+    None where ManiSkill is missing or does not know the id.
+    """
+    if task_id in _FACTS_OF:
+        return load_facts_class(_FACTS_OF[task_id])
+    try:
+        import mani_skill.envs  # noqa: F401  (registers ManiSkill's own tasks)
+        from mani_skill.utils.registration import REGISTERED_ENVS
+    except ImportError:  # a torch-only machine: no ManiSkill task has facts there
+        return None
+    spec = REGISTERED_ENVS.get(task_id)
+    return None if spec is None else spec.cls
+
+
+def task_fact(task_id: str, name: str) -> Any:
+    """Fact ``name`` of ``task_id`` (:func:`task_facts`), :class:`TaskFacts`' default where the class has none
+    (a ManiSkill built-in) or the id is unknown."""
+    default = getattr(TaskFacts, name)  # AttributeError for a name that is no fact
+    return getattr(task_facts(task_id), name, default)
 
 
 def _make_lazy(env_id: str, **kwargs: Any):

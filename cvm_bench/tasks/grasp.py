@@ -8,10 +8,11 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from cvm_bench.tasks.bimanual import BimanualPepperEnv
+from cvm_bench.tasks.facts import GraspFacts
 
 
-@register_env("CVM-Grasp-v1", max_episode_steps=100)
-class GraspEnv(BimanualPepperEnv):
+@register_env(GraspFacts.UID, max_episode_steps=GraspFacts.MAX_EPISODE_STEPS)
+class GraspEnv(GraspFacts, BimanualPepperEnv):
     """
     **Task Description:**
     Two Panda arms face each other across a table. The designated (left, ``agents[0]``) arm must grasp

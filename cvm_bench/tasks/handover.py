@@ -8,10 +8,11 @@ import torch
 from mani_skill.utils.registration import register_env
 
 from cvm_bench.tasks.bimanual import BimanualPepperEnv
+from cvm_bench.tasks.facts import HandoverFacts
 
 
-@register_env("CVM-Handover-v1", max_episode_steps=200)
-class HandoverEnv(BimanualPepperEnv):
+@register_env(HandoverFacts.UID, max_episode_steps=HandoverFacts.MAX_EPISODE_STEPS)
+class HandoverEnv(HandoverFacts, BimanualPepperEnv):
     """
     **Task Description:**
     Two Panda arms face each other across a table. The left arm (``agents[0]``) must pick up the red,

@@ -542,17 +542,17 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         return self._goal
 
 
-@register_env("CVM-RoomCoverage-Easy-v1", max_episode_steps=3000)
+@register_env(EasyTier.UID, max_episode_steps=EasyTier.MAX_EPISODE_STEPS)
 class RoomCoverageEasyEnv(EasyTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Easy: 1 floor, 6 rooms (tier 1F6R-easy).\n"
 
 
-@register_env("CVM-RoomCoverage-Medium-v1", max_episode_steps=3000)
+@register_env(MediumTier.UID, max_episode_steps=MediumTier.MAX_EPISODE_STEPS)
 class RoomCoverageMediumEnv(MediumTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Medium: 1 floor, 9 rooms (tier 1F9R-medium).\n"
 
 
-@register_env("CVM-RoomCoverage-Hard-v1", max_episode_steps=3000)
+@register_env(HardTier.UID, max_episode_steps=HardTier.MAX_EPISODE_STEPS)
 class RoomCoverageHardEnv(HardTier, RoomCoverageEnv):
     __doc__ = RoomCoverageEnv.__doc__ + "\n    Hard: 2 floors, 18 rooms, narrow corridors, a ramp (tier 2F18R-hard).\n"
 

@@ -55,19 +55,31 @@ class RoomTier:
     """The registered horizon (control steps; the paper's 3000-step episodes)."""
     domain = "navigation"
     """Task family, read by the trainer's VecEnv into ``EnvSpec.domain``."""
+    MANISKILL_MODULE = "cvm_bench.tasks.room_coverage"
+    """The module whose ``@register_env`` registers the ManiSkill task (:mod:`cvm_bench.tasks.facts`)."""
+    PRESET = "habitat"
+    """The ``TrainConfig`` preset of ``preset="auto"``: the paper's Table 5 (embodied navigation)."""
+    # each tier sets DATASET_EPISODES (teleoperated trajectories, the paper's Table 6) and LEADERBOARD_COLUMN
+    SOLVER = "cvm_bench.tasks.solutions.explorer:solve_episode"
+    """The scripted solver (frontier exploration, then the goal)."""
+    SOLVER_KWARGS = {"control_mode": "se2_discrete"}
+    """The ``gym.make`` kwargs the solver needs."""
 
 
 class EasyTier(RoomTier):
     UID, TIER = "CVM-RoomCoverage-Easy-v1", "1F6R-easy"
+    DATASET_EPISODES, LEADERBOARD_COLUMN = 150, "Nav-easy"
 
 
 class MediumTier(RoomTier):
     UID, TIER = "CVM-RoomCoverage-Medium-v1", "1F9R-medium"
+    DATASET_EPISODES, LEADERBOARD_COLUMN = 170, "Nav-medium"
 
 
 class HardTier(RoomTier):
     UID, TIER = "CVM-RoomCoverage-Hard-v1", "2F18R-hard"
     GOAL_MIN_HOP_FRAC = 0.5
+    DATASET_EPISODES, LEADERBOARD_COLUMN = 200, "Nav-hard"
 
 
 ROOM_TIERS: dict[str, type[RoomTier]] = {t.UID: t for t in (EasyTier, MediumTier, HardTier)}

@@ -4,11 +4,12 @@ from __future__ import annotations
 
 from mani_skill.utils.registration import register_env
 
+from cvm_bench.tasks.facts import TargetedHandoverFacts
 from cvm_bench.tasks.handover import HandoverEnv
 
 
-@register_env("CVM-TargetedHandover-v1", max_episode_steps=250)
-class TargetedHandoverEnv(HandoverEnv):
+@register_env(TargetedHandoverFacts.UID, max_episode_steps=TargetedHandoverFacts.MAX_EPISODE_STEPS)
+class TargetedHandoverEnv(TargetedHandoverFacts, HandoverEnv):
     """
     **Task Description:**
     As CVM-Handover-v1, but the pepper lies among 4-8 distractors (boxes, cylinders, spheres, capsules,

@@ -32,7 +32,6 @@ import numpy as np
 
 from cvm_bench.coverage.floorplan import CellClass
 from cvm_bench.tasks.rover_spec import MAX_ANGULAR, MAX_LINEAR, ROVER_RADIUS
-from cvm_bench.tasks.solutions import register_solver
 
 PLAN_CELL = 0.1
 CLEARANCE = ROVER_RADIUS + 0.08
@@ -414,6 +413,3 @@ def solve_episode(env, seed: int) -> dict:
     return {"success": success, "coverage": float(info["coverage"][0]),
             "revealed_area_m2": float(info["revealed_area_m2"][0]), "steps": ex.steps}
 
-
-for _task in ("CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"):
-    register_solver(_task, control_mode="se2_discrete")(solve_episode)

@@ -22,8 +22,6 @@ import numpy as np
 import sapien
 from transforms3d.quaternions import mat2quat
 
-from cvm_bench.tasks.solutions import register_solver
-
 OPEN, CLOSED = 1.0, -1.0
 RIGHT_TILT_DEG = 50.0
 
@@ -233,7 +231,6 @@ def _lift_left(solver: BimanualSolver, grasp: sapien.Pose, local_x: float = 0.0)
     return solver.move(solver.left, sapien.Pose(grasp.p + np.array([0, 0, 0.15]), grasp.q))
 
 
-@register_solver("CVM-Grasp-v1", control_mode="pd_joint_pos")
 def solve_grasp(env, seed: int) -> dict:
     """Top-down grasp of the pepper's middle with the left hand, lift, hold to the end."""
     env.reset(seed=seed, options={"reconfigure": True})
@@ -321,7 +318,6 @@ def _handover(solver: BimanualSolver, local_x: float = 0.0) -> bool:
     return solver.move(right, sapien.Pose(back.p + np.array([0.0, 0.05, 0.03]), back.q))
 
 
-@register_solver("CVM-Handover-v1", control_mode="pd_joint_pos")
 def solve_handover(env, seed: int) -> dict:
     """Left top-down grasp, carry to HANDOVER_POINT tip-first, right tilted grasp of the tip, release."""
     env.reset(seed=seed, options={"reconfigure": True})
@@ -330,7 +326,6 @@ def solve_handover(env, seed: int) -> dict:
     return solver.finish()
 
 
-@register_solver("CVM-TargetedHandover-v1", control_mode="pd_joint_pos")
 def solve_targeted_handover(env, seed: int) -> dict:
     """As the handover: the top-down approach to the pepper's middle clears the pile around it."""
     env.reset(seed=seed, options={"reconfigure": True})
