@@ -3,6 +3,10 @@
 The dataset holds the solver's demonstrations of exactly the episodes the evaluation plays
 (CVM-Grasp-v1, state observations), so a few hundred gradient updates suffice for the test to
 separate a learner that works from one that does not within the test-time budget.
+
+``slow`` (minutes on 2 cores; ``make test-slow``, and CI's second pytest run): the default run covers the
+same learners cheaply, on hand-built inputs (tests/offline/test_sac.py: SAC+BC and BC each learn what they
+should, every term of the losses) and end to end on Grasp (tests/offline/test_offline_train.py).
 """
 
 import pytest
@@ -33,6 +37,7 @@ def _success(dataset, algo, out):
     return train(cfg, out, progress=False)["success_rate"]
 
 
+@pytest.mark.slow
 def test_sac_bc_at_least_bc(eval_demos, tmp_path):
     bc = _success(eval_demos, "bc", tmp_path / "bc")
     sac = _success(eval_demos, "sac_bc", tmp_path / "sac")
