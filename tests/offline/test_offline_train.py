@@ -1,23 +1,19 @@
-"""`cvm-bench train --regime offline` end to end: run directory, metrics schema, exact --resume."""
+"""`cvm-bench train --regime offline` end to end, in this process: run directory, metrics schema, exact --resume,
+the offline flags' errors. (`cvm-bench train`'s one real subprocess run is tests/agents/test_train_cli.py's.)"""
 
 import json
-import os
-import subprocess
-import sys
+
+from cvm_bench.commands import main
 
 TIMING = {"time_s", "charts/SPS", "sps", "wall_time_s", "offline/bonus_fit_s"}
-ENV = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}
 
 
 def _train(dataset, out, *extra):
-    cmd = [sys.executable, "-m", "cvm_bench", "train", "--task", "CVM-Grasp-v1", "--method", "cvm",
-           "--regime", "offline", "--dataset", str(dataset), "--steps", "40", "--seed", "3", "--out", str(out),
-           "--eval-episodes", "1", "--checkpoint-every", "1", "--no-progress",
-           "--set", "num_steps=10", "--set", "eval_every=2", "--set", "keep_checkpoints=10",
-           "--set", 'offline_kwargs={"bonus_updates": 2, "hidden": [32, 32], "batch_size": 32}', *extra]
-    proc = subprocess.run(cmd, capture_output=True, text=True, env=ENV, timeout=600)
-    assert proc.returncode == 0, proc.stderr[-3000:]
-    return proc
+    argv = ["train", "--task", "CVM-Grasp-v1", "--method", "cvm", "--regime", "offline", "--dataset", str(dataset),
+            "--steps", "40", "--seed", "3", "--out", str(out), "--eval-episodes", "1", "--checkpoint-every", "1",
+            "--no-progress", "--set", "num_steps=10", "--set", "eval_every=2", "--set", "keep_checkpoints=10",
+            "--set", 'offline_kwargs={"bonus_updates": 2, "hidden": [32, 32], "batch_size": 32}', *extra]
+    assert main(argv) == 0
 
 
 def _rows(run):
@@ -25,7 +21,7 @@ def _rows(run):
             for line in (run / "metrics.jsonl").read_text().splitlines()]
 
 
-def test_offline_run_directory_and_exact_resume(grasp_dataset, tmp_path):
+def test_offline_run_directory_and_exact_resume(grasp_dataset, tmp_path, capsys):
     ref = tmp_path / "ref"
     _train(grasp_dataset, ref)
     config = json.loads((ref / "config.json").read_text())
@@ -37,6 +33,7 @@ def test_offline_run_directory_and_exact_resume(grasp_dataset, tmp_path):
         assert isinstance(rows[-1][k], float), k
     assert "eval/success_once" in rows[1] and "eval/success_once" in rows[3] and "eval/success_once" not in rows[0]
     final = json.loads((ref / "final.json").read_text())
+    assert json.loads(capsys.readouterr().out.strip().splitlines()[-1]) == final
     assert final["env_steps"] == 40 and final["success_rate"] == rows[-1]["eval/success_once"]
     assert any((ref / "tb").iterdir())
 
@@ -52,8 +49,8 @@ def test_offline_run_directory_and_exact_resume(grasp_dataset, tmp_path):
     assert again == {k: v for k, v in final.items() if k not in TIMING}
 
 
-def test_offline_flags_are_checked(grasp_dataset, tmp_path):
-    base = [sys.executable, "-m", "cvm_bench", "train", "--method", "ppo", "--steps", "10", "--out", str(tmp_path / "x")]
+def test_offline_flags_are_checked(grasp_dataset, tmp_path, capsys):
+    base = ["train", "--method", "ppo", "--steps", "10", "--out", str(tmp_path / "x")]
     cases = [
         (["--task", "CVM-Grasp-v1", "--regime", "offline"], "needs --dataset"),
         (["--task", "CVM-Handover-v1", "--regime", "offline", "--dataset", str(grasp_dataset)], "is of CVM-Grasp-v1"),
@@ -62,5 +59,7 @@ def test_offline_flags_are_checked(grasp_dataset, tmp_path):
           "--set", 'offline_kwargs={"dataset_noise": 2}'], "dataset_noise must be a number in [0, 1], got 2"),
     ]
     for args, match in cases:
-        proc = subprocess.run(base + args, capture_output=True, text=True, env=ENV, timeout=300)
-        assert proc.returncode == 2 and match in proc.stderr, proc.stderr[-2000:]
+        assert main(base + args) == 2, args
+        err = capsys.readouterr().err
+        assert match in err and len(err.strip().splitlines()) == 1, err
+    assert not (tmp_path / "x").exists()
