@@ -2,7 +2,9 @@
 
 One module-scoped suite (1 task x 2 methods x 2 seeds) is shared by the tests
 that read its results (leaderboard, report, coverage maps), so the real runs are
-paid for once.
+paid for once. That a resumed run equals an uninterrupted one is the trainer's promise, tested once
+with a real SIGKILL in tests/agents/test_determinism.py; here, that the runner resumes (never restarts
+or redoes) a killed run.
 """
 
 from __future__ import annotations
@@ -41,7 +43,6 @@ checkpoint_every = 1
 tensorboard = false
 env_kwargs = {{ max_episode_steps = 40 }}
 """
-TIMING_KEYS = {"time_s", "charts/SPS", "sps", "wall_time_s"}
 
 
 def _cli(*args: str) -> list[str]:
@@ -136,22 +137,6 @@ def test_kill_and_rerun_loses_nothing_and_redoes_nothing(suite_run, capsys):
     assert _last_json(capsys.readouterr().out)["skipped"] == len(run_ids)
 
 
-def test_resumed_run_equals_an_uninterrupted_one(suite_run, tmp_path):
-    """The run killed mid-way and resumed by the runner matches the same config trained in one go."""
-    from cvm_bench.agents.config import TrainConfig
-    from cvm_bench.agents.rundir import train
-
-    d = suite_run["out"] / suite_run["killed_in"]
-    bench = json.loads((d / "bench.json").read_text())
-    ref = train(TrainConfig.from_dict(bench["config"]), tmp_path / "ref", progress=False)
-    got = json.loads((d / "final.json").read_text())
-    assert {k: v for k, v in got.items() if k not in TIMING_KEYS} == \
-        {k: v for k, v in ref.items() if k not in TIMING_KEYS}
-    rows = lambda p: [{k: v for k, v in json.loads(x).items() if k not in TIMING_KEYS}  # noqa: E731
-                      for x in p.read_text().splitlines()]
-    assert rows(d / "metrics.jsonl") == rows(tmp_path / "ref" / "metrics.jsonl")
-
-
 def test_leaderboard_of_the_real_runs(suite_run, capsys):
     assert main(["leaderboard", str(suite_run["out"]), "--format", "csv"]) == 0
     rows = [line.split(",") for line in capsys.readouterr().out.strip().splitlines()[1:]]
@@ -190,21 +175,22 @@ def test_coverage_map_of_a_real_evaluation_episode(suite_run, tmp_path, capsys):
     assert "episode 9 not found" in err and "valid: [0]" in err
 
 
-def test_report_of_the_real_runs_in_chromium(suite_run, tmp_path, capsys):
-    from browser import check_report_in_browser
+def test_report_of_the_real_runs(suite_run, tmp_path, capsys):
+    """Every image there and a real picture (the page in a browser is test_report.py's one launch)."""
+    from browser import check_report_files
 
     report = tmp_path / "report"
     assert main(["report", str(suite_run["out"]), "--out", str(report)]) == 0
     assert "2 coverage maps" in capsys.readouterr().out  # one per method (lowest seed)
-    dom = check_report_in_browser(report / "index.html", tmp_path, set(METHODS))
-    assert len(re.findall(r"<figure class=.map.>", dom)) == 2
+    page = check_report_files(report / "index.html", set(METHODS))
+    assert len(re.findall(r"<figure class=.map.>", page)) == 2
 
 
 def test_throughput_json(capsys):
-    assert main(["throughput", "--task", "PushCube-v1", "--methods", "rnd", "--steps", "100", "--num-envs", "1",
-                 "--json"]) == 0
+    assert main(["throughput", "--task", "PushCube-v1", "--methods", "rnd", "--steps", "50", "--num-envs", "1",
+                 "--json"]) == 0  # one iteration of each method
     res = _last_json(capsys.readouterr().out)
-    assert res["task"] == "PushCube-v1" and res["steps"] == 100
+    assert res["task"] == "PushCube-v1" and res["steps"] == 50
     assert list(res["methods"]) == ["ppo", "rnd"]  # the baseline is added first
     none, rnd = res["methods"]["ppo"], res["methods"]["rnd"]
     assert none["overhead_pct"] == 0.0 and none["steps_per_s"] > 0 and rnd["steps_per_s"] > 0
