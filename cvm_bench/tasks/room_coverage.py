@@ -4,7 +4,7 @@ The ``cvm_rover`` (see :mod:`cvm_bench.tasks.rover`) drives through a procedural
 floor plan (:class:`cvm_bench.coverage.FloorPlan`) of the tier's room and floor
 counts; walls, floor slabs and ramps are PhysX static boxes built from the plan,
 and the goal is a red post (visual only: the rover drives through it).
-A fog-of-war map (:class:`cvm_bench.coverage.BatchedCoverage`, paper eq. 28)
+A fog-of-war map (:func:`cvm_bench.coverage.backend.make_coverage`, paper eq. 28)
 records the floor the robot's 90-degree, 5 m sensor has seen; ``info`` reports
 it every step; ``coverage_device`` picks its implementation ("auto": the torch path on the
 env device with the GPU sim, the numpy/open3d reference with the CPU sim; None: the
@@ -34,8 +34,8 @@ from mani_skill.utils.registration import register_env
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import SimConfig
 
+from cvm_bench.coverage.backend import Coverage, make_coverage
 from cvm_bench.coverage.floorplan import FloorPlan
-from cvm_bench.coverage.fog import BatchedCoverage
 from cvm_bench.tasks import restore_lazy_specs
 from cvm_bench.tasks.common import check_action, check_robot_uids
 from cvm_bench.tasks.room_records import EpisodeRecords
@@ -200,7 +200,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         self._plans: list[FloorPlan] = []
         self.num_scene_builds = 0
         """How often the PhysX scene was built (reconfigurations), for checks that resets keep it."""
-        self._coverage: BatchedCoverage | None = None
+        self._coverage: Coverage | None = None
         self._plan_history: dict[int, list[FloorPlan]] = {}
         self._plan_version = -1
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
@@ -267,8 +267,8 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
             dev = self._coverage_device
             if dev == "auto":
                 dev = self.device if self.gpu_sim_enabled else None
-            self._coverage = BatchedCoverage(plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
-                                             max_range=self.max_range, device=dev)
+            self._coverage = make_coverage(plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
+                                           max_range=self.max_range, device=dev)
         else:
             self._coverage.set_plans(plans)
         self._build_spawn_tables(plans)
@@ -361,7 +361,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         """Reveal every env's current view and take its depth scan (pose (N, 4) x, y, yaw, floor):
         the coverage rays and the scan rays of all envs go in one raycast call."""
         kw = dict(num_rays=self.scan_rays, scan_fov_deg=self._obs_scan_fov, scan_max_range=self.max_range)
-        if isinstance(self._coverage, BatchedCoverage):  # the host reference: one host copy of the poses
+        if self._coverage.device is None:  # a host backend (numpy state): one host copy of the poses
             p = np.array(pose.detach().cpu().numpy().T, dtype=np.float64, order="C")  # (4, N) rows x, y, yaw, floor
             out = self._coverage.reveal_and_scan(p[0], p[1], p[2], p[3].astype(np.int64), **kw)
             new_area, scan = (torch.from_numpy(v).to(self.device) for v in out)  # no copy on the CPU
@@ -531,7 +531,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         return list(self._plans)
 
     @property
-    def coverage_map(self) -> BatchedCoverage:
+    def coverage_map(self) -> Coverage:
         """The live fog-of-war maps of the N envs: the numpy reference in host memory (CPU sim default), or
         the torch path on ``coverage_device`` (GPU sim default)."""
         return self._coverage

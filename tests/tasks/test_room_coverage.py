@@ -509,14 +509,13 @@ def test_bad_robot_and_bad_actions_named():
 
 def test_torch_coverage_path_matches_the_reference_in_the_env():
     """coverage_device="cpu" runs the coverage helper's torch path inside the env (GPU sim's default)."""
-    from cvm_bench.coverage.fog import BatchedCoverage
 
     runs = []
     for dev in (None, "cpu"):
         env = _make(layout_seed=2, obs_mode="depth", image_size=16, coverage_device=dev, max_episode_steps=80)
         try:
             u = env.unwrapped
-            assert isinstance(u.coverage_map, BatchedCoverage) == (dev is None)
+            assert (u.coverage_map.device is None) == (dev is None)
             env.reset(seed=4)
             rng = np.random.default_rng(0)
             cov, seen = [], []
