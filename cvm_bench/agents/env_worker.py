@@ -144,7 +144,12 @@ class SeededEpisodes(gym.Wrapper):
 
 
 def wrap_maniskill(env: gym.Env, obs_mode: str) -> gym.Env:
-    """Image modes -> {state, rgb, depth} dict observations; Dict (multi-agent) actions -> one Box."""
+    """Image modes -> {state, rgb, depth} dict observations; Dict (multi-agent) actions -> one Box.
+    The torch simulator's env gets the same layout from its own wrapper (no ManiSkill import)."""
+    if getattr(env.unwrapped, "sim_backend", None) == "torch":
+        from cvm_bench.sim.spaces import FlattenObservation
+
+        return env if obs_mode == "state" else FlattenObservation(env)
     from mani_skill.utils.wrappers.flatten import FlattenActionSpaceWrapper, FlattenRGBDObservationWrapper
 
     if obs_mode != "state":

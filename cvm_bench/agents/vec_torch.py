@@ -64,21 +64,15 @@ class TorchVecEnv(VecEnv):
         self.metrics = declared_metrics(cls)
         self._keys = tuple(dict.fromkeys(m.info_key for m in self.metrics))
         self._first = True
+        from cvm_bench.sim.spaces import FlattenObservation
+
+        self._flatten = FlattenObservation(self.env)
 
     # ------------------------------------------------------------------ observations
     def _flat(self, obs) -> Obs:
         """The env's observation -> {"state", "depth", "rgb"} tensors on ``device`` (ManiSkill's flattening)."""
-        if isinstance(obs, torch.Tensor):
-            return {"state": obs.to(self.device)}
-        from cvm_bench.sim.spaces import flatten_obs
-
-        images = obs.get("sensor_data", {}).get("rover_camera", {})
-        rest = {k: v for k, v in obs.items() if k not in ("sensor_data", "sensor_param")}
-        out = {"state": flatten_obs(rest).to(self.device)}
-        for key in ("rgb", "depth"):
-            if key in images:
-                out[key] = images[key].to(self.device)
-        return out
+        out = self._flatten.observation(obs)
+        return {k: v.to(self.device) for k, v in out.items()} if isinstance(out, dict) else {"state": out.to(self.device)}
 
     # ------------------------------------------------------------------ episodes
     def reset(self, seed: int | None = None) -> Obs:

@@ -29,6 +29,8 @@ def add_parser(sub) -> None:
                         "range (continuous), or the probability of a uniform action (discrete); default 0")
     p.add_argument("--obs-mode", default="state", help="state (default), rgb, depth or rgbd")
     p.add_argument("--env-kwargs", default="{}", help='extra gym.make kwargs as JSON, e.g. \'{"max_episode_steps": 300}\'')
+    p.add_argument("--sim-backend", choices=("cpu", "torch"), default=None,
+                   help="cpu: ManiSkill's CPU sim (default); torch: the batched torch simulator (room coverage)")
     p.add_argument("--json", action="store_true", help="print the dataset card as one JSON object last")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -43,6 +45,8 @@ def run(args: argparse.Namespace) -> int:
         raise ValueError(f"--env-kwargs: malformed JSON {args.env_kwargs!r} ({e.msg})") from None
     if not isinstance(env_kwargs, dict):
         raise ValueError(f"--env-kwargs must be a JSON object, got {args.env_kwargs!r}")
+    if args.sim_backend is not None:
+        env_kwargs["sim_backend"] = args.sim_backend
     card = collect(args.task, episodes=args.episodes, out_dir=args.out, seed=args.seed,
                    action_noise=args.action_noise, obs_mode=args.obs_mode, env_kwargs=env_kwargs,
                    progress=not (args.no_progress or args.json))

@@ -294,7 +294,10 @@ def collect(
     from cvm_bench.tasks.solutions import get_solver
 
     solve_episode, solver_kwargs = get_solver(task)
-    make_kwargs = {**solver_kwargs, **extra, "obs_mode": obs_mode, "sim_backend": "cpu"}
+    backend = extra.pop("sim_backend", "cpu")  # the ManiSkill CPU sim, or the torch simulator (room coverage)
+    make_kwargs = {**solver_kwargs, **extra, "obs_mode": obs_mode, "sim_backend": backend}
+    if backend == "torch":  # one env on the CPU; the solver resets it itself, as the ManiSkill env
+        make_kwargs = {"device": "cpu", **make_kwargs, "auto_reset": False}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
               "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
     with _one_collector(out):

@@ -3,7 +3,8 @@
 - :func:`flatten_obs`: a nested dict of (N, ...) tensors -> (N, D) float32, keys in insertion order, as
   ManiSkill's ``flatten_state_dict`` builds the ``state`` observation from ``state_dict``;
 - :func:`space_of`: the space of an observation (single-env shapes, or batched with the env axis);
-- :func:`batch_action_space`: ManiSkill's batched action space of N envs.
+- :func:`batch_action_space`: ManiSkill's batched action space of N envs;
+- :class:`FlattenObservation`: the wrapper that gives a gym.make'd torch env the trainers' observation keys.
 """
 
 from __future__ import annotations
@@ -12,7 +13,7 @@ import gymnasium as gym
 import numpy as np
 import torch
 
-__all__ = ["batch_action_space", "flatten_obs", "space_of"]
+__all__ = ["FlattenObservation", "batch_action_space", "flatten_obs", "space_of"]
 
 
 def flatten_obs(obs: dict) -> torch.Tensor:
@@ -55,3 +56,21 @@ def batch_action_space(single: gym.spaces.Space, num_envs: int) -> gym.spaces.Sp
     if isinstance(single, gym.spaces.Discrete):
         return gym.spaces.MultiDiscrete(np.full(num_envs, single.n))
     return gym.vector.utils.batch_space(single, num_envs)
+
+
+class FlattenObservation(gym.ObservationWrapper):
+    """The torch simulator's observations as the trainers' VecEnv sees them (ManiSkill's
+    ``FlattenRGBDObservationWrapper`` layout): ``state`` stays a tensor; the other modes become
+    ``{"state": agent + extra flattened, "rgb": uint8, "depth": int16}`` (the image keys the mode has)."""
+
+    def __init__(self, env: gym.Env):
+        super().__init__(env)
+        self.observation_space = space_of(self.observation(env.unwrapped._get_obs()), batched=True)
+
+    def observation(self, obs):
+        if isinstance(obs, torch.Tensor):
+            return obs
+        images = obs.get("sensor_data", {}).get("rover_camera", {})
+        out = {"state": flatten_obs({k: v for k, v in obs.items() if k not in ("sensor_data", "sensor_param")})}
+        out.update({k: images[k] for k in ("rgb", "depth") if k in images})
+        return out

@@ -121,12 +121,6 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
     SUPPORTED_ROBOTS = ["cvm_rover"]
     SUPPORTED_OBS_MODES = ("state", "state_dict", "none", "rgb", "depth", "rgbd")
     SUPPORTED_REWARD_MODES = ("sparse", "dense", "normalized_dense", "none")
-    EPISODE_METRICS = (  # cvm_bench.metrics.Metric fields as plain data (read via ManiSkill's registry)
-        dict(name="success_once", key="success", aggregate="any", doc="episodes that reached the goal"),
-        dict(name="success_at_end", key="success", aggregate="final", table=False, doc="episodes at the goal at the end"),
-        dict(name="coverage", aggregate="final", doc="fraction of the plan's floor revealed by the episode's end"),
-        dict(name="revealed_area_m2", aggregate="final", table=False, doc="floor area revealed by the end (m^2)"),
-    )
     agent: Rover
     DENSE_SUCCESS_REWARD = DENSE_SUCCESS_REWARD
     """The dense reward at success: its maximum (each dense term is at most 1 per step)."""

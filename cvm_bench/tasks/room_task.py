@@ -55,6 +55,12 @@ class RoomTier:
     """The registered horizon (control steps; the paper's 3000-step episodes)."""
     domain = "navigation"
     """Task family, read by the trainer's VecEnv into ``EnvSpec.domain``."""
+    EPISODE_METRICS = (  # cvm_bench.metrics.Metric fields as plain data (both backends' task classes inherit it)
+        dict(name="success_once", key="success", aggregate="any", doc="episodes that reached the goal"),
+        dict(name="success_at_end", key="success", aggregate="final", table=False, doc="episodes at the goal at the end"),
+        dict(name="coverage", aggregate="final", doc="fraction of the plan's floor revealed by the episode's end"),
+        dict(name="revealed_area_m2", aggregate="final", table=False, doc="floor area revealed by the end (m^2)"),
+    )
     MANISKILL_MODULE = "cvm_bench.tasks.room_coverage"
     """The module whose ``@register_env`` registers the ManiSkill task (:mod:`cvm_bench.tasks.facts`)."""
     PRESET = "habitat"
