@@ -74,6 +74,7 @@ class Row:
     cells: list[Cell]
     rank: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
+    sim: str | None = None  # the simulator(s) the row's runs trained on (the "Sim" column)
 
 
 @dataclass
@@ -209,7 +210,8 @@ def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Met
             means = [c.stat.mean for c in cells if c.stat is not None]
             cells.append(Cell(Stat(mean=sum(means) / len(means), std=None, n=len(means)) if means else None,
                               unit=spec.unit, spread=None, show_n=False))
-        rows.append(Row(method=label, cells=cells))
+        sims = sorted({r.simulator for t in tasks if (t, label) in by for r in by[(t, label)].runs})
+        rows.append(Row(method=label, cells=cells, sim=", ".join(sims)))
     _rank(rows, len(tasks), metric.higher_is_better)
     _bold_best(rows, len(tasks) + 1, metric.higher_is_better)
     budget = sorted({g.runs[0].config.get("total_steps") for g in shown})
@@ -336,8 +338,12 @@ def build_tables(groups: list[Group], throughput: list[tuple[Path, dict]] = ()) 
     return tables
 
 
+def _has_sim(t: Table) -> bool:
+    return any(r.sim for r in t.rows)
+
+
 def _header(t: Table) -> list[str]:
-    return (["Rank"] if t.ranked else []) + ["Method"] + t.columns
+    return (["Rank"] if t.ranked else []) + ["Method"] + (["Sim"] if _has_sim(t) else []) + t.columns
 
 
 def render_md(tables: list[Table]) -> str:
@@ -350,23 +356,23 @@ def render_md(tables: list[Table]) -> str:
         out.append("|" + "|".join("---:" if h == "Rank" else "---" for h in head) + "|")
         for r in t.rows:
             cells = [f"**{c.text(n)}**" if c.bold else c.text(n) for c in r.cells]
-            lead = [str(r.rank)] if t.ranked else []
-            out.append("| " + " | ".join(lead + [r.method] + cells) + " |")
+            lead = ([str(r.rank)] if t.ranked else []) + [r.method] + ([r.sim or "—"] if _has_sim(t) else [])
+            out.append("| " + " | ".join(lead + cells) + " |")
         out.append("")
     return "\n".join(out)
 
 
 def render_csv(tables: list[Table]) -> str:
-    """One tidy row per cell: table, rank, method, column, mean, std, sem, n, unit."""
+    """One tidy row per cell: table, rank, method, sim, column, mean, std, sem, n, unit."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["table", "rank", "method", "column", "mean", "std", "sem", "n", "unit"])
+    w.writerow(["table", "rank", "method", "sim", "column", "mean", "std", "sem", "n", "unit"])
     fmt = lambda x: "" if x is None else f"{x:.6g}"  # noqa: E731
     for t in tables:
         for r in t.rows:
             for col, c in zip(t.columns, r.cells):
                 s = c.stat
-                w.writerow([t.key, r.rank if t.ranked else "", r.method, col,
+                w.writerow([t.key, r.rank if t.ranked else "", r.method, r.sim or "", col,
                             fmt(s.mean if s else None), fmt(s.std if s else None), fmt(s.sem if s else None),
                             s.n if s else 0, c.unit])
     return buf.getvalue()
@@ -384,6 +390,8 @@ def render_html_tables(tables: list[Table]) -> str:
         for r in t.rows:
             tds = [f"<td>{r.rank}</td>"] if t.ranked else []
             tds.append(f'<td class="method">{e(r.method)}</td>')
+            if _has_sim(t):
+                tds.append(f'<td class="sim">{e(r.sim or "—")}</td>')
             for c in r.cells:
                 txt = e(c.text(n))
                 tds.append(f'<td class="best"><b>{txt}</b></td>' if c.bold else f"<td>{txt}</td>")

@@ -1,6 +1,6 @@
 """Run records (one training-run directory each) and their aggregation over seeds.
 
-A run directory is what ``cvm_bench.agents.rundir.train`` writes (``config.json``,
+A run directory is what ``cvm_bench.training.train`` writes (``config.json``,
 ``metrics.jsonl``, ``final.json`` last, ...), plus ``bench.json`` when the
 benchmark runner made it: ``{"suite", "entry", "label", "run_id", "config",
 "config_hash"}``. A run is *finished* when ``final.json`` exists.
@@ -28,6 +28,7 @@ from pathlib import Path
 from typing import Any
 
 from cvm_bench import io
+from cvm_bench.agents.config import NOT_HASHED, RUN_METADATA
 from cvm_bench.metrics import SUCCESS_METRICS, Metric, as_metrics
 
 FINAL_REQUIRED = {"task": str, "method": str, "seed": int, "total_steps": int}
@@ -37,12 +38,9 @@ FINAL_OPTIONAL_NUMBERS = ("env_steps", "success_at_end", "coverage", "return", "
 # final.json keys renamed when the trainer started copying every ``intrinsic/*`` metric as-is:
 # old records' top-level names are read as the new ones.
 FINAL_RENAMED = {"logdet_growth": "intrinsic/logdet_growth", "drift": "intrinsic/drift"}
-# Fields that do not change what a run learns; they may differ between pooled runs.
-BOOKKEEPING_FIELDS = frozenset({
-    "seed", "checkpoint_every", "versions", "git_commit", "hardware", "out_dir", "progress", "log_every",
-    "torch_threads", "track", "wandb_project", "run_name", "exp_name", "keep_checkpoints", "tensorboard",
-    "vector",
-})
+# config.json keys pooled runs may differ in: the seed (what pooling averages over), the fields that
+# change no number (the trainer's NOT_HASHED: one list) and the run's metadata (versions, commit, hardware).
+BOOKKEEPING_FIELDS = frozenset({"seed", *NOT_HASHED, *RUN_METADATA})
 # Fields every method of one task column must share: the budget and the task configuration.
 TASK_FIELDS = ("total_steps", "env_kwargs", "eval_env_kwargs", "num_envs", "eval_episodes", "reward_free", "regime")
 ADHOC_SUITE = "(runs)"
@@ -163,6 +161,14 @@ class RunRecord:
     @property
     def finished(self) -> bool:
         return self.final is not None
+
+    @property
+    def simulator(self) -> str:
+        """Which simulator the run trained on: ``torch`` (the batched torch simulator), ``ManiSkill GPU``,
+        ``ManiSkill CPU`` or ``ManiSkill`` (``sim_backend="auto"``: whichever this machine had)."""
+        backend = str(self.config.get("sim_backend") or "auto").split(":")[0]
+        return {"torch": "torch", "cpu": "ManiSkill CPU", "physx_cpu": "ManiSkill CPU", "gpu": "ManiSkill GPU",
+                "cuda": "ManiSkill GPU", "physx_cuda": "ManiSkill GPU"}.get(backend, "ManiSkill")
 
     def train_config(self) -> dict[str, Any]:
         """The config minus bookkeeping keys (versions, git commit, hardware, ...)."""

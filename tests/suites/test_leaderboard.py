@@ -53,8 +53,21 @@ def test_success_table_mean_std_rank_bold(runs_dir):
     assert rows["cvm"].cells[0].bold and not rows["ppo"].cells[0].bold
     assert rows["ppo"].cells[1].bold and not rows["cvm"].cells[1].bold
     md = leaderboard.render_md(tables)
-    assert "| 1 | cvm | **70.0% ± 20.0%** | 90.0% ± 14.1% (n=2) | **80.0%** |" in md, md
-    assert "| 2 | ppo | 20.0% ± 10.0% | **100.0% ± 0.0% (n=2)** | 60.0% |" in md, md
+    assert "| 1 | cvm | ManiSkill | **70.0% ± 20.0%** | 90.0% ± 14.1% (n=2) | **80.0%** |" in md, md
+    assert "| 2 | ppo | ManiSkill | 20.0% ± 10.0% | **100.0% ± 0.0% (n=2)** | 60.0% |" in md, md
+
+
+def test_sim_column_says_which_simulator(tmp_path, make_run):
+    for seed in (0, 1):
+        make_run(tmp_path, EASY, "cvm", seed, 0.5, coverage=0.5, sim_backend="torch")
+        make_run(tmp_path, EASY, "ppo", seed, 0.2, coverage=0.3, sim_backend="cpu")
+    tables = _tables(tmp_path)
+    succ = next(t for t in tables if t.key.startswith("success"))
+    assert {r.method: r.sim for r in succ.rows} == {"cvm": "torch", "ppo": "ManiSkill CPU"}
+    md = leaderboard.render_md([succ])
+    assert "| Rank | Method | Sim | Nav-easy | Average |" in md and "| 1 | cvm | torch |" in md, md
+    assert ",cvm,torch,Nav-easy," in leaderboard.render_csv([succ])
+    assert '<td class="sim">torch</td>' in leaderboard.render_html_tables([succ])
 
 
 def test_coverage_and_throughput_tables(runs_dir):
