@@ -2,7 +2,7 @@
 
 Two kinds of children call :func:`die_with_parent` first thing: the CPU vector envs' spawned
 workers (``agents/env_worker.py``) and the suite runner's training processes
-(``suites/runner.py``). Killing a trainer or a runner at any moment then leaves no orphan
+(``suites/worker.py``). Killing a trainer or a runner at any moment then leaves no orphan
 behind. Imports the standard library only.
 """
 
