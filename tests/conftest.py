@@ -1,5 +1,6 @@
 import os
 import sys
+from pathlib import Path
 
 import pytest
 
@@ -17,7 +18,20 @@ def _has_cuda() -> bool:
         return False
 
 
+# Under pytest-xdist's --dist loadgroup (the Makefile's) a test file is one unit of work, so a module
+# fixture (a suite run, a training run) is built once; the offline files are one unit between them, so the
+# session's solver datasets (tests/offline/conftest.py) are collected once. tryfirst: before xdist reads
+# the groups.
+SHARED_GROUPS = {"offline": Path(__file__).parent / "offline"}
+
+
+@pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    if getattr(config.option, "loadgroup", False):  # set in the workers of --dist loadgroup
+        for item in items:
+            if item.get_closest_marker("xdist_group") is None:
+                group = next((g for g, d in SHARED_GROUPS.items() if d in item.path.parents), str(item.path))
+                item.add_marker(pytest.mark.xdist_group(group))
     if _has_cuda():
         return
     skip_gpu = pytest.mark.skip(reason="needs an NVIDIA GPU (physx_cuda); this machine has none")
