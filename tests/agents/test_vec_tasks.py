@@ -12,9 +12,9 @@ import pytest
 import torch
 
 from cvm_bench.agents.envs import GymVecEnv, build_vec_env
-from cvm_bench.tasks import task_ids
+from cvm_bench.tasks import LAZY_TASKS, task_ids
 
-TASKS = sorted(t for t in task_ids() if t.startswith("CVM-"))
+TASKS = sorted(LAZY_TASKS)  # the static table: no SAPIEN at collection (checked against the registry below)
 GRID_TASKS = ("CVM-Grasp-v1", "CVM-RoomCoverage-Easy-v1")
 # sync N=2 runs for every task below; the bimanual task gets the whole grid, the navigation task
 # every sync size and one async one (its workers run the same wrapper stack)
@@ -50,7 +50,8 @@ def _step_a_few(task: str, vector: str, num_envs: int) -> None:
 
 
 def test_every_cvm_task_is_registered():
-    assert len(TASKS) >= 6 and set(GRID_TASKS) <= set(TASKS)
+    assert len(TASKS) >= 6 and TASKS == sorted(t for t in task_ids() if t.startswith("CVM-"))
+    assert set(GRID_TASKS) <= set(TASKS)
 
 
 @pytest.mark.parametrize("task", TASKS)
