@@ -65,7 +65,7 @@ class _Planner:
         # classes from the coverage map's finer grid (cell centres never sit on a wall face there), pooled:
         # a planning cell is free only if all its fine cells are, and takes the class of its first fine cell
         fine = np.full((f_n, h * self.ratio, w * self.ratio), CellClass.OUTSIDE, dtype=np.uint8)
-        fine[:, :h0, :w0] = cov.classes[0, :f_n, :h0, :w0]
+        fine[:, :h0, :w0] = _host(cov.classes[0, :f_n, :h0, :w0])
         blocks = fine.reshape(f_n, h, self.ratio, w, self.ratio).transpose(0, 1, 3, 2, 4).reshape(f_n, h, w, -1)
         fine_free = (blocks == CellClass.FLOOR) | (blocks == CellClass.RAMP)
         cls = np.where((blocks == CellClass.WALL).any(-1), CellClass.WALL, blocks[..., 0]).astype(np.uint8)
@@ -161,11 +161,16 @@ class _Planner:
         """(F, H, W) bool planning cells holding an unrevealed floor cell of the coverage map."""
         f_n = self.plan.num_floors
         h0, w0 = cov.shapes[0]
-        m = cov.unseen_floor_env(0)
+        m = _host(cov.fog[0, :f_n, :h0, :w0]) == 2  # unseen floor (the Coverage protocol's fog; any backend)
         h, w = self.shape
         pad = np.zeros((f_n, h * self.ratio, w * self.ratio), dtype=bool)
         pad[:, :h0, :w0] = m
         return pad.reshape(f_n, h, self.ratio, w, self.ratio).any(axis=(2, 4))
+
+
+def _host(a) -> np.ndarray:
+    """A coverage map's array as a host numpy array (the torch backend's tensors are copied once per plan/replan)."""
+    return a.cpu().numpy() if hasattr(a, "cpu") else np.asarray(a)
 
 
 def _shift(a: np.ndarray, di: int, dj: int) -> np.ndarray:
