@@ -113,11 +113,152 @@ def test_plug_ins_do_not_depend_on_the_trainers():
     graph = _graph()
     for name, deps in graph.items():
         if name.startswith("cvm_bench.agents.intrinsic"):
-            bad = {d for d in deps if d in ("cvm_bench.agents.ppo", "cvm_bench.agents.rundir",
-                                            "cvm_bench.agents.evaluation", "cvm_bench.offline.train")}
+            bad = {d for d in deps if d.startswith(("cvm_bench.agents.ppo", "cvm_bench.agents.evaluation",
+                                                    "cvm_bench.training", "cvm_bench.offline"))}
             assert not bad, f"{name} imports {bad}"
         if name.startswith("cvm_bench.coverage"):
             assert not any(d.startswith(("cvm_bench.tasks", "cvm_bench.agents")) for d in deps), (name, deps)
+
+
+# --- the package table of docs/architecture.md ("Dependencies go one way") ------------------------
+def _package(module: str) -> str:
+    """``cvm_bench.agents.ppo`` -> ``agents``; the package's own ``__init__`` -> ``cvm_bench``."""
+    parts = module.split(".")
+    return parts[1] if len(parts) > 1 else "cvm_bench"
+
+
+def _allowed_imports(text: str) -> dict[str, set[str]]:
+    """The ``package  may import`` table of the doc's dependency section: package -> the packages it may import."""
+    section = text.split("## Dependencies go one way", 1)[1].split("\n## ", 1)[0]
+    lines = iter(section.splitlines())
+    for line in lines:
+        if re.match(r"^    package +may import\s*$", line):
+            break
+    else:
+        raise AssertionError("docs/architecture.md: no 'package  may import' table under 'Dependencies go one way'")
+    table = {}
+    for line in lines:
+        if not line.startswith("    ") or not line.strip():
+            break
+        name, *deps = line.split()
+        table[name] = set() if deps == ["-"] else set(deps)
+    return table
+
+
+def _package_edges(graph: dict[str, frozenset[str]]) -> dict[str, dict[str, set[str]]]:
+    """package -> {imported package: the importing modules}, between different packages."""
+    edges: dict[str, dict[str, set[str]]] = {}
+    for name, deps in graph.items():
+        for d in deps:
+            a, b = _package(name), _package(d)
+            if a != b and b != "cvm_bench":
+                edges.setdefault(a, {}).setdefault(b, set()).add(name)
+    return edges
+
+
+def _forbidden(table: dict[str, set[str]], edges: dict[str, dict[str, set[str]]]) -> list[str]:
+    return [f"{a} -> {b} ({', '.join(sorted(mods))})" for a, targets in sorted(edges.items())
+            for b, mods in sorted(targets.items()) if b not in table.get(a, set())]
+
+
+# old module names kept as import aliases of their new home while callers move (they import only it)
+DEPRECATED_ALIASES = {"cvm_bench.agents.rundir": "cvm_bench.training"}
+
+
+def test_imports_follow_the_package_table_of_the_docs():
+    table = _allowed_imports((ROOT / "docs" / "architecture.md").read_text())
+    packages = {_package(m) for m in _modules()} - {"cvm_bench"}
+    assert packages <= set(table), f"packages missing from the docs' dependency table: {sorted(packages - set(table))}"
+    assert not set().union(*table.values()) - packages - {"commands"}, "the table names packages that do not exist"
+    graph = _graph()
+    for alias, target in DEPRECATED_ALIASES.items():
+        assert graph[alias] == {target}, f"{alias} must only re-export {target}"
+    bad = _forbidden(table, _package_edges({k: v for k, v in graph.items() if k not in DEPRECATED_ALIASES}))
+    assert not bad, "imports the dependency table of docs/architecture.md does not allow: " + "; ".join(bad)
+    # the promises the table makes, spelled out (a table edited to allow them fails here)
+    assert not table["agents"] & {"offline", "training", "suites", "commands"}
+    assert [p for p, deps in table.items() if "commands" in deps] == ["__main__"]
+    assert not table["metrics"] and not table["io"] and not table["seeding"] and not table["process"]
+
+
+def test_the_package_table_check_finds_a_planted_import():
+    table = {"agents": {"io"}, "offline": {"agents"}}
+    edges = _package_edges({"cvm_bench.agents.rundir": frozenset({"cvm_bench.offline.train", "cvm_bench.io"}),
+                            "cvm_bench.offline.train": frozenset({"cvm_bench.agents.types"})})
+    assert _forbidden(table, edges) == ["agents -> offline (cvm_bench.agents.rundir)"]
+
+
+# --- modules that import neither SAPIEN nor ManiSkill --------------------------------------------
+SIMULATOR = ("sapien", "mani_skill")
+NO_SIMULATOR = ("cvm_bench.coverage", "cvm_bench.sim", "cvm_bench.metrics", "cvm_bench.io", "cvm_bench.seeding",
+                "cvm_bench.process", "cvm_bench.agents.types", "cvm_bench.agents.config", "cvm_bench.agents.vec_base",
+                "cvm_bench.tasks.room_task", "cvm_bench.tasks.rover_spec", "cvm_bench.tasks.actions")
+
+
+def _import_time_imports(source: str, pkg_parts: tuple[str, ...] = ()) -> tuple[set[str], set[str]]:
+    """(cvm_bench modules, other top-level packages) that importing a module (its ``source``, in package
+    ``pkg_parts``) imports: its statements outside functions and ``if TYPE_CHECKING:`` blocks (a lazy
+    import in a function runs only when it is called)."""
+    modules = _modules()
+    inner: set[str] = set()
+    outer: set[str] = set()
+
+    def visit(stmts):
+        for node in stmts:
+            if isinstance(node, (ast.FunctionDef, ast.AsyncFunctionDef, ast.Lambda)):
+                continue
+            if isinstance(node, ast.If) and "TYPE_CHECKING" in ast.unparse(node.test):
+                visit(node.orelse)
+                continue
+            if isinstance(node, ast.Import):
+                for a in node.names:
+                    (inner if a.name in modules else outer).add(a.name if a.name in modules else a.name.split(".")[0])
+            elif isinstance(node, ast.ImportFrom):
+                base = ".".join(pkg_parts[: len(pkg_parts) - node.level + 1]) if node.level else ""
+                mod = ".".join(x for x in (base, node.module or "") if x)
+                if mod.split(".")[0] == "cvm_bench":
+                    inner.update(n for n in [mod] + [f"{mod}.{a.name}" for a in node.names] if n in modules)
+                else:
+                    outer.add(mod.split(".")[0])
+            for field in ("body", "orelse", "finalbody", "handlers"):
+                visit(getattr(node, field, []) or [])
+
+    visit(ast.parse(source).body)
+    return inner, outer
+
+
+def _simulator_imports(module: str) -> list[str]:
+    """The import chains from ``module`` to SAPIEN or ManiSkill at import time (parent packages' ``__init__`` included)."""
+    modules = _modules()
+    seen, chains, todo = set(), [], [(module, [module])]
+    while todo:
+        name, chain = todo.pop()
+        if name in seen:
+            continue
+        seen.add(name)
+        parents = [".".join(name.split(".")[:i]) for i in range(1, name.count(".") + 1)]
+        path = modules[name]
+        inner, outer = _import_time_imports(path.read_text(), path.relative_to(ROOT).with_suffix("").parts[:-1])
+        chains += [" -> ".join([*chain, ext]) for ext in sorted(outer & set(SIMULATOR))]
+        todo += [(m, [*chain, m]) for m in sorted(inner | set(parents)) if m in modules and m not in seen]
+    return chains
+
+
+def test_simulator_free_modules_never_import_sapien_or_maniskill():
+    targets = [m for m in _modules() if m.startswith(NO_SIMULATOR)]
+    assert len(targets) > 20, targets
+    bad = [c for m in sorted(targets) for c in _simulator_imports(m)]
+    assert not bad, "import chains to the simulator: " + "; ".join(bad)
+
+
+def test_the_simulator_check_finds_a_planted_import():
+    source = ("import os\nif TYPE_CHECKING:\n    import sapien\ndef f():\n    import mani_skill\n"
+              "try:\n    from mani_skill.utils import x\nexcept ImportError:\n    import torch\n"
+              "from . import metrics\n")
+    inner, outer = _import_time_imports(source, ("cvm_bench", "agents"))
+    assert outer == {"os", "mani_skill", "torch"} and inner == {"cvm_bench.agents"}
+    inner, _ = _import_time_imports("from .. import metrics", ("cvm_bench", "agents"))
+    assert inner == {"cvm_bench", "cvm_bench.metrics"}
 
 
 def _layout_paths(text: str) -> list[str]:

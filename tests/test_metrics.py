@@ -121,8 +121,8 @@ def reach_task():
 
 def test_a_metric_added_to_a_task_reaches_the_logs_final_json_and_the_leaderboard(tmp_path, reach_task):
     from cvm_bench.agents.config import TrainConfig
-    from cvm_bench.agents.rundir import train
     from cvm_bench.suites import leaderboard, results
+    from cvm_bench.training import train
 
     cfg = TrainConfig(task=reach_task, num_envs=1, num_steps=10, total_steps=20, num_minibatches=1, update_epochs=1,
                       hidden_dim=8, hidden_layers=1, tensorboard=False, sim_backend="cpu", eval_episodes=2)

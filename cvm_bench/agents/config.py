@@ -45,8 +45,13 @@ PRESETS: dict[str, dict[str, Any]] = {
 }
 
 
-# fields that never change a number of the run (so a resume may change them)
-NOT_HASHED = ("checkpoint_every", "keep_checkpoints")
+# The TrainConfig fields that change no number of a run: not hashed (so a resume may change them),
+# and results may pool runs that differ in them (suites/results.BOOKKEEPING_FIELDS is built from
+# these; tests/test_training.py holds the two together). torch_threads and vector are hashed:
+# CPU reductions split over threads, and one ManiSkill env vs a vector of one, can round differently.
+NOT_HASHED = ("checkpoint_every", "keep_checkpoints", "tensorboard")
+# config.json's keys beside the TrainConfig fields (cvm_bench.training.run_metadata): no number either
+RUN_METADATA = ("versions", "git_commit", "hardware")
 
 
 def preset_for_task(task: str) -> str:
@@ -261,11 +266,17 @@ class TrainConfig:
     def config_hash(self) -> str:
         """sha256 (first 16 hex digits) of the canonical JSON of the fields that decide the run's numbers.
 
-        Leaves out ``NOT_HASHED`` (the checkpoint cadence and retention, which change no number).
+        THE configuration hash: ``final.json``, checkpoints and a suite run's ``bench.json`` record it.
+        Leaves out ``NOT_HASHED`` (checkpoint cadence and retention, TensorBoard: they change no number).
         """
-        d = {k: v for k, v in self.to_dict().items() if k not in NOT_HASHED}
-        blob = json.dumps(d, sort_keys=True, default=str).encode()
-        return hashlib.sha256(blob).hexdigest()[:16]
+        return canonical_hash({k: v for k, v in self.to_dict().items() if k not in NOT_HASHED})
+
+    def differences(self, saved: dict[str, Any]) -> list[str]:
+        """The hashed fields whose value in ``saved`` (a stored config: config.json, a checkpoint's) is not
+        this config's, compared as canonical JSON (a missing field differs), sorted."""
+        missing = object()
+        return sorted(k for k, v in self.to_dict().items() if k not in NOT_HASHED and
+                      (saved.get(k, missing) is missing or _canonical(saved[k]) != _canonical(v)))
 
     # --- construction ------------------------------------------------------------------
     @classmethod
@@ -297,6 +308,15 @@ class TrainConfig:
     def for_task(cls, task: str, **overrides: Any) -> TrainConfig:
         """``from_dict({"task": task, **overrides})``."""
         return cls.from_dict({"task": task, **overrides})
+
+
+def _canonical(value: Any) -> str:
+    return json.dumps(value, sort_keys=True, default=str)
+
+
+def canonical_hash(value: Any) -> str:
+    """sha256 (first 16 hex digits) of ``value``'s canonical JSON (sorted keys; non-JSON values as ``str``)."""
+    return hashlib.sha256(_canonical(value).encode()).hexdigest()[:16]
 
 
 # --- validation (issue 15: every bad value a ValueError naming the key) -------------------------

@@ -8,32 +8,31 @@ or resetting an in-process ManiSkill env reseeds torch's global RNG). Before eve
 evaluation the episode counters are reset, so every evaluation plays the same episodes
 (env i's k-th episode is seeded by (run seed, "eval", i, k), see ``agents/envs.py``).
 
-What it costs: ``eval_plan`` decides how many episodes and when (see
+What it costs: ``eval_schedule`` decides how many episodes and when (see
 ``TrainConfig.eval_episodes``); the cost is at most ``episodes x horizon`` env steps per
-evaluation.
+evaluation. ``Evaluator.play`` plays one evaluation of a trainer's ``actor`` (any trainer: PPO
+and offline SAC+BC build theirs, ``cvm_bench.training.Trainer``).
 """
 
 from __future__ import annotations
 
-import contextlib
-import random
 import sys
-from collections.abc import Callable, Iterator
+from collections.abc import Callable
 from typing import Any
 
-import numpy as np
 import torch
 
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import VecEnv, make_vec_env
-from cvm_bench.agents.ppo import derive_seed
-from cvm_bench.metrics import EpisodeStats
+from cvm_bench.agents.types import Actor
+from cvm_bench.metrics import EpisodeStats, Metric
+from cvm_bench.seeding import derive_seed, isolated_rngs
 
 AUTO_MAX_EPISODES = 10  # the automatic rule's ceiling on episodes per evaluation
 DEFAULT_HORIZON = 1000  # assumed episode length of a task without a time limit
 
 
-def eval_plan(cfg: TrainConfig, horizon: int | None) -> tuple[int, list[int]]:
+def eval_schedule(cfg: TrainConfig, horizon: int | None) -> tuple[int, list[int]]:
     """(episodes per evaluation, the 1-based iterations after which to evaluate); (0, []) when off.
 
     Evaluations happen every ``cfg.eval_interval`` iterations and after the last one.
@@ -52,9 +51,9 @@ def eval_plan(cfg: TrainConfig, horizon: int | None) -> tuple[int, list[int]]:
     return max(1, min(AUTO_MAX_EPISODES, cfg.total_steps // h)), [cfg.num_iterations]
 
 
-def describe_plan(cfg: TrainConfig, horizon: int | None) -> str:
+def describe_eval_schedule(cfg: TrainConfig, horizon: int | None) -> str:
     """One line stating the evaluation cost of a run, printed when training starts."""
-    n, its = eval_plan(cfg, horizon)
+    n, its = eval_schedule(cfg, horizon)
     if not n:
         return "evaluation: off (eval_episodes=0)"
     h = horizon or DEFAULT_HORIZON
@@ -62,19 +61,6 @@ def describe_plan(cfg: TrainConfig, horizon: int | None) -> str:
     rule = " (automatic: at most the training budget; set eval_episodes to choose)" if cfg.eval_episodes is None else ""
     return (f"evaluation: {n} episodes x up to {h} steps = up to {n * h} env steps, {where}{rule}; "
             f"training: {cfg.num_iterations * cfg.batch_size} env steps")
-
-
-@contextlib.contextmanager
-def isolated_global_rngs() -> Iterator[None]:
-    """Save torch's (CPU and CUDA), numpy's and Python's global RNG states and restore them on exit."""
-    np_state, py_state = np.random.get_state(), random.getstate()
-    devices = list(range(torch.cuda.device_count())) if torch.cuda.is_available() else []
-    with torch.random.fork_rng(devices=devices):
-        try:
-            yield
-        finally:
-            np.random.set_state(np_state)
-            random.setstate(py_state)
 
 
 class Evaluator:
@@ -91,34 +77,37 @@ class Evaluator:
         self.env = env
         self.make_env = make_env or (lambda n: make_vec_env(cfg, purpose="eval", num_envs=n))
 
-    @torch.no_grad()
-    def evaluate(self, agent, intrinsic, episodes: int, iteration: int = 0, uniform_random: bool = False,
-                 progress: bool = False) -> tuple[dict[str, Any], list[dict]]:
-        """Play ``episodes`` episodes with ``agent`` (an ``ActorCritic``); no state of the caller changes.
+    @property
+    def metrics(self) -> tuple[Metric, ...] | None:
+        """The evaluation envs' declared episode metrics; None before the first evaluation built them."""
+        return None if self.env is None else self.env.metrics
 
-        Episode j is env (j mod Ne)'s (j div Ne)-th episode since the counters were reset.
-        The latent z of latent-conditioned methods is the intrinsic module's current z
-        (read, not resampled), row i mod N for eval env i, held for the evaluation.
-        ``uniform_random``: act uniformly at random instead (the random-policy baseline).
+    @torch.no_grad()
+    def play(self, make_actor: Callable[[int, torch.device], Actor] | None, episodes: int, iteration: int = 0,
+             uniform_random: bool = False, progress: bool = False) -> tuple[dict[str, Any], list[dict]]:
+        """Play ``episodes`` episodes with ``make_actor(Ne, device)``'s actions; no state of the caller changes.
+
+        ``make_actor``: a trainer's ``actor`` (``Trainer.actor(num_envs, device)``), called once per
+        evaluation, after the eval envs' reset. Episode j is env (j mod Ne)'s (j div Ne)-th episode
+        since the counters were reset. ``uniform_random``: act uniformly at random instead (the
+        random-policy baseline; ``make_actor`` may then be None).
         Returns (eval/episodes, eval/return, eval/episode_len and ``eval/<name>`` for each of the
         env's ``metrics`` (``eval/success_once``, ...; None when the env never reported it), as
         host floats, averaged over the episodes; the room-coverage episode records in episode order).
         """
-        with isolated_global_rngs():
+        with isolated_rngs():
             if self.env is None:
                 self.env = self.make_env(max(1, min(self.cfg.num_envs, episodes)))
-            return self._play(agent, intrinsic, episodes, iteration, uniform_random, progress)
+            return self._play(make_actor, episodes, iteration, uniform_random, progress)
 
-    def _play(self, agent, intrinsic, episodes, iteration, uniform_random, progress):
+    def _play(self, make_actor, episodes, iteration, uniform_random, progress):
         env, dev = self.env, self.env.device
         ne = env.num_envs
         gen = torch.Generator(device=dev)
         gen.manual_seed(derive_seed(self.cfg.seed, 2, iteration))
         env.reset_episode_counters()
         obs = env.reset()
-        z = intrinsic.latent()
-        if z is not None:
-            z = z[torch.arange(ne, device=z.device) % z.shape[0]].clone().to(dev)
+        act = None if uniform_random else make_actor(ne, dev)
         ar = torch.arange(ne, device=dev)
         quota = ((episodes - ar + ne - 1) // ne).clamp(min=0)  # episodes env i plays
         rounds = int(quota.max())
@@ -143,10 +132,7 @@ class Evaluator:
                         bar.update(done_total - bar.n)
                     if done_total >= episodes:
                         break
-                if uniform_random:
-                    action = self._uniform_action(gen)
-                else:
-                    action, _, _ = agent.act(obs, z, deterministic=self.cfg.eval_deterministic, generator=gen)
+                action = self._uniform_action(gen) if uniform_random else act(obs, gen)
                 res = env.step(action)
                 done = res.terminated | res.truncated
                 newly = done & (finished < quota)

@@ -298,12 +298,16 @@ class ActorCritic(nn.Module):
             logprob = dist.log_prob(action).sum(-1)
         return action, logprob, self.critic(feat)
 
-    def evaluate(
+    def score_actions(
         self, obs: Obs, action: torch.Tensor, latent: torch.Tensor | None = None
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """(logprob (B,), entropy (B,), values (B, num_values)) of given actions, with grad."""
+        """(logprob (B,), entropy (B,), values (B, num_values)) of given actions, with grad (PPO's update)."""
         feat = self.features(obs, latent)
         dist = self.distribution(feat)
         if self.discrete:
             return dist.log_prob(action.long()), dist.entropy(), self.critic(feat)
         return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(feat)
+
+    def evaluate(self, obs: Obs, action: torch.Tensor, latent: torch.Tensor | None = None):
+        """Deprecated name of :meth:`score_actions` ("evaluate" is the task's and the evaluator's word)."""
+        return self.score_actions(obs, action, latent)

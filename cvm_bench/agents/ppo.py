@@ -15,17 +15,17 @@ ends one (in reward-free runs, only the time limit: the VecEnv ignores terminati
 reward-free runs every plug-in sees zero task reward (``batch.rewards`` zeroed), so no
 module learns the task; the task's metrics are still logged (``train/success_once``, ...:
 ``train/<name>`` for each of the env's ``metrics``, averaged over the episodes that ended).
-Evaluation lives in ``agents/evaluation.py`` (its own envs); the run directory, checkpoints
-and logging files in ``agents/rundir.py`` (``train(cfg, out_dir)``). ``PPOTrainer.state_dict``
-holds everything that decides the rest of the run, the training envs' state included.
+``PPOTrainer`` is one of the two trainers behind ``cvm_bench.training.Trainer`` (the other is
+offline SAC+BC, ``cvm_bench.offline.train``): the run loop (``cvm_bench.training.train(cfg,
+out_dir)``) drives ``iterate``, evaluates ``actor(...)`` on its own envs (``agents/evaluation.py``)
+and checkpoints ``state_dict``, which holds everything that decides the rest of the run, the
+training envs' state included (the loop checks the configuration, once, for both trainers).
 """
 
 from __future__ import annotations
 
 import dataclasses
-import random
 import time
-from dataclasses import asdict
 from typing import Any
 
 import numpy as np
@@ -38,34 +38,23 @@ from cvm_bench.agents.envs import VecEnv, make_vec_env
 from cvm_bench.agents.gae import compute_gae, flatten_time
 from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.networks import ActorCritic
-from cvm_bench.agents.types import RolloutBatch
-from cvm_bench.metrics import EpisodeStats
-
-
-def check_method(method: str) -> str:
-    """``method`` when registered (``ppo`` is plain PPO); ValueError listing the valid methods otherwise."""
-    intrinsic_registry.check_name(method)
-    return method
-
-
-def derive_seed(*ints: int) -> int:
-    """A 31-bit seed derived from integers (independent streams: policy sampling, evaluation, ...)."""
-    return int(np.random.SeedSequence([int(i) & 0xFFFFFFFF for i in ints]).generate_state(1)[0] % (2**31 - 1))
+from cvm_bench.agents.types import Actor, Obs, RolloutBatch
+from cvm_bench.metrics import EpisodeStats, Metric
+from cvm_bench.seeding import derive_seed, rng_state, seed_globals, set_rng_state
 
 
 class PPOTrainer:
     """Owns the training env, agent, optimiser, intrinsic module and reward normaliser of one run.
 
     ``env``: a ready ``VecEnv`` (tests pass their own); default ``make_vec_env(cfg, purpose="train")``.
-    Use ``cvm_bench.agents.rundir.train(cfg, out_dir)`` for a run directory.
+    Use ``cvm_bench.training.train(cfg, out_dir)`` for a run directory.
     """
 
     def __init__(self, cfg: TrainConfig, env: VecEnv | None = None):
         self.cfg = cfg
-        self.method = check_method(cfg.method)
-        random.seed(cfg.seed)
-        np.random.seed(cfg.seed % 2**32)
-        torch.manual_seed(cfg.seed)
+        intrinsic_registry.check_name(cfg.method)
+        self.method = cfg.method
+        seed_globals(cfg.seed)
         self.env = env if env is not None else make_vec_env(cfg, purpose="train")
         self.device = self.env.device
         self.obs = self.env.reset()  # episode 0 of every env, seeded by (seed, "train", i, 0)
@@ -98,6 +87,30 @@ class PPOTrainer:
     @property
     def num_iterations(self) -> int:
         return self.cfg.num_iterations
+
+    @property
+    def max_episode_steps(self) -> int | None:
+        """The training envs' time limit (the evaluation horizon unless ``eval_env_kwargs`` sets one)."""
+        return self.env.max_episode_steps
+
+    @property
+    def episode_metrics(self) -> tuple[Metric, ...]:
+        """The task's declared episode metrics (the training envs')."""
+        return self.env.metrics
+
+    def actor(self, num_envs: int, device: torch.device | str) -> Actor:
+        """The policy as evaluation plays it on ``num_envs`` envs of ``device``: ``cfg.eval_deterministic``,
+        and for a latent-conditioned method the module's current z (read, not resampled), row i mod N
+        for eval env i, held for the whole evaluation."""
+        z = self.intrinsic.latent()
+        if z is not None:
+            z = z[torch.arange(num_envs, device=z.device) % z.shape[0]].clone().to(device)
+        agent, deterministic = self.agent, self.cfg.eval_deterministic
+
+        def act(obs: Obs, generator: torch.Generator | None) -> torch.Tensor:
+            return agent.act(obs, z, deterministic=deterministic, generator=generator)[0]
+
+        return act
 
     # --- 1. rollout --------------------------------------------------------------------
     @torch.no_grad()
@@ -201,7 +214,7 @@ class PPOTrainer:
             perm = torch.randperm(B, device=self.device, generator=self.generator)
             for start in range(0, num_mb * mb_size, mb_size):
                 idx = perm[start:start + mb_size]
-                new_logprob, entropy, new_values = self.agent.evaluate(
+                new_logprob, entropy, new_values = self.agent.score_actions(
                     {k: v[idx] for k, v in obs.items()}, actions[idx], None if latents is None else latents[idx]
                 )
                 log_ratio = new_logprob - old_logprobs[idx]
@@ -302,24 +315,19 @@ class PPOTrainer:
 
     # --- 5. state ----------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
-        """Everything that decides the future of the run (tensors and plain Python), for ``torch.save``."""
-        cuda_rng = torch.cuda.get_rng_state_all() if torch.cuda.is_available() else []
+        """Everything that decides the future of the run (tensors and plain Python), for ``torch.save``.
+        (The configuration is the checkpoint's, written and checked by the run loop.)"""
         return {
-            "config": asdict(self.cfg), "config_hash": self.cfg.config_hash(),
             "iteration": self.iteration, "env_steps": self.env_steps,
             "time_s": self.time_s, "train_time_s": self.train_time_s,
             "agent": self.agent.state_dict(), "optimizer": self.optimizer.state_dict(),
             "intrinsic": self.intrinsic.state_dict(), "bonus_normalizer": self.bonus_normalizer.state_dict(),
             "env": self.env.state_dict(), "episode": self.episode.state_dict(),
-            "rng": {"torch": torch.get_rng_state(), "cuda": cuda_rng, "numpy": _np_rng_state(),
-                    "python": random.getstate(), "generator": self.generator.get_state()},
+            "rng": {**rng_state(portable=True), "generator": self.generator.get_state()},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        """Restore ``state_dict()``; ValueError naming the fields when the configuration differs."""
-        if state["config_hash"] != self.cfg.config_hash():
-            changed = sorted(k for k, v in asdict(self.cfg).items() if state["config"].get(k) != v)
-            raise ValueError(f"checkpoint was written by a different configuration (fields differ: {', '.join(changed)})")
+        """Restore ``state_dict()`` (of a trainer of the same configuration: the run loop checks it)."""
         self.agent.load_state_dict(state["agent"])
         self.optimizer.load_state_dict(state["optimizer"])
         self.intrinsic.load_state_dict(state["intrinsic"])
@@ -330,14 +338,8 @@ class PPOTrainer:
         self.env_steps = int(state["env_steps"])
         self.time_s = float(state["time_s"])
         self.train_time_s = float(state["train_time_s"])
-        rng = state["rng"]  # last: rebuilding the envs may draw from the global RNGs
-        torch.set_rng_state(rng["torch"])
-        if rng["cuda"] and torch.cuda.is_available():
-            torch.cuda.set_rng_state_all(rng["cuda"])
-        _set_np_rng_state(rng["numpy"])
-        py = rng["python"]
-        random.setstate((py[0], tuple(py[1]), py[2]))
-        self.generator.set_state(rng["generator"])
+        set_rng_state(state["rng"])  # last: rebuilding the envs may draw from the global RNGs
+        self.generator.set_state(state["rng"]["generator"])
 
     def close(self) -> None:
         self.env.close()
@@ -348,13 +350,3 @@ def _finite(x: float | None) -> float | None:
     if x is None or not np.isfinite(x):
         return None
     return float(x)
-
-
-def _np_rng_state() -> tuple:
-    name, keys, pos, has_gauss, cached = np.random.get_state()
-    return (name, torch.from_numpy(keys.astype(np.int64)), int(pos), int(has_gauss), float(cached))
-
-
-def _set_np_rng_state(state: tuple) -> None:
-    name, keys, pos, has_gauss, cached = state
-    np.random.set_state((name, keys.numpy().astype(np.uint32), pos, has_gauss, cached))

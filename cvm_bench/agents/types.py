@@ -8,11 +8,15 @@ depend on the plug-in package.
 
 from __future__ import annotations
 
+from collections.abc import Callable
 from dataclasses import dataclass, field
 
 import torch
 
 Obs = dict[str, torch.Tensor]
+Actor = Callable[[Obs, "torch.Generator | None"], torch.Tensor]
+"""A policy as evaluation plays it: (obs of Ne envs, on their device; a generator or None) -> the (Ne, *A)
+actions on that device. A trainer builds one for an evaluation (``Trainer.actor(num_envs, device)``)."""
 
 
 @dataclass(frozen=True)

@@ -1,4 +1,4 @@
-"""``cvm-bench train``: one PPO run (plain or with an intrinsic reward) into a run directory.
+"""``cvm-bench train``: one training run (PPO online, SAC+BC offline; plain or with a bonus) into a run directory.
 
     cvm-bench train --task T --method M --seed S --steps K [--num-envs N] [--out DIR] [--resume] [--reward-free]
 
@@ -16,9 +16,10 @@ from pathlib import Path
 
 
 def add_parser(sub) -> None:
-    p = sub.add_parser("train", help="train PPO (+ an intrinsic reward) on a task; writes a run directory")
+    p = sub.add_parser("train", help="train PPO (offline: SAC+BC), plain or + an intrinsic reward, on a task; writes a run directory")
     p.add_argument("--task", required=True, help="task id, e.g. PushCube-v1 or CVM-RoomCoverage-Easy-v1")
-    p.add_argument("--method", default="ppo", help="ppo (plain PPO) or an intrinsic reward name (cvm, rnd, ...)")
+    p.add_argument("--method", default="ppo",
+                   help="ppo (plain PPO; offline: sac+bc, plain SAC+BC) or an intrinsic reward name (cvm, rnd, ...)")
     p.add_argument("--seed", type=int, default=0)
     p.add_argument("--steps", type=int, required=True, help="total environment steps (summed over envs)")
     p.add_argument("--num-envs", type=int, default=None, help="parallel envs (default: 1 on CPU sim, 512 on GPU sim)")
@@ -66,10 +67,10 @@ def build_config(args: argparse.Namespace):
 
     from cvm_bench.agents.config import TrainConfig
     from cvm_bench.agents.envs import check_task
-    from cvm_bench.agents.ppo import check_method
+    from cvm_bench.training import check_method
 
     check_task(args.task)
-    check_method(args.method)
+    check_method(args.method, getattr(args, "regime", "online"))
     d = {"task": args.task, "method": args.method, "seed": args.seed, "total_steps": args.steps}
     if args.num_envs is not None:
         d["num_envs"] = args.num_envs
@@ -114,9 +115,9 @@ def _stored_config(out: Path):
 
 
 def run(args: argparse.Namespace) -> int:
-    from cvm_bench.agents.config import TrainConfig, check_kwargs
-    from cvm_bench.agents.rundir import train
+    from cvm_bench.agents.config import check_kwargs
     from cvm_bench.suites.runner import LOCK_NAME, acquire_run_lock
+    from cvm_bench.training import train
 
     out = args.out
     if out is None:
@@ -129,9 +130,8 @@ def run(args: argparse.Namespace) -> int:
     if args.resume and (out / "config.json").exists():
         # the stored configuration is the run's truth; flags given now must agree with it
         cfg = _stored_config(out)
-        given = build_config(args)
-        if given.config_hash() != cfg.config_hash():
-            diff = sorted(k for k in TrainConfig.field_names() if getattr(given, k) != getattr(cfg, k))
+        diff = cfg.differences(build_config(args).to_dict())
+        if diff:
             raise ValueError(f"--resume: the flags differ from {out / 'config.json'} in: {', '.join(diff)}")
     else:
         cfg = build_config(args)

@@ -1,14 +1,15 @@
 """The offline regime's trainer: SAC+BC (or BC) on a fixed dataset plus an intrinsic bonus.
 
-``OfflineTrainer`` has the interface ``agents/rundir.py`` drives (``iterate``, ``state_dict``,
-``load_state_dict``, ``agent``, ``intrinsic``, ``env``, counters), so an offline run has the
-online run's directory layout, ``metrics.jsonl`` schema, checkpoints, exact ``--resume``,
-TensorBoard and evaluation; ``rundir.train`` builds it when ``cfg.regime == "offline"``.
-The step axis (``env_steps``, TensorBoard, the progress bar) counts gradient updates.
+``OfflineTrainer`` is one of the two trainers behind ``cvm_bench.training.Trainer`` (the other
+is PPO, ``agents/ppo.py``): the run loop (``cvm_bench.training.train``, which builds it when
+``cfg.regime == "offline"``) drives ``iterate``, evaluates ``actor(...)`` on the evaluation envs
+and checkpoints ``state_dict``, so an offline run has the online run's directory layout,
+``metrics.jsonl`` schema, checkpoints, exact ``--resume``, TensorBoard and evaluation. It builds
+no env: the step axis (``env_steps``, TensorBoard, the progress bar) counts gradient updates.
 
 The bonus (once, at the first iteration; kept in the checkpoint)::
 
-    module = intrinsic.make(cfg.method, spec)          # any registered method; ``ppo``: no bonus
+    module = intrinsic.make(cfg.method, spec)          # any registered method; ``sac+bc`` (= ``ppo``): no bonus
     repeat bonus_updates times: module.update(dataset) # encoder / predictor training; with a
                                                        # policy mixture, the buffer = the dataset
     b = module.score_trajectories(dataset as (T_max, M))   # Sigma etc. run along each trajectory
@@ -25,21 +26,19 @@ from __future__ import annotations
 
 import json
 import math
-import random
 import time
-from dataclasses import asdict
 from pathlib import Path
-from types import SimpleNamespace
 from typing import Any
 
-import numpy as np
 import torch
 
 from cvm_bench.agents import intrinsic as intrinsic_registry
 from cvm_bench.agents.config import TrainConfig
-from cvm_bench.agents.types import RolloutBatch
+from cvm_bench.agents.intrinsic import registry
+from cvm_bench.agents.types import Actor, Obs, RolloutBatch
 from cvm_bench.offline import data as offline_data
 from cvm_bench.offline.sac import SACBC, SACConfig
+from cvm_bench.seeding import rng_state, seed_globals, set_rng_state
 
 BONUS_UPDATES = 500  # module.update calls on the dataset before scoring (offline_kwargs["bonus_updates"])
 # env_kwargs of the dataset that the evaluation env must share (the action / observation spaces)
@@ -107,22 +106,6 @@ def action_bounds(data: offline_data.OfflineData, margin: float = 0.1) -> tuple[
     return torch.maximum(box_low, amin - pad), torch.minimum(box_high, amax + pad)
 
 
-class _Policy:
-    """The learner's actor with the ``act(obs, z, deterministic, generator) -> (action, None, None)``
-    signature the Evaluator calls (z is ignored: the offline policy is not latent-conditioned)."""
-
-    def __init__(self, learner: SACBC):
-        self.learner = learner
-
-    def act(self, obs, z=None, deterministic: bool = True, generator: torch.Generator | None = None):
-        dev = next(iter(obs.values())).device
-        own = self.learner.log_alpha.device
-        if dev != own:  # e.g. a GPU-sim eval env and a CPU learner
-            obs = {k: v.to(own) for k, v in obs.items()}
-            generator = None
-        return self.learner.act(obs, deterministic=deterministic, generator=generator).to(dev), None, None
-
-
 class OfflineTrainer:
     """Learner, intrinsic module, dataset and counters of one offline run (see module docstring)."""
 
@@ -141,9 +124,7 @@ class OfflineTrainer:
             raise ValueError(f"offline_kwargs bonus_updates must be >= 0, got {self.bonus_updates}")
         spec = self.data.spec(1, self.device)
         self.sac_cfg = SACConfig.preset(spec.domain, **kwargs)
-        torch.manual_seed(cfg.seed)
-        np.random.seed(cfg.seed)
-        random.seed(cfg.seed)
+        seed_globals(cfg.seed)
         low = high = None
         if not self.data.discrete:
             low, high = action_bounds(self.data)
@@ -151,18 +132,42 @@ class OfflineTrainer:
         mean = state.float().mean(0) if state is not None else None
         std = state.float().std(0) if state is not None else None
         self.learner = SACBC(spec, self.sac_cfg, low, high, mean, std).to(self.device)
-        self.agent = _Policy(self.learner)
         self.intrinsic = intrinsic_registry.make(cfg.method, spec, **cfg.method_kwargs)
+        self.no_bonus = registry.canonical(cfg.method) == registry.NO_BONUS  # plain SAC+BC
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(cfg.seed)
         self.bonus: torch.Tensor | None = None  # (L,) raw bonus, computed at the first iteration
         self.bonus_metrics: dict[str, float] = {}
-        # the Evaluator reads the time limit from here; nothing else of an env is needed to train
-        self.env = SimpleNamespace(max_episode_steps=self.data.env_info.get("max_episode_steps"), close=lambda: None)
         self.iteration = 0
         self.env_steps = 0  # gradient updates
         self.time_s = 0.0
         self.train_time_s = 0.0
+
+    # --- what the run loop reads -------------------------------------------------------------
+    @property
+    def max_episode_steps(self) -> int | None:
+        """The dataset's episode time limit (the evaluation horizon unless ``eval_env_kwargs`` sets one)."""
+        return self.data.env_info.get("max_episode_steps")
+
+    @property
+    def episode_metrics(self) -> None:
+        """None: no env here (the run loop takes the evaluation envs' declarations)."""
+        return None
+
+    def actor(self, num_envs: int, device: torch.device | str) -> Actor:
+        """The learner's policy for the evaluation envs (``cfg.eval_deterministic``; no latent). Observations
+        on another device than the learner's (a GPU-sim eval env, a CPU learner) travel to it, and the
+        actions back; the evaluation's generator then stays unused (a generator draws on its own device)."""
+        learner, own, deterministic = self.learner, self.learner.log_alpha.device, self.cfg.eval_deterministic
+
+        def act(obs: Obs, generator: torch.Generator | None) -> torch.Tensor:
+            dev = next(iter(obs.values())).device
+            if dev != own:
+                obs = {k: v.to(own) for k, v in obs.items()}
+                generator = None
+            return learner.act(obs, deterministic=deterministic, generator=generator).to(dev)
+
+        return act
 
     # --- the bonus ---------------------------------------------------------------------------
     def _stream(self) -> RolloutBatch:
@@ -188,7 +193,7 @@ class OfflineTrainer:
     def compute_bonus(self) -> torch.Tensor:
         """Train the intrinsic module on the dataset, then score every trajectory: (L,) float32."""
         d = self.data
-        if self.cfg.method == "ppo":
+        if self.no_bonus:
             return torch.zeros(d.num_transitions, device=self.device)
         stream = self._stream()
         t0 = time.perf_counter()
@@ -211,7 +216,7 @@ class OfflineTrainer:
         """(L,) training rewards: ext_coef * reward_scale * r_data + int_coef * b / std(b)."""
         cfg = self.cfg
         r = cfg.effective_ext_coef * cfg.reward_scale * self.data.rewards
-        if cfg.method != "ppo":
+        if not self.no_bonus:
             b = self.bonus
             scale = b.std().clamp_min(1e-8) if cfg.normalize_bonus else torch.ones((), device=b.device)
             r = r + cfg.int_coef * b / scale
@@ -249,21 +254,17 @@ class OfflineTrainer:
 
     # --- state ---------------------------------------------------------------------------------
     def state_dict(self) -> dict[str, Any]:
+        """Everything that decides the rest of the run (the configuration is the checkpoint's: the run loop's)."""
         return {
-            "regime": "offline", "config": asdict(self.cfg), "config_hash": self.cfg.config_hash(),
             "iteration": self.iteration, "env_steps": self.env_steps, "time_s": self.time_s,
             "train_time_s": self.train_time_s, "learner": self.learner.state_dict(),
             "optim": self.learner.optim_state(), "intrinsic": self.intrinsic.state_dict(),
             "bonus": self.bonus, "bonus_metrics": dict(self.bonus_metrics),
-            "rng": {"torch": torch.get_rng_state(), "generator": self.generator.get_state()},
+            "rng": {**rng_state(portable=True), "generator": self.generator.get_state()},
         }
 
     def load_state_dict(self, state: dict[str, Any]) -> None:
-        if state.get("regime") != "offline":
-            raise ValueError("checkpoint was written by an online (PPO) run, not an offline one")
-        if state["config_hash"] != self.cfg.config_hash():
-            changed = sorted(k for k, v in asdict(self.cfg).items() if state["config"].get(k) != v)
-            raise ValueError(f"checkpoint was written by a different configuration (fields differ: {', '.join(changed)})")
+        """Restore ``state_dict()`` (of a trainer of the same configuration: the run loop checks it)."""
         self.learner.load_state_dict(state["learner"])
         self.learner.load_optim_state(state["optim"])
         self.intrinsic.load_state_dict(state["intrinsic"])
@@ -272,7 +273,7 @@ class OfflineTrainer:
         for k in ("iteration", "env_steps"):
             setattr(self, k, int(state[k]))
         self.time_s, self.train_time_s = float(state["time_s"]), float(state["train_time_s"])
-        torch.set_rng_state(state["rng"]["torch"])
+        set_rng_state(state["rng"])  # an older checkpoint holds torch's alone: the others stay as they are
         self.generator.set_state(state["rng"]["generator"])
 
     def close(self) -> None:

@@ -29,8 +29,6 @@ be overridden. Every error names the file and the offending key or value.
 from __future__ import annotations
 
 import dataclasses
-import hashlib
-import json
 import re
 import sys
 from dataclasses import dataclass, field
@@ -101,13 +99,30 @@ class RunSpec:
 
     @property
     def config_hash(self) -> str:
-        """sha256 (16 hex) of the canonical JSON of ``config``."""
-        return config_hash(self.config)
+        """The trainer's hash of the run's config (``run_config_hash``): what its final.json records too."""
+        return run_config_hash(self.config)
 
 
-def config_hash(config: dict[str, Any]) -> str:
-    blob = json.dumps(config, sort_keys=True, separators=(",", ":"), default=str)
-    return hashlib.sha256(blob.encode()).hexdigest()[:16]
+def run_config_hash(config: dict[str, Any]) -> str:
+    """``TrainConfig.from_dict(config).config_hash()``: THE configuration hash of a run's config fields,
+    the one ``bench.json`` and ``final.json`` both record. ValueError for a config that is no TrainConfig."""
+    from cvm_bench.agents.config import TrainConfig
+
+    return TrainConfig.from_dict(config).config_hash()
+
+
+def config_hash(value: Any) -> str:
+    """Deprecated: ``cvm_bench.agents.config.canonical_hash`` (any JSON value; suite.json's ``suite_hash``).
+    A run's hash is :func:`run_config_hash`, the trainer's."""
+    from cvm_bench.agents.config import canonical_hash
+
+    return canonical_hash(value)
+
+
+def same_run_request(old: dict[str, Any], new: dict[str, Any]) -> bool:
+    """Whether two ``bench.json`` records ask for the same run: the same ``config_hash``, or (a record
+    written before bench.json held the trainer's hash) the same suite config."""
+    return old.get("config_hash") == new.get("config_hash") or old.get("config") == new.get("config")
 
 
 @dataclass(frozen=True)
@@ -192,6 +207,7 @@ class Suite:
         the file, the table and the key. ``cvm-bench run --dry-run`` runs it too.
         """
         from cvm_bench.agents.config import TrainConfig, check_kwargs
+        from cvm_bench.training import check_method
 
         self.check_registries()
         seed0 = self.seeds[0]
@@ -199,7 +215,15 @@ class Suite:
             if spec.seed != seed0:  # runs differ from the first seed's only in ``seed``
                 continue
             try:
-                check_kwargs(TrainConfig.from_dict(spec.config))
+                cfg = TrainConfig.from_dict(spec.config)
+                try:  # a method of the other regime (sac+bc online): the methods entry is what is wrong
+                    check_method(cfg.method, cfg.regime)
+                except ValueError as e:
+                    raise SuiteError(f"suite file {self.path or self.name}: methods entry {spec.entry!r} "
+                                     f"(run {spec.run_id}): {e}") from None
+                check_kwargs(cfg)
+            except SuiteError:
+                raise
             except ValueError as e:
                 m = re.search(r"TrainConfig\.(\w+)(?:\['([^']+)'\]|: \S+ takes no argument '([^']+)')?", str(e))
                 where = self.origin(spec.task, spec.entry, m.group(1), m.group(2) or m.group(3)) if m else "config"

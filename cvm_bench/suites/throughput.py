@@ -23,7 +23,7 @@ from typing import Any
 
 from cvm_bench.suites.results import load_run
 from cvm_bench.suites.runner import USAGE_NAME, execute_run
-from cvm_bench.suites.suite import config_hash
+from cvm_bench.suites.suite import run_config_hash
 
 BASELINE = "ppo"
 
@@ -48,7 +48,7 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
         raise ValueError("--methods is empty")
     if BASELINE not in methods:
         methods = [BASELINE, *methods]
-    from cvm_bench.agents.ppo import check_method
+    from cvm_bench.training import check_method
 
     for m in methods:
         check_method(m)
@@ -67,7 +67,7 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
                    **({"num_envs": num_envs} if num_envs is not None else {}), **(overrides or {})}
             run_id = f"{task}__{m}__s{seed}__r{r}"
             bench = {"suite": "throughput", "entry": m, "label": m, "run_id": run_id, "config": cfg,
-                     "config_hash": config_hash(cfg)}
+                     "config_hash": run_config_hash(cfg)}
             if progress:
                 print(f"[{i + 1}/{len(order)}] {m} seed {seed} (repeat {r + 1}) ...", file=sys.stderr, flush=True)
             res = execute_run(bench, str(runs_dir / run_id), threads)

@@ -102,7 +102,7 @@ def test_obs_dict_conversion_and_image_networks():
     z = torch.randn(3, 5)
     a, logp, v = net.act(obs, z)
     assert a.shape == (3, 4) and logp.shape == (3,) and v.shape == (3, 2)
-    logp2, ent, v2 = net.evaluate(obs, a, z)
+    logp2, ent, v2 = net.score_actions(obs, a, z)
     torch.testing.assert_close(logp2, logp)
     with pytest.raises(ValueError, match="latent z of width 5"):
         net.act(obs, None)

@@ -74,7 +74,7 @@ def test_actor_critic_acts_on_uint8_images():
     obs = image_obs(TINY, b=4)
     action, logprob, values = ac.act(obs, generator=torch.Generator().manual_seed(0))
     assert action.shape == (4, 2) and logprob.shape == (4,) and values.shape == (4, 1)
-    lp, ent, v = ac.evaluate(obs, action.detach())
+    lp, ent, v = ac.score_actions(obs, action.detach())
     (lp.sum() + v.sum()).backward()
     assert ac.encoder.image.cnn[0].weight.grad.abs().sum() > 0  # the policy trains its conv encoder
 

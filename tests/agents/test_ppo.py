@@ -10,10 +10,10 @@ from cvm_bench.agents.envs import StepResult
 from cvm_bench.agents.evaluation import Evaluator
 from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.ppo import PPOTrainer, check_method
-from cvm_bench.agents.rundir import final_record, load_checkpoint, save_checkpoint
+from cvm_bench.agents.ppo import PPOTrainer
 from cvm_bench.agents.types import EnvSpec
 from cvm_bench.metrics import SUCCESS_METRICS
+from cvm_bench.training import check_method, final_record, load_checkpoint, save_checkpoint
 
 
 class BanditVecEnv:
@@ -102,7 +102,7 @@ def test_ppo_raises_probability_of_rewarded_action():
     p1 = good_action_prob(trainer)
     assert p1 > 0.9, (p0, p1)
     assert row["train/success_once"] > 0.8
-    ev, _ = Evaluator(trainer.cfg, env=BanditVecEnv()).evaluate(trainer.agent, trainer.intrinsic, 4)
+    ev, _ = Evaluator(trainer.cfg, env=BanditVecEnv()).play(trainer.actor, 4)
     assert ev["eval/success_once"] == 1.0 and ev["eval/success_at_end"] == 1.0
 
 
@@ -252,9 +252,9 @@ def test_bad_checkpoints_give_clear_errors(tmp_path):
     torch.save({"weights": torch.zeros(3)}, foreign)
     with pytest.raises(ValueError, match="not a cvm-bench training checkpoint"):
         load_checkpoint(foreign)
-    other = PPOTrainer(bandit_cfg(learning_rate=1e-4), env=BanditVecEnv())
-    with pytest.raises(ValueError, match="fields differ: learning_rate"):
-        other.load_state_dict(load_checkpoint(good))
+    other = bandit_cfg(learning_rate=1e-4)  # the run loop checks the configuration, for every trainer
+    with pytest.raises(ValueError, match="ckpt.pt was written by a different configuration .fields differ: learning_rate"):
+        load_checkpoint(good, other)
 
 
 def test_config_from_dict_presets_and_unknown_keys():
@@ -272,8 +272,7 @@ def test_config_from_dict_presets_and_unknown_keys():
 
 def test_uniform_random_evaluation_baseline():
     trainer = PPOTrainer(bandit_cfg(eval_episodes=8), env=BanditVecEnv(num_envs=4))
-    ev, _ = Evaluator(trainer.cfg, env=BanditVecEnv(num_envs=4)).evaluate(
-        trainer.agent, trainer.intrinsic, 400, uniform_random=True)
+    ev, _ = Evaluator(trainer.cfg, env=BanditVecEnv(num_envs=4)).play(None, 400, uniform_random=True)
     assert abs(ev["eval/success_once"] - 1 / 3) < 0.08  # 1 good action of 3
     assert ev["eval/episodes"] == 400
 

@@ -8,7 +8,7 @@ import pytest
 import torch
 
 from cvm_bench.agents.config import TrainConfig
-from cvm_bench.agents.rundir import checkpoint_paths, load_checkpoint, train
+from cvm_bench.training import checkpoint_paths, load_checkpoint, train
 
 TIMING = {"time_s", "charts/SPS", "sps", "wall_time_s"}
 

@@ -14,8 +14,8 @@ import sys
 import pytest
 
 from cvm_bench.agents.config import TrainConfig
-from cvm_bench.agents.rundir import checkpoint_paths, train
 from cvm_bench.commands import main
+from cvm_bench.training import checkpoint_paths, train
 
 TINY = ["--set", "num_steps=16", "--set", "num_minibatches=2", "--set", "update_epochs=2",
         "--set", "hidden_dim=32", "--set", "hidden_layers=1"]

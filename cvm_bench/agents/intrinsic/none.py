@@ -1,4 +1,5 @@
-"""``ppo``: the zero bonus, i.e. plain PPO (the PPO row of the paper's tables)."""
+"""``ppo`` (alias ``sac+bc``): the zero bonus, i.e. the plain learner: PPO online (the PPO row of the
+paper's tables), SAC+BC offline (the offline tables' SAC+BC row)."""
 
 from __future__ import annotations
 
@@ -9,7 +10,7 @@ from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.types import RolloutBatch
 
 
-@register("ppo", description="no intrinsic bonus (plain PPO)")
+@register("ppo", description="no intrinsic bonus (plain PPO; offline: plain SAC+BC)", aliases=("sac+bc",))
 class NoBonus(IntrinsicReward):
     """Zero bonus: ``compute`` returns zeros (T, N) float32 on the batch device; nothing to train."""
 

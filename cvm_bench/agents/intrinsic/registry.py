@@ -2,6 +2,11 @@
 
 Every module in this package is imported on first use, so a file that calls
 ``register`` at import time is found without editing any list.
+
+A method may have aliases (``register(..., aliases=(...))``): other names for the same entry,
+accepted everywhere a name is (``make``, ``check_name``, a config's ``method``) but not listed by
+``names()``. The no-bonus method is ``ppo`` (plain PPO online) with the alias ``sac+bc`` (plain
+SAC+BC: what an offline suite calls it; ``ppo`` keeps working there too).
 """
 
 from __future__ import annotations
@@ -16,18 +21,26 @@ from cvm_bench.agents.intrinsic.base import IntrinsicReward
 from cvm_bench.agents.types import EnvSpec
 
 _REGISTRY: dict[str, tuple[Callable[..., IntrinsicReward], dict[str, Any], str]] = {}
+_ALIASES: dict[str, str] = {}  # alias -> registered name
 _LOADED = False
+NO_BONUS = "ppo"
+"""The registered name of the zero bonus (the plain learner); its aliases mean the same."""
 
 
-def register(name: str, description: str = "", **defaults: Any):
+def register(name: str, description: str = "", aliases: tuple[str, ...] = (), **defaults: Any):
     """Class decorator: ``@register("cvm", beta=0.01)`` registers ``cls(spec, **defaults, **cfg)``.
 
-    Stack several decorators to register variants (ablations) of one class.
+    Stack several decorators to register variants (ablations) of one class. ``aliases``: other
+    names of this entry (not listed by ``names()``).
     """
 
     def deco(cls):
         if name in _REGISTRY and _REGISTRY[name][0] is not cls:
             raise ValueError(f"intrinsic reward {name!r} registered twice")
+        for alias in aliases:
+            if _ALIASES.get(alias, name) != name or alias in _REGISTRY:
+                raise ValueError(f"intrinsic reward alias {alias!r} registered twice")
+            _ALIASES[alias] = name
         _REGISTRY[name] = (cls, dict(defaults), description or (cls.__doc__ or "").strip().split("\n")[0])
         return cls
 
@@ -46,30 +59,34 @@ def _load_all() -> None:
     _LOADED = True
 
 
-def names() -> list[str]:
-    """All registered method names, sorted."""
+def names(aliases: bool = False) -> list[str]:
+    """All registered method names, sorted (``aliases``: and every alias)."""
     _load_all()
-    return sorted(_REGISTRY)
+    return sorted([*_REGISTRY, *(_ALIASES if aliases else ())])
+
+
+def canonical(name: str) -> str:
+    """The registered name of ``name`` (itself, or what the alias names); ValueError when unknown."""
+    check_name(name)
+    return _ALIASES.get(name, name)
 
 
 def method_class(name: str) -> type:
     """The class registered under ``name`` (for signature checks, without building it)."""
-    check_name(name)
-    return _REGISTRY[name][0]
+    return _REGISTRY[canonical(name)][0]
 
 
 def describe(name: str) -> dict[str, Any]:
-    """The defaults and one-line description of a registered method."""
-    check_name(name)
-    _, defaults, desc = _REGISTRY[name]
+    """The defaults and one-line description of a registered method (or alias)."""
+    _, defaults, desc = _REGISTRY[canonical(name)]
     return {"name": name, "description": desc, "defaults": dict(defaults)}
 
 
 def check_name(name: str) -> None:
     """Raise ValueError naming the valid methods and the closest one when ``name`` is unknown."""
     _load_all()
-    if name not in _REGISTRY:
-        valid = sorted(_REGISTRY)
+    if name not in _REGISTRY and name not in _ALIASES:
+        valid = names(aliases=True)
         close = difflib.get_close_matches(name, valid, n=1)
         if name.lower() in {"none", "plain", "plain-ppo"}:
             close = ["ppo"]  # plain PPO has one name
@@ -106,9 +123,8 @@ def make(name: str, spec: EnvSpec, **cfg: Any) -> IntrinsicReward:
     Raises ValueError for an unknown name (naming the valid ones) and for a ``spec`` that is
     not an :class:`EnvSpec` or has an empty observation or action space (``check_spec``).
     """
-    check_name(name)
     check_spec(spec)
-    cls, defaults, _ = _REGISTRY[name]
+    cls, defaults, _ = _REGISTRY[canonical(name)]
     module = cls(spec, **{**defaults, **cfg})
     module.name = name
     return module
