@@ -161,19 +161,12 @@ def _forbidden(table: dict[str, set[str]], edges: dict[str, dict[str, set[str]]]
             for b, mods in sorted(targets.items()) if b not in table.get(a, set())]
 
 
-# old module names kept as import aliases of their new home while callers move (they import only it)
-DEPRECATED_ALIASES = {"cvm_bench.agents.rundir": "cvm_bench.training"}
-
-
 def test_imports_follow_the_package_table_of_the_docs():
     table = _allowed_imports((ROOT / "docs" / "architecture.md").read_text())
     packages = {_package(m) for m in _modules()} - {"cvm_bench"}
     assert packages <= set(table), f"packages missing from the docs' dependency table: {sorted(packages - set(table))}"
     assert not set().union(*table.values()) - packages - {"commands"}, "the table names packages that do not exist"
-    graph = _graph()
-    for alias, target in DEPRECATED_ALIASES.items():
-        assert graph[alias] == {target}, f"{alias} must only re-export {target}"
-    bad = _forbidden(table, _package_edges({k: v for k, v in graph.items() if k not in DEPRECATED_ALIASES}))
+    bad = _forbidden(table, _package_edges(_graph()))
     assert not bad, "imports the dependency table of docs/architecture.md does not allow: " + "; ".join(bad)
     # the promises the table makes, spelled out (a table edited to allow them fails here)
     assert not table["agents"] & {"offline", "training", "suites", "commands"}

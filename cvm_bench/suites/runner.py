@@ -39,9 +39,10 @@ from concurrent.futures import FIRST_COMPLETED, Future, ThreadPoolExecutor, wait
 from pathlib import Path
 from typing import Any
 
+from cvm_bench.agents.config import canonical_hash
 from cvm_bench.io import atomic_write_json
 from cvm_bench.suites.lock import BUSY_EXIT, LOCK_NAME, acquire_run_lock
-from cvm_bench.suites.suite import RunSpec, Suite, config_hash
+from cvm_bench.suites.suite import RunSpec, Suite, same_run_request
 from cvm_bench.suites.worker import (
     ALREADY_DONE_EXIT,
     LOG_NAME,
@@ -76,7 +77,7 @@ def check_existing(suite: Suite, out: Path) -> None:
         except (OSError, json.JSONDecodeError) as e:
             problems.append(f"{p}: unreadable ({e})")
             continue
-        if old.get("config_hash") != spec.config_hash:
+        if not same_run_request(old, {"config_hash": spec.config_hash, "config": spec.config}):
             oc, nc = old.get("config", {}), spec.config
             diff = sorted(k for k in set(oc) | set(nc) if oc.get(k) != nc.get(k))
             problems.append(f"{p.parent}: made with a different config ({', '.join(diff) or 'hash'} differ: "
@@ -207,7 +208,7 @@ def run_suite(suite: Suite, out: str | Path, ray_address: str | None = None, max
     out.mkdir(parents=True, exist_ok=True)
     atomic_write_json(out / "suite.json", {"name": suite.name, "description": suite.description,
                                            "path": suite.path, "runs": [s.run_id for s in specs],
-                                           "suite_hash": config_hash({s.run_id: s.config for s in specs})})
+                                           "suite_hash": canonical_hash({s.run_id: s.config for s in specs})})
     t0 = time.perf_counter()
     bar = _Progress(specs, out, finished, progress)
     results: list[dict[str, Any]] = []

@@ -111,14 +111,6 @@ def run_config_hash(config: dict[str, Any]) -> str:
     return TrainConfig.from_dict(config).config_hash()
 
 
-def config_hash(value: Any) -> str:
-    """Deprecated: ``cvm_bench.agents.config.canonical_hash`` (any JSON value; suite.json's ``suite_hash``).
-    A run's hash is :func:`run_config_hash`, the trainer's."""
-    from cvm_bench.agents.config import canonical_hash
-
-    return canonical_hash(value)
-
-
 def same_run_request(old: dict[str, Any], new: dict[str, Any]) -> bool:
     """Whether two ``bench.json`` records ask for the same run: the same ``config_hash``, or (a record
     written before bench.json held the trainer's hash) the same suite config."""

@@ -30,6 +30,7 @@ from typing import Any
 
 from cvm_bench.io import atomic_write_json
 from cvm_bench.suites.lock import BUSY_EXIT, acquire_run_lock, busy_message
+from cvm_bench.suites.suite import same_run_request
 
 MISMATCH_EXIT = 3       # the run folder holds a run of a different config
 ALREADY_DONE_EXIT = 76  # final.json appeared before this process got the lock (another runner finished it)
@@ -156,7 +157,7 @@ def worker_main(run_dir: str, request: str | None, threads: int) -> int:
         except (OSError, json.JSONDecodeError) as e:
             print(f"{old_path}: unreadable ({e}); not touching the run", flush=True)
             return MISMATCH_EXIT
-        if old.get("config_hash") != bench["config_hash"]:
+        if not same_run_request(old, bench):  # the same hash, or an older record of the same config
             print(f"{d}: holds a run of a different config (bench.json hash {old.get('config_hash')} != "
                   f"{bench['config_hash']}); not touching it", flush=True)
             return MISMATCH_EXIT
@@ -169,7 +170,7 @@ def worker_main(run_dir: str, request: str | None, threads: int) -> int:
 
     torch.set_num_threads(threads)
     from cvm_bench.agents.config import TrainConfig
-    from cvm_bench.agents.rundir import checkpoint_paths, train
+    from cvm_bench.training import checkpoint_paths, train
 
     cfg = TrainConfig.from_dict(bench["config"])
     ckpts = checkpoint_paths(d)

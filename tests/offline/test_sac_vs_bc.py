@@ -13,9 +13,9 @@ import pytest
 
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.env_worker import episode_seed
-from cvm_bench.agents.rundir import train
 from cvm_bench.offline.datasets import collect
 from cvm_bench.offline.train import offline_defaults
+from cvm_bench.training import train
 
 SEED, EPISODES, UPDATES, NOISE, REPEATS = 0, 4, 3000, 0.01, 8
 

@@ -1,4 +1,4 @@
-"""Fixture run directories in the layout ``cvm_bench.agents.rundir.train`` writes (see the contracts)."""
+"""Fixture run directories in the layout ``cvm_bench.training.train`` writes (see the contracts)."""
 
 from __future__ import annotations
 
