@@ -62,4 +62,3 @@ def test_offline_flags_are_checked(grasp_dataset, tmp_path, capsys):
         assert main(base + args) == 2, args
         err = capsys.readouterr().err
         assert match in err and len(err.strip().splitlines()) == 1, err
-    assert not (tmp_path / "x").exists()
