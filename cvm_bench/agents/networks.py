@@ -307,7 +307,3 @@ class ActorCritic(nn.Module):
         if self.discrete:
             return dist.log_prob(action.long()), dist.entropy(), self.critic(feat)
         return dist.log_prob(action).sum(-1), dist.entropy().sum(-1), self.critic(feat)
-
-    def evaluate(self, obs: Obs, action: torch.Tensor, latent: torch.Tensor | None = None):
-        """Deprecated name of :meth:`score_actions` ("evaluate" is the task's and the evaluator's word)."""
-        return self.score_actions(obs, action, latent)

@@ -58,7 +58,7 @@ def rollout(tr: PPOTrainer, seed: int = 0):
     with torch.no_grad():
         obs = {"state": b.obs["state"].reshape(T * N, 3)}
         action, _, _ = tr.agent.act(obs, generator=g)
-        logprob, _, values = tr.agent.evaluate(obs, action)
+        logprob, _, values = tr.agent.score_actions(obs, action)
     b.actions.copy_(action.reshape(T, N))
     b.logprobs.copy_(logprob.reshape(T, N))
     b.values.copy_(values.reshape(T, N, 1))
