@@ -140,13 +140,14 @@ def test_kill_and_rerun_loses_nothing_and_redoes_nothing(suite_run, capsys):
 def test_leaderboard_of_the_real_runs(suite_run, capsys):
     assert main(["leaderboard", str(suite_run["out"]), "--format", "csv"]) == 0
     rows = [line.split(",") for line in capsys.readouterr().out.strip().splitlines()[1:]]
-    success = [r for r in rows if r[0].startswith("success") and r[3] != "Average"]
-    assert sorted(r[2] for r in success) == sorted(METHODS) and all(r[7] == "2" for r in success)
+    # table, rank, method, sim, column, mean, std, sem, n, unit
+    success = [r for r in rows if r[0].startswith("success") and r[4] != "Average"]
+    assert sorted(r[2] for r in success) == sorted(METHODS) and all(r[8] == "2" for r in success)
     finals = [json.loads((suite_run["out"] / r / "final.json").read_text()) for r in suite_run["run_ids"]]
     for m in METHODS:
         vals = [100 * f["success_rate"] for f in finals if f["method"] == m]
         cell = next(r for r in success if r[2] == m)
-        assert float(cell[4]) == pytest.approx(sum(vals) / 2, abs=1e-4)
+        assert float(cell[5]) == pytest.approx(sum(vals) / 2, abs=1e-4)
 
 
 def test_config_change_in_the_same_folder_is_refused(suite_run, tmp_path, capsys):
