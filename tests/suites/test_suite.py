@@ -40,7 +40,7 @@ def test_builtin_suites_parse_with_the_documented_shapes():
     pcpu = load_suite("paper-cpu")  # Table 2's navigation columns, Fig. 5's ablations, Fig. 8's reward-free runs
     assert len(pcpu.tasks) == 3 and all(r.config["sim_backend"] == "torch" for r in pcpu.runs())
     assert {"rnd", "rle", "ride", "eme", "e3b", "metra", "hilp", "cvm", "cvm-nopm", "cvm-ld"} <= set(pcpu.methods)
-    assert any(r.config["reward_free"] for r in pcpu.runs()) and not all(r.config["reward_free"] for r in pcpu.runs())
+    assert any(r.config.get("reward_free") for r in pcpu.runs()) and not all(r.config.get("reward_free") for r in pcpu.runs())
     paper = load_suite("paper")
     assert len(paper.tasks) == 6 and len(paper.methods) == 8 and len(paper.seeds) == 10
     assert len(paper.runs()) == 480 and len({r.run_id for r in paper.runs()}) == 480
