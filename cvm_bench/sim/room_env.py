@@ -42,10 +42,9 @@ from cvm_bench.tasks.room_task import (
     DENSE_SUCCESS_REWARD,
     RoomTier,
     SpawnTables,
-    as_plan,
-    as_pool,
     as_seed,
     dense_reward,
+    layout_arguments,
     sample_episodes,
 )
 from cvm_bench.tasks.rover_spec import (
@@ -155,8 +154,8 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         if self.max_episode_steps < 1:
             raise ValueError(f"max_episode_steps must be >= 1, got {max_episode_steps}")
         self.auto_reset, self.ignore_terminations = bool(auto_reset), bool(ignore_terminations)
-        self._layouts(layout_seed, floor_plan, layout_pool)
-        varied = self._fixed_plans is None and (self._layout_pool is None or len(self._layout_pool) > 1)
+        self._fixed_plans, self._layout_pool, varied = layout_arguments(self.TIER, self.num_envs, layout_seed,
+                                                                        floor_plan, layout_pool)
         if reconfiguration_freq is None:  # ManiSkill's object-set rule (see RoomCoverageEnv)
             reconfiguration_freq = 1 if varied and self.num_envs == 1 else 0
         self.reconfiguration_freq = int(reconfiguration_freq) if varied else 0
@@ -196,24 +195,6 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         self.observation_space = space_of(obs, batched=True)
 
     # ------------------------------------------------------------------ layouts
-    def _layouts(self, layout_seed, floor_plan, layout_pool) -> None:
-        given = [k for k, v in (("floor_plan", floor_plan), ("layout_seed", layout_seed),
-                                ("layout_pool", layout_pool)) if v is not None]
-        if len(given) > 1:
-            raise ValueError(f"pass at most one of floor_plan, layout_seed, layout_pool; got {', '.join(given)}")
-        self._fixed_plans: list[FloorPlan] | None = None
-        self._layout_pool: list[int | FloorPlan] | None = None
-        if floor_plan is not None:
-            plans = floor_plan if isinstance(floor_plan, (list, tuple)) else [floor_plan]
-            self._fixed_plans = [as_plan(p) for p in plans]
-            if len(self._fixed_plans) not in (1, self.num_envs):
-                raise ValueError(f"floor_plan: got {len(self._fixed_plans)} plans for num_envs={self.num_envs}; "
-                                 f"pass one plan or one per env")
-        elif layout_seed is not None:
-            self._fixed_plans = [FloorPlan.generate(self.TIER, as_seed("layout_seed", layout_seed))]
-        elif layout_pool is not None:
-            self._layout_pool = as_pool(layout_pool)
-
     def _draw_plan(self, i: int, seed: int) -> FloorPlan:
         """Env i's plan at a (re)configuration with episode seed ``seed``, as the ManiSkill env draws it (its
         ``_batched_episode_rng`` is a ``RandomState(seed)`` per env)."""

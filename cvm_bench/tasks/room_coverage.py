@@ -40,9 +40,6 @@ from cvm_bench.tasks import restore_lazy_specs
 from cvm_bench.tasks.common import check_action, check_robot_uids
 from cvm_bench.tasks.room_records import EpisodeRecords
 from cvm_bench.tasks.room_scene import (
-    as_plan,
-    as_pool,
-    as_seed,
     build_goal_marker,
     build_plan,
 )
@@ -54,6 +51,7 @@ from cvm_bench.tasks.room_task import (
     RoomTier,
     SpawnTables,
     dense_reward,
+    layout_arguments,
     sample_episodes,
 )
 from cvm_bench.tasks.rover import CAMERA_HEIGHT, Rover
@@ -145,28 +143,13 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         **kwargs,
     ):
         robot_uids = check_robot_uids(type(self).__name__, robot_uids, self.SUPPORTED_ROBOTS)
-        given = [k for k, v in (("floor_plan", floor_plan), ("layout_seed", layout_seed),
-                                ("layout_pool", layout_pool)) if v is not None]
-        if len(given) > 1:
-            raise ValueError(f"pass at most one of floor_plan, layout_seed, layout_pool; got {', '.join(given)}")
-        self._fixed_plans: list[FloorPlan] | None = None
-        self._layout_pool: list[int | FloorPlan] | None = None
-        if floor_plan is not None:
-            plans = floor_plan if isinstance(floor_plan, (list, tuple)) else [floor_plan]
-            self._fixed_plans = [as_plan(p) for p in plans]
-        elif layout_seed is not None:
-            self._fixed_plans = [FloorPlan.generate(self.TIER, as_seed("layout_seed", layout_seed))]
-        elif layout_pool is not None:
-            self._layout_pool = as_pool(layout_pool)
+        self._fixed_plans, self._layout_pool, varied = layout_arguments(
+            self.TIER, kwargs.get("num_envs", 1), layout_seed, floor_plan, layout_pool)
         num_envs = kwargs.get("num_envs", 1)
         if kwargs.get("reconfiguration_freq") is None:
             # as ManiSkill's object-set tasks (e.g. PickSingleYCB): one env redraws its layout at every
             # reset, a batch keeps its per-sub-scene draw; a fixed layout never rebuilds
-            varied = self._fixed_plans is None and (self._layout_pool is None or len(self._layout_pool) > 1)
             kwargs["reconfiguration_freq"] = 1 if varied and num_envs == 1 else 0
-        if self._fixed_plans is not None and len(self._fixed_plans) not in (1, num_envs):
-            raise ValueError(f"floor_plan: got {len(self._fixed_plans)} plans for num_envs={num_envs}; "
-                             f"pass one plan or one per env")
         for name, v in (("cell_size", cell_size), ("max_range", max_range), ("success_radius", success_radius),
                         ("depth_far", depth_far)):
             if not v > 0:

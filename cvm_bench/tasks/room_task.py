@@ -32,7 +32,7 @@ from cvm_bench.seeding import uniforms
 from cvm_bench.tasks.rover_spec import MAX_ANGULAR, ROVER_RADIUS
 
 __all__ = ["DENSE_SUCCESS_REWARD", "ROOM_TIERS", "SPAWN_POINTS", "RoomTier", "SpawnTables", "as_plan", "as_pool", "as_seed",
-           "dense_reward", "sample_episodes"]
+           "dense_reward", "layout_arguments", "sample_episodes"]
 
 SPAWN_POINTS = 32
 """Candidate start / goal points per room, drawn once per layout."""
@@ -120,6 +120,26 @@ def as_pool(pool: Any) -> list[int | FloorPlan]:
             for k, p in enumerate(pool)]
 
 
+
+
+def layout_arguments(tier: str, num_envs: int, layout_seed=None, floor_plan=None, layout_pool=None):
+    """The checked ``floor_plan`` / ``layout_seed`` / ``layout_pool`` arguments of a room task (at most one)
+    -> (fixed plans: one or one per env, or None; the pool: layout seeds or plans, or None; varied: whether
+    layouts are drawn at all). ValueError naming the bad argument."""
+    given = [k for k, v in (("floor_plan", floor_plan), ("layout_seed", layout_seed),
+                            ("layout_pool", layout_pool)) if v is not None]
+    if len(given) > 1:
+        raise ValueError(f"pass at most one of floor_plan, layout_seed, layout_pool; got {', '.join(given)}")
+    fixed = pool = None
+    if floor_plan is not None:
+        fixed = [as_plan(p) for p in (floor_plan if isinstance(floor_plan, (list, tuple)) else [floor_plan])]
+        if len(fixed) not in (1, num_envs):
+            raise ValueError(f"floor_plan: got {len(fixed)} plans for num_envs={num_envs}; pass one plan or one per env")
+    elif layout_seed is not None:
+        fixed = [FloorPlan.generate(tier, as_seed("layout_seed", layout_seed))]
+    elif layout_pool is not None:
+        pool = as_pool(layout_pool)
+    return fixed, pool, fixed is None and (pool is None or len(pool) > 1)
 
 # ------------------------------------------------------------------ episodes
 def _plan_spawn(plan: FloorPlan) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
