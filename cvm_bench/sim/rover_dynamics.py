@@ -88,10 +88,9 @@ class DriveParams:
     ramp_vertex_lever: float = 0.076
     """As vertex_lever, for the ramp's push-back on the bottom rim's vertex."""
 
-    def k_eff(self, mass: float) -> float:
-        """Velocity gap per unit force of a contact force against the drive inside TGS's iterations (N s/m)."""
-        h = 1.0 / (SIM_FREQ * self.iterations)
-        return self.damping / (1.0 + self.damping * h / mass)
+    def k_eff(self, mass: float, sim_freq: float = SIM_FREQ) -> float:
+        """Force per unit velocity gap of a contact force held against the drive in TGS's iterations (N s/m)."""
+        return self.damping / (1.0 + self.damping / (sim_freq * self.iterations * mass))
 
 
 def _clip_overlaps(boxes: np.ndarray) -> np.ndarray:
@@ -169,7 +168,7 @@ class RoverDynamics:
         f32 = dict(dtype=torch.float32, device=self.device)
         self._r = torch.tensor([1.0 / (1.0 + p.damping * h / m) for m in masses], **f32)  # gap kept per iteration
         self._lim = torch.tensor([p.force_limit * self.dt / m for m in masses], **f32)  # |dv| per substep
-        self._keff = [p.k_eff(m) for m in masses]
+        self._keff = [p.k_eff(m, sim_freq) for m in masses]
         ang = (torch.arange(_RING, **f32) + 0.5) * (2 * math.pi / _RING)
         self._ring = (torch.cos(ang)[:, None] * p.floor_lever, torch.sin(ang)[:, None] * p.floor_lever)  # (K, 1)
         self.qpos = torch.zeros(self.num_envs, 4, **f32)
@@ -205,7 +204,7 @@ class RoverDynamics:
             w_lists.append(_cell_lists(wb[:, [0, 1, 3, 4]], origin, shape))
             s_lists.append(_cell_lists(sb[:, :4], origin, shape))
         dev, f32 = self.device, torch.float32
-        # component planes (6, M) / (5, S): a gather gives contiguous (N, B) rows per coordinate
+        # coordinate planes (6, M) / (5, S): a gather by (B, N) cell lists gives one contiguous (B, N) per coordinate
         self._wall_planes = torch.from_numpy(np.ascontiguousarray(np.concatenate(walls).T)).to(dev)
         self._slab_planes = torch.from_numpy(np.ascontiguousarray(np.concatenate(slabs).T)).to(dev)
         self._wall_cells = torch.from_numpy(_padded(w_lists, w_off, cells)).to(dev)
@@ -237,8 +236,8 @@ class RoverDynamics:
     # ------------------------------------------------------------------ state
     def place(self, env_idx, x, y, yaw, floor) -> None:
         """Teleport rows ``env_idx`` (LongTensor (b,) with (b,) values, or a bool mask (N,) with (N,) values)
-        to (x, y, yaw) resting on ``floor``, zero velocity, z = floor * floor_height - (5 mm above floor 0),
-        as RoomCoverageEnv._initialize_episode does."""
+        to (x, y, yaw) on ``floor`` at zero velocity, z = floor * floor_height (less 5 mm above the ground floor:
+        it settles onto the slab), as RoomCoverageEnv._initialize_episode does."""
         idx = torch.as_tensor(env_idx, device=self.device)
         fl = torch.as_tensor(floor, device=self.device).float()
         fh = self._floor_height if idx.dtype == torch.bool else self._floor_height[idx]
@@ -350,11 +349,10 @@ class RoverDynamics:
         """Distances (B, N) from (x, y) (N,) to the boxes (+inf for boxes not at the body's height) and their
         outward normals nx, ny (B, N); a centre inside a box (see _rescue) reads distance 0."""
         x0, y0, _, x1, y1, _ = walls
-        dx = x - torch.maximum(torch.minimum(x, x1), x0)
-        dy = y - torch.maximum(torch.minimum(y, y1), y0)
-        d = torch.sqrt(dx * dx + dy * dy)
-        inv = 1.0 / d.clamp_min(1e-9)
-        return torch.where(zmask, d, math.inf), dx * inv, dy * inv
+        dx, dy = x - torch.clamp(x, x0, x1), y - torch.clamp(y, y0, y1)
+        d2 = dx * dx + dy * dy
+        inv = torch.rsqrt(d2.clamp_min(1e-18))
+        return torch.where(zmask, d2 * inv, math.inf), dx * inv, dy * inv
 
     def _rescue(self, walls) -> None:
         """A centre inside a wall box (a state set from outside; the motion never gets there) leaves through the
@@ -396,21 +394,21 @@ class RoverDynamics:
         for _ in range(passes):
             geo = d, nx, ny = self._walls_at(x, y, walls, zmask)
             dmin, j = d.min(0, keepdim=True)
-            pen = ROVER_RADIUS - dmin[0]
             n1, n2 = nx.gather(0, j)[0], ny.gather(0, j)[0]
-            hit = pen > 0
+            pen = torch.relu(ROVER_RADIUS - dmin[0])  # 0: no box hit, and all below is 0 too
             force = self._contact_force(vt[0], vt[1], n1, n2)
             impulse = self.params.mass_x * torch.relu(-(v0[0] * n1 + v0[1] * n2)) + force * self.dt
-            impulse = torch.where(hit, torch.minimum(impulse, pen * kx), 0.0)
-            ax = n1.abs() >= n2.abs()
-            na = torch.where(ax, n1, n2)
-            rest = torch.where(hit, torch.relu(pen - impulse / kx) / na, 0.0)
-            x = x + impulse * n1 / kx + torch.where(ax, rest, 0.0)
-            y = y + impulse * n2 / ky + torch.where(ax, 0.0, rest)
-            give = torch.where(hit, torch.minimum(force, impulse / self.dt), 0.0)
+            impulse = torch.minimum(impulse, pen * kx)
+            ax = (n1.abs() >= n2.abs()).float()
+            na = n1 * ax + n2 * (1.0 - ax)  # the normal's component along the joint nearest it (|na| >= 0.7)
+            na = torch.where(na == 0, 1.0, na)  # no normal: a box not at the body's height over its centre
+            rest = torch.relu(pen - impulse / kx) / na
+            x = x + impulse * n1 / kx + rest * ax
+            y = y + impulse * n2 / ky + rest * (1.0 - ax)
+            give = torch.minimum(force, impulse / self.dt)
             vx, vy = vx + give * n1 / kx, vy + give * n2 / ky
-            vn = torch.where(hit, torch.clamp(vx * n1 + vy * n2, max=0.0) / na, 0.0)
-            vx, vy = vx - torch.where(ax, vn, 0.0), vy - torch.where(ax, 0.0, vn)
+            vn = torch.clamp(vx * n1 + vy * n2, max=0.0) * (pen > 0) / na
+            vx, vy = vx - vn * ax, vy - vn * (1.0 - ax)
         return x, y, vx, vy, geo
 
     def _substep(self, vt, walls, slabs, support):

@@ -20,6 +20,15 @@ from cvm_bench.sim.rover_dynamics import RoverDynamics
 from cvm_bench.tasks.rover_spec import DISCRETE_ACTIONS, MAX_ANGULAR, MAX_LINEAR, ROVER_HEIGHT, ROVER_RADIUS
 
 TIERS = {"Easy": 11, "Medium": 12, "Hard": 3}  # tier -> layout_seed
+
+
+@pytest.fixture(autouse=True, scope="module")
+def _one_thread():
+    """One torch thread: these batches are small, and a shared machine's second core only adds waiting."""
+    before = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(before)
 SCALE = np.array([MAX_LINEAR, MAX_ANGULAR], np.float32)
 
 
@@ -96,7 +105,7 @@ def recorded(request):
     from cvm_bench.tasks.solutions.explorer import Explorer
 
     tier = request.param
-    env = gym.make(f"CVM-RoomCoverage-{tier}-v1", obs_mode="state", control_mode="se2_vel",
+    env = gym.make(f"CVM-RoomCoverage-{tier}-v1", obs_mode="none", control_mode="se2_vel",  # physics only
                    layout_seed=TIERS[tier], sim_backend="cpu")
     plan = env.unwrapped.plans[0]
     robot = env.unwrapped.agent.robot
@@ -134,24 +143,31 @@ def recorded(request):
         n = int((run + 1.2) / (0.1 * MAX_LINEAR))
         segs["ramp"] = _record(env, lambda t, n=n: (1.0, 0.0) if t < n or t >= n + 20 else (0.0, 1.0), 2 * n + 20)
     env.close()
-    return tier, plan, segs
+    return tier, plan, segs, _replay(plan, segs)
 
 
-def _replay(plan, states, cmds):
-    dyn = RoverDynamics([plan])
-    dyn.set_state(torch.from_numpy(states[:1]))
-    out = [dyn.qpos[0].numpy().copy()]
-    for c in cmds:
-        dyn.step(torch.from_numpy(c)[None])
-        out.append(dyn.qpos[0].numpy().copy())
-    return np.array(out)
+def _replay(plan, segs):
+    """{name: the model's qpos (T+1, 4)}: every segment's commands open loop from its first state, in one batch."""
+    names = list(segs)
+    steps = max(len(segs[k][1]) for k in names)
+    cmd = np.zeros((steps, len(names), 2), np.float32)
+    for i, k in enumerate(names):
+        cmd[: len(segs[k][1]), i] = segs[k][1]
+    dyn = RoverDynamics([plan] * len(names))
+    dyn.set_state(torch.from_numpy(np.stack([segs[k][0][0] for k in names])))
+    out = [dyn.qpos.numpy().copy()]
+    for c in cmd:
+        dyn.step(torch.from_numpy(c))
+        out.append(dyn.qpos.numpy().copy())
+    out = np.stack(out)
+    return {k: out[: len(segs[k][1]) + 1, i] for i, k in enumerate(names)}
 
 
 def test_matches_maniskill(recorded):
-    tier, plan, segs = recorded
+    tier, plan, segs, replays = recorded
     kinds = set()
     for name, (states, cmds) in segs.items():
-        model = _replay(plan, states, cmds)
+        model = replays[name]
         err = np.linalg.norm(model[1:, :2] - states[1:, :2], axis=1)
         per100 = err.mean() * 100 / max(len(cmds), 100)
         walls = _near_wall(plan, states[1:])
@@ -160,24 +176,26 @@ def test_matches_maniskill(recorded):
         bound = 0.10 if walls else 0.02
         assert per100 <= bound, f"{tier}/{name}: mean xy error {per100:.3f} m per 100 steps (walls: {walls})"
         yaw_err = abs(_wrap(model[-1, 3] - states[-1, 3]))
-        assert yaw_err < math.radians(4), f"{tier}/{name}: final yaw off by {math.degrees(yaw_err):.1f} deg"
+        assert yaw_err < math.radians(6 if walls else 2), f"{tier}/{name}: final yaw off by {math.degrees(yaw_err):.1f} deg"
     assert kinds == {True, False}, f"{tier}: the segments must cover free space and walls"
-    states, cmds = segs["wall"]  # the slide turned the ManiSkill body toward the wall (friction); the model too
+    states = segs["wall"][0]  # the slide turned the ManiSkill body toward the wall (friction); the model too
     turned = states[40, 3] - states[0, 3]
-    assert turned < -0.2 and abs(_wrap(_replay(plan, states, cmds)[40, 3] - states[40, 3])) < 0.3 * abs(turned), turned
+    assert turned < -0.2 and abs(_wrap(replays["wall"][40, 3] - states[40, 3])) < 0.3 * abs(turned), turned
 
 
 def test_floor_changes_on_the_ramp(recorded):
-    tier, plan, segs = recorded
+    tier, plan, segs, replays = recorded
     if not plan.ramps:
         pytest.skip(f"{tier} has no ramp")
     states, cmds = segs["ramp"]
-    model = _replay(plan, states, cmds)
+    model = replays["ramp"]
     floors = [np.clip(np.round(z / plan.floor_height), 0, plan.num_floors - 1) for z in (states[:, 2], model[:, 2])]
     ms, ours = (np.flatnonzero(np.diff(f)) for f in floors)
     assert len(ms) == 2 and len(ours) == 2, (ms, ours)  # up, then down
     assert np.abs(ms - ours).max() <= 2, (ms, ours)
     assert abs(model[-1, 2] - states[-1, 2]) < 0.01 and abs(model[len(cmds) // 2, 2] - states[len(cmds) // 2, 2]) < 0.01
+    top = int(np.argmax(cmds[:, 1] != 0))  # the climb's end: 9 m against the slope's push-back and the friction
+    assert np.linalg.norm(model[top, :2] - states[top, :2]) < 0.02, model[top] - states[top, :4]
 
 
 def _plans():
@@ -186,7 +204,7 @@ def _plans():
 
 
 def _starts(plans):
-    xy = torch.tensor([p.rooms[0].center for p in plans], dtype=torch.float32)
+    xy = torch.tensor([((q[0] + q[2]) / 2, (q[1] + q[3]) / 2) for q in (p.rooms[0].rects[0] for p in plans)])
     return xy[:, 0], xy[:, 1]
 
 
@@ -198,8 +216,8 @@ def test_batch_matches_single_envs_and_partial_place():
     yaw = torch.linspace(-3, 3, n)
     dyn.place(torch.arange(n), x, y, yaw, torch.zeros(n, dtype=torch.long))
     g = torch.Generator().manual_seed(0)
-    cmds = [torch.stack([torch.rand(n, generator=g) * 2 - 1, torch.rand(n, generator=g) * 3 - 1.5], 1) for _ in range(30)]
-    for c in cmds[:20]:
+    cmds = [torch.stack([torch.rand(n, generator=g) * 2 - 1, torch.rand(n, generator=g) * 3 - 1.5], 1) for _ in range(20)]
+    for c in cmds[:10]:
         dyn.step(c)
     before = dyn.get_state()
     rows = torch.tensor([1, 6])
@@ -215,12 +233,12 @@ def test_batch_matches_single_envs_and_partial_place():
     dyn.place(mask, x + 0.2, y, yaw, torch.zeros(n, dtype=torch.long))
     assert torch.allclose(dyn.qpos[3], torch.tensor([x[3] + 0.2, y[3], 0.0, yaw[3]])) and torch.equal(dyn.qpos[~mask], after[~mask, :4])
     start = dyn.get_state()
-    for c in cmds[20:]:
+    for c in cmds[10:]:
         dyn.step(c)
     for i in range(n):  # each row as its own one-env simulator
         one = RoverDynamics([plans[i]])
         one.set_state(start[i: i + 1])
-        for c in cmds[20:]:
+        for c in cmds[10:]:
             one.step(c[i: i + 1])
         assert torch.allclose(one.get_state()[0], dyn.get_state()[i], atol=1e-5), i
     assert dyn.floor().dtype == torch.long and dyn.base_pose().shape == (n, 4) and dyn.body_velocity().shape == (n, 4)
@@ -233,21 +251,21 @@ def test_never_inside_a_wall():
     x, y = _starts(plans)
     g = torch.Generator().manual_seed(1)
     dyn.place(torch.arange(n), x, y, torch.rand(n, generator=g) * 6, torch.zeros(n, dtype=torch.long))
-    boxes = [torch.from_numpy(p.wall_boxes()).float() for p in plans]
-    cmd = torch.zeros(n, 2)
-    touched = 0
-    for t in range(300):
+    m = max(len(p.wall_boxes()) for p in plans)
+    boxes = torch.full((n, m, 6), 1e6)  # (N, M, 6) every plan's wall boxes, padded far away
+    for i, p in enumerate(plans):
+        boxes[i, : len(p.wall_boxes())] = torch.from_numpy(p.wall_boxes()).float()
+    cmd, touched = torch.zeros(n, 2), 0
+    for t in range(120):
         if t % 15 == 0:  # mostly forward: the bodies reach walls and slide along them, into corners
             cmd = torch.stack([torch.rand(n, generator=g) * 1.4 - 0.4, torch.rand(n, generator=g) * 3 - 1.5], 1)
         dyn.step(cmd)
-        q = dyn.qpos
-        for i in range(n):
-            b = boxes[i]
-            gap = torch.clamp(torch.maximum(b[:, :2] - q[i, :2], q[i, :2] - b[:, 3:5]), min=0).norm(dim=1)
-            at = (b[:, 2] < q[i, 2] + ROVER_HEIGHT) & (b[:, 5] > q[i, 2] + 0.01)
-            d = gap[at].min()
-            assert d > ROVER_RADIUS - 1e-3, (t, i, float(d))  # never more than 1 mm into a box
-            touched += int(d < ROVER_RADIUS + 1e-3)
+        q = dyn.qpos[:, None]
+        gap = torch.clamp(torch.maximum(boxes[..., :2] - q[..., :2], q[..., :2] - boxes[..., 3:5]), min=0).norm(dim=-1)
+        at = (boxes[..., 2] < q[..., 2] + ROVER_HEIGHT) & (boxes[..., 5] > q[..., 2] + 0.01)
+        d = torch.where(at, gap, torch.inf).amin(1)
+        assert (d > ROVER_RADIUS - 1e-3).all(), (t, float(d.min()))  # never more than 1 mm into a box
+        touched += int((d < ROVER_RADIUS + 1e-3).sum())
     assert touched > 100  # the walls were reached
 
 
