@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.sim.rover_native import native_step
 from cvm_bench.tasks.rover_spec import CONTROL_FREQ, ROVER_HEIGHT, ROVER_RADIUS, SIM_FREQ
 
 __all__ = ["DriveParams", "RoverDynamics"]
@@ -157,8 +158,10 @@ class RoverDynamics:
     """
 
     def __init__(self, plans: Sequence[FloorPlan], device="cpu", sim_freq: int = SIM_FREQ,
-                 control_freq: int = CONTROL_FREQ, params: DriveParams | None = None):
+                 control_freq: int = CONTROL_FREQ, params: DriveParams | None = None, native: bool = True):
         self.device = torch.device(device)
+        # on the CPU, the same model as one C loop per env (cvm_bench.sim.rover_native; float32 rounding apart)
+        self._native = bool(native) and self.device.type == "cpu"
         self.params = p = params or DriveParams()
         self.substeps = int(sim_freq) // int(control_freq)
         self.dt = 1.0 / float(sim_freq)
@@ -285,6 +288,8 @@ class RoverDynamics:
     # Per-box tensors are (B, N): box slot first, so reductions over boxes run across contiguous env rows.
     def step(self, cmd: torch.Tensor) -> None:
         """One control step of all N envs: ``cmd`` (N, 2) float32 body-frame (v m/s, omega rad/s) on ``device``."""
+        if self._native and native_step(self, cmd):
+            return
         cmd = torch.as_tensor(cmd, dtype=torch.float32, device=self.device).reshape(-1, 2)
         yaw = self.qpos[:, 3]
         # the controller's world-frame targets, from the yaw at the start of the control step
