@@ -34,6 +34,7 @@ from __future__ import annotations
 import ast
 import ctypes
 import hashlib
+import importlib
 import inspect
 import math
 import operator
@@ -352,8 +353,8 @@ def model_fingerprint(module=None) -> str | None:
     """A hash of the torch model's code that rover_native.c follows (_MODEL_CODE of ``module``, default
     cvm_bench.sim.rover_dynamics): its syntax trees without docstrings, comments, layout or the native hook, so
     only a change of the code itself changes it. None when the source cannot be read (nothing to compare)."""
-    if module is None:
-        from cvm_bench.sim import rover_dynamics as module
+    if module is None:  # imported by name, not by an import statement: rover_dynamics imports this module
+        module = importlib.import_module("cvm_bench.sim.rover_dynamics")
     parts = []
     for path in _MODEL_CODE:
         obj = module
