@@ -3,7 +3,8 @@
 The checks follow what ManiSkill's own ``tests/test_envs.py`` and ``tests/test_wrappers.py`` ask of
 its tasks (written here for ours): seeded resets, every obs mode with and without ``CPUGymWrapper``,
 control modes, flat and dict state round trips, reconfiguration, time limits, reward modes, render
-modes, gymnasium vector envs, ``RecordEpisode`` (through ``cvm_bench.tasks.wrappers.BoxActionWrapper``)
+modes, gymnasium vector envs, ``RecordEpisode`` (through ``cvm_bench.tasks.wrappers.BoxActionWrapper``;
+the rover's in tests/tasks/test_room_coverage.py)
 read back with ManiSkill's trajectory utilities, and a clear error for an unsupported robot.
 
 Cost: every env that renders (a visual obs mode, a render mode, a video) sets up SAPIEN's renderer,
@@ -343,7 +344,9 @@ def test_gymnasium_vector_envs(task, kind):
 
 
 # ---------------------------------------------------------------- RecordEpisode
-@pytest.mark.parametrize("task", [*FULL, "CVM-TargetedHandover-v1"])  # Dict, Discrete, Dict with clutter
+# Dict actions with clutter (the bimanual scene's fullest case; Grasp and Handover record through the same
+# wrapper); the Discrete rover's recording is tests/tasks/test_room_coverage.py's (its plan as JSON kwargs too).
+@pytest.mark.parametrize("task", ["CVM-TargetedHandover-v1"])
 def test_record_episode_video_and_trajectory(task, tmp_path):
     from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
     from mani_skill.utils.io_utils import load_json

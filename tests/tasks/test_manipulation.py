@@ -41,8 +41,10 @@ def test_grasp_registered():
     assert len(MANIP) == 3 and set(MANIP) <= set(task_ids()) and "CVM-Grasp-v1" in gym.registry
 
 
-OBS_CASES = [(t, m) for t in MANIP for m in ("state", "state_dict", "rgb+depth")]
-OBS_CASES += [("CVM-Grasp-v1", "rgb"), ("CVM-Grasp-v1", "depth")]  # rendering is slow on CPU: once each
+# The visual modes of every task are stepped in test_visual_obs_carry_no_object_pose (rgb+depth, per
+# task) and tests/tasks/test_conformance.py (rgb per task, every mode on Grasp); rendering is slow on the
+# CPU, so the flattened camera stack (3 cameras, channel-concatenated) is checked here on one task.
+OBS_CASES = [(t, m) for t in MANIP for m in ("state", "state_dict")] + [("CVM-Grasp-v1", "rgb+depth")]
 
 
 @pytest.mark.parametrize("task,obs_mode", OBS_CASES)
@@ -76,46 +78,15 @@ def test_obs_modes_step(task, obs_mode):
 
 
 @pytest.mark.parametrize("task", MANIP)
-def test_determinism_state_roundtrip_and_rewards(task):
-    env_a, env_b = _make(task), _make(task)
-    obs_a, _ = env_a.reset(seed=7)
-    obs_b, _ = env_b.reset(seed=7)
-    assert torch.equal(obs_a, obs_b)
-    actions = _random_actions(env_a, 12, seed=1)
-    for a in actions:
-        oa, ra, *_ = env_a.step(a)
-        ob, rb, *_ = env_b.step(a)
-        assert torch.equal(oa, ob) and torch.equal(ra, rb)
-    # a different seed gives a different episode
-    obs_c, _ = env_b.reset(seed=8)
-    assert not torch.equal(obs_a, obs_c)
-
-    # get_state_dict / set_state_dict round trip
-    base = env_a.unwrapped
-    state = base.get_state_dict()
-    obs_before = base.get_obs()
-    for a in actions[:3]:
-        env_a.step(a)
-    base.set_state_dict(state)
-    assert torch.allclose(base.get_obs(), obs_before, atol=1e-6)
-    after = base.get_state_dict()
-    for k in ("actors", "articulations"):
-        for name in state[k]:
-            assert torch.allclose(state[k][name], after[k][name], atol=1e-6), name
-
-    # rewards: finite, normalised dense in [0, 1], sparse in {0, 1}
-    env_n = _make(task, reward_mode="normalized_dense")
-    env_n.reset(seed=3)
-    for a in actions:
-        _, r, _, _, info = env_n.step(a)
-        assert torch.isfinite(r).all() and (r >= 0).all() and (r <= 1).all()
+def test_info_reports_success_and_the_grasp_flags(task):
+    """(Seeded resets, state round trips and the reward modes of every task: tests/tasks/test_conformance.py.)"""
+    env = _make(task, reward_mode="normalized_dense")
+    env.reset(seed=3)
+    for a in _random_actions(env, 2, seed=1):
+        _, r, _, _, info = env.step(a)
         assert {"success", "is_grasped_left", "is_grasped_right", "lifted"} <= set(info)
-    env_s = _make(task, reward_mode="sparse")
-    env_s.reset(seed=3)
-    _, r, *_ = env_s.step(actions[0])
-    assert r.item() in (0.0, 1.0)
-    for e in (env_a, env_b, env_n, env_s):
-        e.close()
+        assert all(info[k].shape == (1,) and info[k].dtype == torch.bool for k in ("success", "lifted"))
+    env.close()
 
 
 @pytest.mark.parametrize("task", MANIP)
@@ -264,13 +235,15 @@ def _leaves(tree, prefix=""):
     return out
 
 
-@pytest.mark.parametrize("task,obs_mode", [(t, m) for t in MANIP for m in ("rgb", "depth")])
-def test_visual_obs_carry_no_object_pose(task, obs_mode):
+@pytest.mark.parametrize("task", MANIP)
+def test_visual_obs_carry_no_object_pose(task):
     """Egocentric modes: cameras + proprio only. Shifting every object changes the images, nothing else.
 
     Two envs play the same seeded episode; in one every object is moved 4 cm along x before both take
-    the same (hold-still) step, which also syncs the moved poses to the renderer.
+    the same (hold-still) step, which also syncs the moved poses to the renderer. rgb+depth: both visual
+    modes' images in one pair of envs (the state part is the same in every visual mode).
     """
+    obs_mode = "rgb+depth"
     envs = [_make(task, obs_mode=obs_mode) for _ in range(2)]
     for env in envs:
         env.reset(seed=4)
@@ -291,7 +264,8 @@ def test_visual_obs_carry_no_object_pose(task, obs_mode):
     for key, value in before.items():
         if not key.startswith("sensor_data/"):
             assert torch.equal(value, after[key]), f"{key} depends on the object poses"
-    top = f"sensor_data/top_camera/{obs_mode}"
-    assert not torch.equal(before[top], after[top])  # the objects did move, in view of the top camera
+    for image in ("rgb", "depth"):  # the objects did move, in view of the top camera
+        top = f"sensor_data/top_camera/{image}"
+        assert not torch.equal(before[top], after[top]), top
     for env in envs:
         env.close()

@@ -468,12 +468,34 @@ def test_record_episode_video_and_trajectory(tmp_path):
     env = RecordEpisode(BoxActionWrapper(env), str(tmp_path), save_trajectory=True, save_video=True,
                         trajectory_name="traj", video_fps=10)
     env.reset(seed=0)
+    env.action_space.seed(0)
+    taken = []
     for _ in range(6):
-        env.step(env.action_space.sample())  # the Discrete index as a 1-float Box
+        taken.append(env.action_space.sample())  # the Discrete index as a 1-float Box
+        env.step(taken[-1])
     env.close()
-    assert list(tmp_path.glob("*.mp4"))
     with h5py.File(tmp_path / "traj.h5") as f:
         assert f["traj_0"]["actions"].shape == (6, 1) and f["traj_0"]["rewards"].dtype == np.float32
+    # read back with ManiSkill's own tools, as for every task in test_conformance.py
+    from mani_skill.trajectory.dataset import ManiSkillTrajectoryDataset
+    from mani_skill.utils.io_utils import load_json
+
+    data = ManiSkillTrajectoryDataset(str(tmp_path / "traj.h5"))
+    meta = load_json(str(tmp_path / "traj.json"))
+    assert data.env_id == meta["env_info"]["env_id"] == "CVM-RoomCoverage-Easy-v1"
+    assert meta["env_info"]["env_kwargs"]["floor_plan"] == ROOM.to_dict()
+    assert [ep["elapsed_steps"] for ep in meta["episodes"]] == [6] and len(data) == 6
+    assert np.allclose(data.actions, np.stack(taken).astype(np.float32))
+    import imageio.v3 as iio
+
+    (video,) = tmp_path.glob("*.mp4")
+    try:
+        import av  # noqa: F401
+
+        frames = iio.imread(video, plugin="pyav")
+    except ImportError:
+        frames = iio.imread(video)
+    assert len(frames) == 7  # the reset frame, then one per step
 
 
 def test_bad_robot_and_bad_actions_named():
