@@ -2,8 +2,10 @@
 envs in both vector modes (issue: bimanual Dict action spaces failed with more than one CPU env).
 
 Cost control (2 shared cores; each async worker imports ManiSkill in a fresh process): every task
-at N=2 sync; the full N x mode grid for one bimanual task (Dict actions); sync N=1, 4 and async N=2
-for one navigation task (Discrete actions).
+at N=2 sync; sync N=1, 4 and async N=2 for one bimanual task (Dict actions) and one navigation task
+(Discrete actions). An async worker runs the same wrapper stack whatever N, so async N=1 and N=4 add
+only worker start-ups; 4 async workers are stepped in tests/agents/test_vec_seeding.py and
+tests/agents/test_determinism.py.
 """
 
 from __future__ import annotations
@@ -16,10 +18,8 @@ from cvm_bench.tasks import LAZY_TASKS, task_ids
 
 TASKS = sorted(LAZY_TASKS)  # the static table: no SAPIEN at collection (checked against the registry below)
 GRID_TASKS = ("CVM-Grasp-v1", "CVM-RoomCoverage-Easy-v1")
-# sync N=2 runs for every task below; the bimanual task gets the whole grid, the navigation task
-# every sync size and one async one (its workers run the same wrapper stack)
-GRID = [("CVM-Grasp-v1", v, n) for v in ("sync", "async") for n in (1, 2, 4) if (v, n) != ("sync", 2)] + [
-    ("CVM-RoomCoverage-Easy-v1", v, n) for v, n in (("sync", 1), ("sync", 4), ("async", 2))]
+# sync N=2 runs for every task below; both action-space kinds get every sync size and one async one
+GRID = [(t, v, n) for t in GRID_TASKS for v, n in (("sync", 1), ("sync", 4), ("async", 2))]
 STEPS = 4
 
 
