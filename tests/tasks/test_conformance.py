@@ -11,10 +11,9 @@ Cost: every env that renders (a visual obs mode, a render mode, a video) sets up
 seconds of CPU each with lavapipe. The tasks of a family share one implementation (the bimanual
 scene; the rover and its plan-built scene), so the rendering checks run in full on one task per
 family, ``FULL`` (CVM-Grasp-v1, CVM-RoomCoverage-Easy-v1), and reduced on the others: the paper's
-obs mode (manipulation ``rgb``) or the non-rendering ones (navigation ``depth`` is raycast), render
-mode ``"all"`` (it draws both the rgb_array and the sensors picture), a video for one task with
-clutter; the async vector env runs once per action space kind (Dict, Discrete). Everything that does
-not render runs on all six ids.
+obs mode (manipulation ``rgb``) or the non-rendering ones (navigation ``depth`` is raycast), the
+render modes' pictures from one env per task, a video for one task with clutter; the async vector env
+runs once per action space kind (Dict, Discrete). Everything that does not render runs on all six ids.
 
 Parametrised over the static table ``cvm_bench.tasks.LAZY_TASKS`` (no SAPIEN at collection);
 ``test_task_ids_from_registry`` holds it and the per-task facts below equal to ManiSkill's registry.
@@ -296,20 +295,20 @@ def test_default_time_limit_is_the_registered_one(task):
 
 
 # ---------------------------------------------------------------------- render modes
-def _render_modes(task: str) -> list[str]:
-    # "all" draws both the rgb_array and the sensors picture; the bimanual scenes share one renderer setup
-    return ["rgb_array", "sensors", "all"] if task in FULL else ["all"]
-
-
-@pytest.mark.parametrize("task,render_mode", [(t, m) for t in TASKS for m in _render_modes(t)])
-def test_render_modes(task, render_mode):
-    env = _make(task, render_mode=render_mode)
+@pytest.mark.parametrize("task", TASKS)
+def test_render_modes(task):
+    """Each render mode's picture from one env: render() of "all" (the rgb_array and sensors pictures in
+    one), and the "rgb_array" and "sensors" pictures that render() returns in those modes (ManiSkill's render() only
+    dispatches on render_mode to these methods), without a renderer set up per mode."""
+    env = _make(task, render_mode="all")
     env.reset(seed=0)
     env.step(env.action_space.sample())
-    img = env.render()
-    assert isinstance(img, torch.Tensor) and img.dtype == torch.uint8, type(img)
-    assert img.ndim == 4 and img.shape[0] == 1 and img.shape[-1] == 3 and min(img.shape[1:3]) >= TINY
-    assert img.float().std() > 0  # a picture, not a blank buffer
+    base = env.unwrapped
+    pictures = {"all": env.render(), "rgb_array": base.render_rgb_array(), "sensors": base.render_sensors()}
+    for mode, img in pictures.items():
+        assert isinstance(img, torch.Tensor) and img.dtype == torch.uint8, (mode, type(img))
+        assert img.ndim == 4 and img.shape[0] == 1 and img.shape[-1] == 3 and min(img.shape[1:3]) >= TINY, mode
+        assert img.float().std() > 0, mode  # a picture, not a blank buffer
     env.close()
 
 
