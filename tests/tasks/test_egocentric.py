@@ -143,7 +143,7 @@ def test_column_depth_matches_the_full_mesh_raycast():
             env.reset(seed=0)
             assert u._column_depth.exact
             rng = np.random.default_rng(seed)
-            pts = u._spawn_pts[0].reshape(-1, 2).numpy()
+            pts = u._spawn.pts[0][u._spawn.valid[0]].reshape(-1, 2).numpy()
             off = total = sky = 0
             for _ in range(150):  # random poses near the rooms' spawn points, any heading
                 x, y = pts[rng.integers(len(pts))] + rng.normal(0.0, 0.3, 2)
