@@ -26,6 +26,8 @@ def add_parser(sub) -> None:
     p.add_argument("--num-envs", type=_positive_int, default=None, help="parallel envs (default: the trainer's)")
     p.add_argument("--repeats", type=_positive_int, default=1, help="round-robin repeats; the median is kept")
     p.add_argument("--threads", type=_positive_int, default=1, help="torch CPU threads per run")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
+                   help="override a TrainConfig field for every run (as `train --set`), e.g. --set sim_backend=torch")
     p.add_argument("--out", default=None, help="also write DIR/throughput_TASK.json (read by leaderboard/report)")
     p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
     p.set_defaults(func=run)
@@ -33,6 +35,7 @@ def add_parser(sub) -> None:
 
 def run(args: argparse.Namespace) -> int:
     from cvm_bench import io
+    from cvm_bench.commands.train import _parse_sets
     from cvm_bench.suites import leaderboard
     from cvm_bench.suites.throughput import measure
 
@@ -43,7 +46,7 @@ def run(args: argparse.Namespace) -> int:
     if args.out:  # a bad --out fails now, not after the measurement
         Path(args.out).mkdir(parents=True, exist_ok=True)
     res = measure(args.task, [m.strip() for m in args.methods.split(",")], args.steps, seeds, args.num_envs,
-                  args.repeats, args.threads)
+                  args.repeats, args.threads, overrides=_parse_sets(args.set))
     print(leaderboard.render_md([leaderboard.throughput_table_from_json(res)]))
     if args.out:
         path = Path(args.out) / f"throughput_{args.task}.json"

@@ -69,7 +69,13 @@ def build_config(args: argparse.Namespace):
     from cvm_bench.agents.envs import check_task
     from cvm_bench.training import check_method
 
-    check_task(args.task)
+    sets = _parse_sets(args.set)
+    if sets.get("sim_backend") == "torch":  # the torch simulator's tasks: no ManiSkill registry to load
+        from cvm_bench.sim import task_class
+
+        task_class(args.task)
+    else:
+        check_task(args.task)
     check_method(args.method, getattr(args, "regime", "online"))
     d = {"task": args.task, "method": args.method, "seed": args.seed, "total_steps": args.steps}
     if args.num_envs is not None:
@@ -89,7 +95,7 @@ def build_config(args: argparse.Namespace):
         d["checkpoint_every"] = args.checkpoint_every
     if args.eval_episodes is not None:
         d["eval_episodes"] = args.eval_episodes
-    d.update(_parse_sets(args.set))
+    d.update(sets)
     if "num_envs" not in d:
         gpu = d.get("sim_backend", "auto") in ("gpu", "cuda", "physx_cuda") or (
             d.get("sim_backend", "auto") == "auto" and torch.cuda.is_available())

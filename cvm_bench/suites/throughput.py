@@ -52,6 +52,19 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
 
     for m in methods:
         check_method(m)
+    from cvm_bench.agents.config import TrainConfig, check_kwargs
+
+    def config(m: str, seed: int) -> dict[str, Any]:
+        return {"task": task, "method": m, "seed": seed, "total_steps": steps, "eval_episodes": 0,
+                **({"num_envs": num_envs} if num_envs is not None else {}), **(overrides or {})}
+
+    for m in methods:  # a bad override, task or keyword is refused here, before any run starts
+        cfg = TrainConfig.from_dict(config(m, seeds[0]))
+        check_kwargs(cfg)  # the torch simulator's task class refuses a task it does not run
+        if cfg.sim_backend != "torch":
+            from cvm_bench.agents.envs import check_task
+
+            check_task(task)
     base = BASELINE
     tmp = None
     if runs_dir is None:
@@ -63,8 +76,7 @@ def measure(task: str, methods: list[str], steps: int, seeds: list[int] = (0,), 
     order = [(r, seed, m) for r in range(repeats) for seed in seeds for m in methods]
     try:
         for i, (r, seed, m) in enumerate(order):
-            cfg = {"task": task, "method": m, "seed": seed, "total_steps": steps, "eval_episodes": 0,
-                   **({"num_envs": num_envs} if num_envs is not None else {}), **(overrides or {})}
+            cfg = config(m, seed)
             run_id = f"{task}__{m}__s{seed}__r{r}"
             bench = {"suite": "throughput", "entry": m, "label": m, "run_id": run_id, "config": cfg,
                      "config_hash": run_config_hash(cfg)}

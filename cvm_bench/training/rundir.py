@@ -53,10 +53,12 @@ def run_metadata() -> dict[str, Any]:
 
     versions = {"python": platform.python_version(), "torch": torch.__version__, "numpy": np.__version__,
                 "gymnasium": gymnasium.__version__}
-    for mod in ("mani_skill", "sapien", "cvm_bench"):
-        try:
-            versions[mod] = getattr(__import__(mod), "__version__", None)
-        except Exception:  # noqa: BLE001 (a missing optional package is just not reported)
+    from importlib.metadata import PackageNotFoundError, version
+
+    for mod, dist in (("mani_skill", "mani-skill"), ("sapien", "sapien"), ("cvm_bench", "cvm-bench")):
+        try:  # the installed distribution's version: no import (a torch-simulator run never loads SAPIEN)
+            versions[mod] = version(dist)
+        except PackageNotFoundError:  # a missing optional package is just not reported
             versions[mod] = None
     try:
         commit = subprocess.run(

@@ -1,6 +1,7 @@
 """`cvm-bench run` end to end with real (tiny) training runs: killed, rerun by two runners at once, resumed.
 
-One module-scoped suite (1 task x 2 methods x 2 seeds) is shared by the tests
+One module-scoped suite (1 task x 2 methods x 2 seeds, on the torch simulator: the runner is the same for
+both backends, and its workers start in a second instead of SAPIEN's ten) is shared by the tests
 that read its results (leaderboard, report, coverage maps), so the real runs are
 paid for once. That a resumed run equals an uninterrupted one is the trainer's promise, tested once
 with a real SIGKILL in tests/agents/test_determinism.py; here, that the runner resumes (never restarts
@@ -36,8 +37,10 @@ seeds = [0, 1]
 steps = 100
 
 [defaults]
-num_envs = 1
-num_steps = 50
+sim_backend = "torch"
+torch_threads = 1
+num_envs = 2
+num_steps = 25
 eval_episodes = 1
 checkpoint_every = 1
 tensorboard = false
@@ -188,13 +191,25 @@ def test_report_of_the_real_runs(suite_run, tmp_path, capsys):
 
 
 def test_throughput_json(capsys):
-    assert main(["throughput", "--task", "PushCube-v1", "--methods", "rnd", "--steps", "50", "--num-envs", "1",
-                 "--json"]) == 0  # one iteration of each method
+    """On the torch simulator (one config field, as `train --set`); bad overrides refused before any run."""
+    assert main(["throughput", "--task", TASK, "--methods", "rnd", "--steps", "64", "--num-envs", "4",
+                 "--set", "sim_backend=torch", "--set", "num_steps=16", "--json"]) == 0  # one iteration of each
     res = _last_json(capsys.readouterr().out)
-    assert res["task"] == "PushCube-v1" and res["steps"] == 50
+    assert res["task"] == TASK and res["steps"] == 64
     assert list(res["methods"]) == ["ppo", "rnd"]  # the baseline is added first
     none, rnd = res["methods"]["ppo"], res["methods"]["rnd"]
     assert none["overhead_pct"] == 0.0 and none["steps_per_s"] > 0 and rnd["steps_per_s"] > 0
     assert rnd["overhead_pct"] == pytest.approx(100 * (1 - rnd["steps_per_s"] / none["steps_per_s"]))
     assert rnd["overhead_cpu_pct"] == pytest.approx(100 * (1 - rnd["steps_per_cpu_s"] / none["steps_per_cpu_s"]))
     assert 0 < none["steps_per_cpu_s"] < 1e6
+
+
+@pytest.mark.parametrize("argv, named", [
+    (["--task", "PushCube-v1", "--set", "sim_backend=torch"], "runs the room-coverage tasks only"),
+    (["--task", TASK, "--set", "sim_backend=torhc"], "'torhc'"),
+    (["--task", TASK, "--set", "no_such_field=1"], "no_such_field"),
+])
+def test_throughput_refuses_bad_input_before_running(argv, named, capsys):
+    assert main(["throughput", "--methods", "rnd", "--steps", "64", *argv]) == 2
+    captured = capsys.readouterr()
+    assert named in captured.err and "[1/" not in captured.err  # nothing was started
