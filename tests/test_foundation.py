@@ -31,6 +31,7 @@ def test_doctor_json_reports_usable_render_device():
     assert report["cpu_render"]["image_std"] > 1.0
     assert report["torch"]["version"] and report["mani_skill"] and report["sapien"]
     assert report["coverage_kernels"]["ok"], report["coverage_kernels"]
+    assert report["torch_sim"]["ok"] and report["torch_sim"]["devices"] == ["cpu"], report["torch_sim"]
 
 
 @pytest.mark.parametrize("argv", [["no-such-command"], ["doctor", "--no-such-flag"], []])

@@ -33,20 +33,25 @@ def add_parser(sub) -> None:
     p.set_defaults(func=run)
 
 
-def _child(code: str, timeout: float) -> tuple[bool, str]:
-    """Run ``code`` in a fresh interpreter; (ok, last line of stdout or the error)."""
+def _child(code: str, timeout: float, all_lines: bool = False) -> tuple[bool, str | list[str]]:
+    """Run ``code`` in a fresh interpreter; (ok, last line of stdout or the error). ``all_lines``: (ok, the
+    stdout lines, then the error as the last line when it failed)."""
     env = dict(os.environ, MS_SKIP_ASSET_DOWNLOAD_PROMPT="1")
     try:
         out = subprocess.run(
             [sys.executable, "-c", textwrap.dedent(code)],
             capture_output=True, text=True, timeout=timeout, env=env,
         )
-    except subprocess.TimeoutExpired:
-        return False, f"timed out after {timeout:.0f}s"
+    except subprocess.TimeoutExpired as e:
+        err = f"timed out after {timeout:.0f}s"
+        printed = (e.stdout.decode(errors="replace") if isinstance(e.stdout, bytes) else e.stdout or "")
+        return False, [*printed.strip().splitlines(), err] if all_lines else err
+    lines = out.stdout.strip().splitlines()
     if out.returncode != 0:
         err = (out.stderr.strip().splitlines() or [f"exit code {out.returncode}"])[-1]
-        return False, err
-    lines = out.stdout.strip().splitlines()
+        return False, [*lines, err] if all_lines else err
+    if all_lines:
+        return True, lines or [""]
     return True, lines[-1] if lines else ""
 
 
@@ -63,12 +68,19 @@ def _torch_info() -> dict:
             "cuda_build": torch.version.cuda}
 
 
+_DISTRIBUTIONS = {"mani_skill": "mani-skill", "sapien": "sapien", "open3d": "open3d", "ray": "ray", "mplib": "mplib"}
+
+
 def _version(module: str) -> str | None:
-    try:
-        mod = __import__(module)
-        return getattr(mod, "__version__", "unknown")
-    except Exception:  # noqa: BLE001
-        return None
+    """The installed version of ``module``'s distribution (read from its metadata: nothing is imported)."""
+    from importlib.metadata import PackageNotFoundError, version
+
+    for dist in dict.fromkeys((_DISTRIBUTIONS.get(module, module), f"{module}-cpu")):  # open3d-cpu: the CPU wheel
+        try:
+            return version(dist)
+        except PackageNotFoundError:
+            continue
+    return None
 
 
 def _vulkaninfo_devices() -> list[dict]:
@@ -122,25 +134,21 @@ for block in s.split("GPU:")[1:]:
 print(json.dumps(devs))
 """
 
-CPU_SIM_PROBE = """
+CPU_PROBE = """
 import json, gymnasium as gym, mani_skill.envs, torch
 env = gym.make("PickCube-v1", obs_mode="state", sim_backend="cpu", render_backend="none")
 env.reset(seed=0)
 for _ in range(5):
     env.step(env.action_space.sample())
 env.close()
-print(json.dumps({"ok": True}))
-"""
-
-CPU_RENDER_PROBE = """
-import json, gymnasium as gym, mani_skill.envs, torch
+print(json.dumps({"sim": True}), flush=True)  # the CPU sim works, whatever the render part does next
 env = gym.make("PickCube-v1", obs_mode="rgb", sim_backend="cpu",
                sensor_configs=dict(width=64, height=64))
 obs, _ = env.reset(seed=0)
 obs, *_ = env.step(env.action_space.sample())
 img = obs["sensor_data"]["base_camera"]["rgb"]
 env.close()
-print(json.dumps({"ok": True, "std": float(img.float().std()), "shape": list(img.shape)}))
+print(json.dumps({"sim": True, "render": True, "std": float(img.float().std()), "shape": list(img.shape)}))
 """
 
 GPU_SIM_PROBE = """
@@ -183,12 +191,19 @@ def collect(timeout: float = 180.0) -> dict:
         why = f" (devices lack {', '.join(missing)})" if missing else ""
         problems.append(f"no Vulkan device that SAPIEN accepts{why}: {FIX_LAVAPIPE}")
 
-    cpu_ok, cpu_out = _child(CPU_SIM_PROBE, timeout) if report["mani_skill"] else (False, "mani-skill missing")
-    report["physx_cpu"] = {"ok": cpu_ok, "error": None if cpu_ok else cpu_out}
+    # one child for the CPU sim and then a camera on it (one ManiSkill import): its first line says the sim ran
+    probe = _child(CPU_PROBE, timeout, all_lines=True) if report["mani_skill"] else (False, ["mani-skill missing"])
+    lines = [json.loads(line) for line in probe[1] if line.startswith("{")]
+    cpu_ok = bool(lines and lines[0].get("sim"))
+    cpu_out = None if cpu_ok else probe[1][-1]
+    report["physx_cpu"] = {"ok": cpu_ok, "error": cpu_out}
     if not cpu_ok:
         problems.append(f"PhysX CPU sim failed: {cpu_out}")
-    r_ok, r_out = _child(CPU_RENDER_PROBE, timeout) if cpu_ok else (False, "skipped: CPU sim failed")
-    render = json.loads(r_out) if r_ok else {}
+    render = lines[-1] if lines and lines[-1].get("render") else {}
+    r_ok = bool(render)
+    r_out = probe[1][-1] if not r_ok else None
+    if not cpu_ok:
+        r_out = "skipped: CPU sim failed"
     report["cpu_render"] = {"ok": r_ok and render.get("std", 0.0) > 0.0,
                             "image_std": render.get("std"), "error": None if r_ok else r_out}
     if not report["cpu_render"]["ok"]:
@@ -201,6 +216,9 @@ def collect(timeout: float = 180.0) -> dict:
         report["physx_gpu"] = {"ok": False, "error": "no CUDA device visible to torch"}
 
     report["coverage_kernels"] = _coverage_kernels()
+    report["torch_sim"] = _torch_sim(report["torch"]["cuda"])
+    if not report["torch_sim"]["ok"]:
+        problems.append(f"the torch room-coverage simulator failed: {report['torch_sim']['error']}")
     report["problems"] = problems
     report["ok"] = not problems
     return report
@@ -217,6 +235,29 @@ def _coverage_kernels() -> dict:
         lib = native.load()
     why = str(caught[0].message) if caught else ("disabled by CVM_BENCH_NATIVE" if lib is None else None)
     return {"ok": lib is not None, "path": str(native.library_path()) if lib is not None else None, "error": why}
+
+
+def _torch_sim(cuda: bool) -> dict:
+    """Whether the torch simulator (``sim_backend="torch"``) builds and steps a batch here, on the CPU and, when
+    torch sees one, on CUDA (in this process: it needs torch alone)."""
+    import torch
+
+    from cvm_bench.sim import make_env
+
+    out: dict = {"ok": True, "devices": [], "error": None}
+    for device in ["cpu", *(["cuda"] if cuda else [])]:
+        try:
+            env = make_env("CVM-RoomCoverage-Easy-v1", num_envs=8, obs_mode="egocentric", device=device, layout_seed=0)
+            env.reset(seed=0)
+            env.action_space.seed(0)
+            for _ in range(5):
+                env.step(torch.as_tensor(env.action_space.sample(), device=device))
+            env.close()
+            out["devices"].append(device)
+        except Exception as e:  # noqa: BLE001 (reported, never raised: doctor's job is to say what fails)
+            out.update(ok=False, error=f"{device}: {type(e).__name__}: {e}")
+            break
+    return out
 
 
 def _print_human(r: dict) -> None:
@@ -238,6 +279,9 @@ def _print_human(r: dict) -> None:
     print(f"cpu render   {yes(r['cpu_render']['ok'])}")
     print(f"physx gpu    {yes(r['physx_gpu']['ok'])}" + (f"  ({r['physx_gpu']['error']})" if r["physx_gpu"]["error"] else ""))
     print(f"open3d       {r['open3d'] or 'not installed (room coverage needs it: pip install open3d-cpu)'}")
+    ts = r["torch_sim"]
+    print("torch sim    " + (f"works on {', '.join(ts['devices'])} (sim_backend=\"torch\")" if ts["ok"]
+                             else f"does not work ({ts['error']})"))
     k = r["coverage_kernels"]
     print("C kernels    " + ("built (room coverage's cell loops)" if k["ok"] else
                              f"not available, coverage runs its numpy/torch code, ~2-5x slower ({k['error']})"))

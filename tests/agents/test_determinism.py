@@ -57,29 +57,25 @@ def _final(run: Path) -> dict:
 
 @pytest.fixture(scope="module")
 def runs(tmp_path_factory) -> dict[str, Path]:
-    """Three uninterrupted runs side by side: ``ref`` and ``again`` (same flags), ``every1`` (--checkpoint-every 1)."""
+    """Two uninterrupted runs side by side, of the same seed: ``ref`` (~4 checkpoints) and ``every1``
+    (--checkpoint-every 1). Equal numbers show both that a run repeats and that the cadence changes nothing
+    (two runs that each drew anything unseeded would differ)."""
     root = tmp_path_factory.mktemp("determinism")
     procs = {"ref": _start(root / "ref", "--checkpoint-every", "0"),
-             "again": _start(root / "again", "--checkpoint-every", "0"),
              "every1": _start(root / "every1", "--checkpoint-every", "1")}
     for proc in procs.values():
         _finish(proc)
     return {name: root / name for name in procs}
 
 
-def test_two_runs_with_four_async_envs_are_identical(runs):
+def test_two_runs_with_four_async_envs_and_any_checkpoint_cadence_are_identical(runs):
     ref = _rows(runs["ref"])
     assert [r["iteration"] for r in ref] == list(range(1, 9))
     assert sum(r["train/episodes"] for r in ref) >= 4  # episodes ended (and auto-reset) during training
     assert sum("eval/return" in r for r in ref) == 4  # about 4 evaluations per run
     assert ref[-1]["intrinsic/logdet"] is not None
-    assert _rows(runs["again"]) == ref
-    assert _final(runs["again"]) == _final(runs["ref"])
-
-
-def test_checkpoint_cadence_does_not_change_training(runs):
     assert len(list((runs["every1"] / "checkpoints").glob("ckpt_*.pt"))) == 2  # keep_checkpoints
-    assert _rows(runs["every1"]) == _rows(runs["ref"])
+    assert _rows(runs["every1"]) == ref
     assert _final(runs["every1"]) == _final(runs["ref"])
 
 
