@@ -40,6 +40,33 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip_gpu)
 
 
+# --- one SAPIEN render engine per test process --------------------------------------------------------
+# SAPIEN tears its render engine down when the last render system dies, and the next env that renders
+# sets it up again: ~8 s of lavapipe set-up on the CPU, paid by every test that builds a camera and lets
+# it go. A render system held for the session keeps the engine (measured: a 16 px Grasp rgb env's test
+# 10.7 s -> 3.4 s). Made once SAPIEN is imported (never at collection, never in a test that does not use
+# it), on the CPU render device that ManiSkill falls back to here; not on a CUDA machine, where ManiSkill
+# renders on the GPU and SAPIEN takes one render device per process.
+_RENDER_KEEPER: list = []
+
+
+def _keep_render_engine() -> None:
+    if _RENDER_KEEPER or "sapien" not in sys.modules or _has_cuda():
+        return
+    sapien = sys.modules["sapien"]
+    try:
+        _RENDER_KEEPER.append(sapien.render.RenderSystem(sapien.Device("cpu")))
+    except Exception:  # noqa: BLE001 (no Vulkan device: the tests that render say so themselves)
+        _RENDER_KEEPER.append(None)
+
+
+@pytest.hookimpl(hookwrapper=True)
+def pytest_runtest_call(item):
+    _keep_render_engine()
+    yield
+    _keep_render_engine()
+
+
 # --- intrinsic methods that test modules register --------------------------------------------------
 # A test module may ``@register`` its own methods (tests/agents/test_ppo.py: "test-probe", ...). They
 # are registered when pytest imports the module, at collection, so without this they would sit in
