@@ -25,8 +25,17 @@ def _has_cuda() -> bool:
 SHARED_GROUPS = {"offline": Path(__file__).parent / "offline"}
 
 
+# The longest files (subprocess training runs, a suite run, a solver video: a minute or more each) start
+# first, so that the two workers do not end with one of them alone on a long file.
+LONG_FIRST = ("agents/test_determinism.py", "suites/test_runner.py", "test_solve_cli.py", "tasks/test_conformance.py",
+              "agents/test_vec_seeding.py", "agents/test_vec_tasks.py")
+
+
 @pytest.hookimpl(tryfirst=True)
 def pytest_collection_modifyitems(config, items):
+    root = Path(__file__).parent
+    rank = {root / name: i for i, name in enumerate(LONG_FIRST)}
+    items.sort(key=lambda item: rank.get(item.path, len(rank)))  # stable: the rest keep their order
     if getattr(config.option, "loadgroup", False):  # set in the workers of --dist loadgroup
         for item in items:
             if item.get_closest_marker("xdist_group") is None:

@@ -242,12 +242,12 @@ def _torch_sim(cuda: bool) -> dict:
     torch sees one, on CUDA (in this process: it needs torch alone)."""
     import torch
 
-    from cvm_bench.sim import make_env
+    from cvm_bench.sim import TORCH_TASK_IDS, make_env
 
     out: dict = {"ok": True, "devices": [], "error": None}
     for device in ["cpu", *(["cuda"] if cuda else [])]:
         try:
-            env = make_env("CVM-RoomCoverage-Easy-v1", num_envs=8, obs_mode="egocentric", device=device, layout_seed=0)
+            env = make_env(TORCH_TASK_IDS[0], num_envs=8, obs_mode="egocentric", device=device, layout_seed=0)
             env.reset(seed=0)
             env.action_space.seed(0)
             for _ in range(5):

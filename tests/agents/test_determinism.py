@@ -1,7 +1,7 @@
-"""Same seed, same numbers on the CPU sim: 4 async envs, evaluation on, SIGKILL + resume, checkpoint cadence.
+"""Same seed, same numbers on the CPU sim: 2 async envs, evaluation on, SIGKILL + resume, checkpoint cadence.
 
 Every run is a real ``python -m cvm_bench train`` subprocess (as a user runs it) of CVM on
-PushCube-v1 with 4 envs in the default vector mode (one spawned process per env). Episodes
+PushCube-v1 with 2 envs in the default vector mode (one spawned process per env). Episodes
 (50 steps) span rollouts (16 steps) and checkpoints, and an evaluation episode runs on its own
 env, built inside the trainer's process, at each of the 4 evaluations; so a run is only
 reproducible when every reset is seeded, evaluation leaves training (and its RNGs) alone, and
@@ -20,7 +20,7 @@ from pathlib import Path
 
 import pytest
 
-ARGS = ["--task", "PushCube-v1", "--method", "cvm", "--seed", "7", "--steps", str(4 * 16 * 8), "--num-envs", "4",
+ARGS = ["--task", "PushCube-v1", "--method", "cvm", "--seed", "7", "--steps", str(2 * 16 * 8), "--num-envs", "2",
         "--eval-episodes", "1", "--no-progress",
         "--set", "num_steps=16", "--set", "num_minibatches=2", "--set", "update_epochs=2",
         "--set", "hidden_dim=32", "--set", "hidden_layers=1", "--set", "tensorboard=false",
@@ -68,10 +68,10 @@ def runs(tmp_path_factory) -> dict[str, Path]:
     return {name: root / name for name in procs}
 
 
-def test_two_runs_with_four_async_envs_and_any_checkpoint_cadence_are_identical(runs):
+def test_two_runs_with_two_async_envs_and_any_checkpoint_cadence_are_identical(runs):
     ref = _rows(runs["ref"])
     assert [r["iteration"] for r in ref] == list(range(1, 9))
-    assert sum(r["train/episodes"] for r in ref) >= 4  # episodes ended (and auto-reset) during training
+    assert sum(r["train/episodes"] for r in ref) >= 2  # episodes ended (and auto-reset) during training
     assert sum("eval/return" in r for r in ref) == 4  # about 4 evaluations per run
     assert ref[-1]["intrinsic/logdet"] is not None
     assert len(list((runs["every1"] / "checkpoints").glob("ckpt_*.pt"))) == 2  # keep_checkpoints

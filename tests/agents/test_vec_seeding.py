@@ -71,7 +71,7 @@ def test_private_rng_isolates_the_process_generators():
         assert not torch.equal(torch.rand(2), drawn_a[0])
 
 
-@pytest.mark.parametrize("num_envs", [2])  # 4 async envs: test_determinism's training runs
+@pytest.mark.parametrize("num_envs", [2])  # async workers in training: test_determinism's runs
 def test_same_seed_same_numbers_in_sync_and_async_across_auto_resets(num_envs):
     kw = dict(num_envs=num_envs, env_kwargs={"max_episode_steps": HORIZON}, seed=11)
     cut = 2 * HORIZON + 7  # mid-episode, after two auto-resets
