@@ -71,12 +71,12 @@ def test_suite_values_are_validated_at_load_naming_file_and_key(tmp_path, capsys
 
 
 def test_failed_start_leaves_nothing_that_blocks_the_corrected_suite(tmp_path, capsys):
-    base = ('name = "fs"\ntasks = ["PushCube-v1"]\nmethods = ["ppo"]\nseeds = [0]\nsteps = 64\n[defaults]\n'
-            'num_envs = 1\nnum_steps = 16\neval_episodes = 0\ntensorboard = false\n')
+    base = ('name = "fs"\ntasks = ["CVM-RoomCoverage-Easy-v1"]\nmethods = ["ppo"]\nseeds = [0]\nsteps = 64\n'
+            '[defaults]\nsim_backend = "torch"\nnum_envs = 2\nnum_steps = 16\neval_episodes = 0\ntensorboard = false\n')
     f, out = tmp_path / "fs.toml", tmp_path / "out"
     f.write_text(base + 'env_kwargs = { control_mode = "no_such_mode" }\n')  # valid name, fails in the env
     assert main(["run", str(f), "--out", str(out), "--no-progress", "--max-parallel", "1"]) == 1
-    run_dir = out / "PushCube-v1__ppo__s0"
+    run_dir = out / "CVM-RoomCoverage-Easy-v1__ppo__s0"
     assert (run_dir / "bench.json").exists() and not (run_dir / "final.json").exists()
     capsys.readouterr()
     f.write_text(base)  # corrected

@@ -164,12 +164,21 @@ class Suite:
         import gymnasium as gym
 
         from cvm_bench.agents.intrinsic import registry
-        from cvm_bench.tasks import load_task_modules
+        from cvm_bench.sim import TORCH_TASK_IDS
 
-        load_task_modules()  # ManiSkill's built-in ids and ours, with their real entry points
+        # a task whose runs are all on the torch simulator needs no ManiSkill registry (nor its import)
+        torch_only = {t for t in self.tasks
+                      if all(r.config.get("sim_backend") == "torch" for r in self.runs() if r.task == t)}
+        known_tasks = set(TORCH_TASK_IDS)
+        if set(self.tasks) - torch_only:
+            from cvm_bench.tasks import load_task_modules
 
-        known_tasks = set(gym.registry)
+            load_task_modules()  # ManiSkill's built-in ids and ours, with their real entry points
+            known_tasks = set(gym.registry)
         for t in self.tasks:
+            if t in torch_only and t not in known_tasks:
+                raise SuiteError(f"suite {self.path or self.name}: task {t!r} runs on sim_backend \"torch\", which "
+                                 f"runs the room-coverage tasks only: {', '.join(TORCH_TASK_IDS)}")
             if t not in known_tasks:
                 cvm = sorted(k for k in known_tasks if k.startswith("CVM-"))
                 raise SuiteError(f"suite {self.path or self.name}: unknown task {t!r} "
