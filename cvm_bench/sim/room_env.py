@@ -331,9 +331,14 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         if not self.auto_reset and bool(mask.all()):  # reset() only (a host read there, once per reset)
             self._max_traj_len = 1
         cov = self._coverage
-        unseen = cov.floor_mask.to(torch.uint8) + cov.seeable.to(torch.uint8)  # the fog of a fresh map
-        cov.fog.copy_(torch.where(mask[:, None, None, None], unseen, cov.fog))
-        cov.revealed_cells = torch.where(m1, torch.zeros_like(cov.revealed_cells), cov.revealed_cells)
+        if self._sync_free:  # on the CPU the reset envs' indices are free: rewrite their maps alone
+            idx = torch.nonzero(mask).reshape(-1)
+            cov.fog[idx] = cov.floor_mask[idx].to(torch.uint8) + cov.seeable[idx].to(torch.uint8)
+            cov.revealed_cells[idx] = 0
+        else:  # the fog of a fresh map, by a masked write over all N maps (no host sync)
+            unseen = cov.floor_mask.to(torch.uint8) + cov.seeable.to(torch.uint8)
+            cov.fog.copy_(torch.where(mask[:, None, None, None], unseen, cov.fog))
+            cov.revealed_cells = torch.where(m1, torch.zeros_like(cov.revealed_cells), cov.revealed_cells)
         # the first view: the reset envs from their start, the others again from where they are (nothing new)
         pose = self._pose = self._pose_floor()
         self._update_coverage(pose)
@@ -371,7 +376,10 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         return obs, reward, terminated, truncated, info
 
     def _auto_reset(self, done: torch.Tensor) -> None:
-        self._save_records(None, mask=done)
+        if self._sync_free:  # the CPU: copy the ended envs' records alone (the same rows as the masked copy)
+            self._save_records(torch.nonzero(done).reshape(-1))
+        else:
+            self._save_records(None, mask=done)
         self._ep_count = self._ep_count + done.long()
         self._ep_seed = torch.where(done, self._next_seeds(), self._ep_seed)
         if self.reconfiguration_freq > 0:  # new layouts: host work (generation), so a host read here

@@ -115,6 +115,28 @@ def test_auto_reset_is_masked_and_each_episode_follows_its_seed():
     assert all(r is not None and len(r["trajectory"]) == 8 for r in recs)  # start row + 7 steps
 
 
+def test_cpu_index_resets_equal_the_device_masked_writes():
+    """On the CPU the ended envs' maps and records are rewritten by index; on an accelerator by masked writes
+    over all N (no host sync). Forced onto the masked path, a CPU env must play and record the same."""
+    runs = []
+    for sync_free in (True, False):
+        env = torch_env(num_envs=5, max_episode_steps=9, layout_seed=2)
+        u = env.unwrapped
+        env.reset(seed=3)
+        u._sync_free = sync_free
+        g = torch.Generator().manual_seed(0)
+        out = []
+        for t in range(40):
+            if t == 4:  # staggered episodes: env 2 alone starts over mid-way
+                env.reset(options=dict(env_idx=torch.tensor([2])))
+            obs, rew, term, trunc, info = env.step(torch.randint(0, 7, (5,), generator=g))
+            out.append((obs.clone(), rew.clone(), info["coverage"].clone(), u.coverage_map.fog.clone()))
+        runs.append((out, u.last_episode_records()))
+    (a, rec_a), (b, rec_b) = runs
+    assert all(all(torch.equal(x, y) for x, y in zip(sa, sb)) for sa, sb in zip(a, b))
+    assert rec_a == rec_b and all(r is not None for r in rec_a)
+
+
 def test_partial_reset_touches_only_its_envs():
     env = torch_env(num_envs=3, layout_seed=0)
     u = env.unwrapped
