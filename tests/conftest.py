@@ -76,6 +76,19 @@ def pytest_runtest_call(item):
     _keep_render_engine()
 
 
+@pytest.fixture(scope="module")
+def one_torch_thread():
+    """One torch intra-op thread for a module (``pytestmark = pytest.mark.usefixtures("one_torch_thread")``):
+    tiny matrices and small batches, where a second thread only adds synchronisation (badly so on a loaded
+    2-core machine). Imports torch only when a module asks for it."""
+    import torch
+
+    n = torch.get_num_threads()
+    torch.set_num_threads(1)
+    yield
+    torch.set_num_threads(n)
+
+
 # --- intrinsic methods that test modules register --------------------------------------------------
 # A test module may ``@register`` its own methods (tests/agents/test_ppo.py: "test-probe", ...). They
 # are registered when pytest imports the module, at collection, so without this they would sit in

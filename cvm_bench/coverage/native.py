@@ -55,8 +55,9 @@ from typing import NamedTuple
 
 import numpy as np
 
-__all__ = ["SIGNATURES", "Array", "BindingError", "Bound", "Kernel", "Kernels", "check_signatures", "library_path",
-           "load", "source"]
+__all__ = ["SIGNATURES", "Array", "BindingError", "Bound", "Kernel", "KernelLibrary", "Kernels", "check_signatures",
+           "compare_signatures", "compile_library", "compiler", "disabled", "library_file", "library_path", "load",
+           "load_once", "source"]
 
 FLAGS = ("-O3", "-std=c99", "-ffp-contract=off", "-shared", "-fPIC")
 
@@ -139,27 +140,33 @@ def _prototypes(src: str) -> dict[str, tuple[type | None, list[tuple[str, type |
     return out
 
 
-def check_signatures(src: str) -> None:
-    """Raise :class:`BindingError` unless :data:`SIGNATURES` declares exactly the exported functions of
-    ``src``, each with its return type and its parameters' names, types, directions and order."""
+def compare_signatures(file: str, src: str, signatures: dict) -> None:
+    """Raise :class:`BindingError` unless ``signatures`` declares exactly the exported functions of ``src``
+    (the C file ``file``), each with its return type and its parameters' names, types, directions and order."""
     def show(t):
         if isinstance(t, Array):
             return f"{'' if t.writes else 'const '}{t.ctype.__name__} *"
         return "void" if t is None else t.__name__
 
     found = _prototypes(src)
-    if set(found) != set(SIGNATURES):
-        raise BindingError(f"native.c exports {sorted(found)} but the bindings declare {sorted(SIGNATURES)}")
-    for name, (ret, params) in SIGNATURES.items():
+    if set(found) != set(signatures):
+        raise BindingError(f"{file} exports {sorted(found)} but the bindings declare {sorted(signatures)}")
+    for name, (ret, params) in signatures.items():
         c_ret, c_params = found[name]
         if c_ret is not ret:
-            raise BindingError(f"{name} returns {show(c_ret)} in native.c, {show(ret)} in the bindings")
+            raise BindingError(f"{name} returns {show(c_ret)} in {file}, {show(ret)} in the bindings")
         if len(c_params) != len(params):
-            raise BindingError(f"{name} takes {len(c_params)} parameters in native.c, {len(params)} in the bindings")
+            raise BindingError(f"{name} takes {len(c_params)} parameters in {file}, {len(params)} in the bindings")
         for i, ((cn, ct), (pn, pt)) in enumerate(zip(c_params, params)):
             if cn != pn or ct != pt:
-                raise BindingError(f"{name} parameter {i}: native.c has {show(ct)} {cn}, the bindings "
+                raise BindingError(f"{name} parameter {i}: {file} has {show(ct)} {cn}, the bindings "
                                    f"{show(pt)} {pn}")
+
+
+def check_signatures(src: str) -> None:
+    """Raise :class:`BindingError` unless :data:`SIGNATURES` declares exactly the exported functions of
+    ``src``, each with its return type and its parameters' names, types, directions and order."""
+    compare_signatures("native.c", src, SIGNATURES)
 
 
 def _torch_dtype(ctype):
@@ -280,69 +287,104 @@ class Bound:
         return self.kernel.fn(*args)
 
 
-class Kernels:
-    """The loaded library: one :class:`Kernel` attribute per function of :data:`SIGNATURES`."""
+class KernelLibrary:
+    """A loaded library: one :class:`Kernel` attribute per function of the subclass's ``signatures``."""
 
+    signatures: dict = {}
+
+    def __init__(self, lib: ctypes.CDLL, path: Path):
+        self.path = path
+        for name, (ret, params) in self.signatures.items():
+            setattr(self, name, Kernel(getattr(lib, name), name, ret, params))
+
+
+class Kernels(KernelLibrary):
+    """The coverage library: one :class:`Kernel` attribute per function of :data:`SIGNATURES`."""
+
+    signatures = SIGNATURES
     reveal_bins: Kernel
     step_rays: Kernel
     finish_step: Kernel
     slab_cast: Kernel
 
-    def __init__(self, lib: ctypes.CDLL, path: Path):
-        self.path = path
-        for name, (ret, params) in SIGNATURES.items():
-            setattr(self, name, Kernel(getattr(lib, name), name, ret, params))
-
 
 _state: dict = {}
 
 
-def _cache_root() -> Path:
+def disabled() -> bool:
+    """Whether ``CVM_BENCH_NATIVE`` turns the C kernels off (0 / false / no / off)."""
+    return os.environ.get("CVM_BENCH_NATIVE", "1").strip().lower() in ("0", "false", "no", "off")
+
+
+def compiler() -> list[str] | None:
+    """The C compiler command: ``$CC`` (split as a shell would), else the first of cc, gcc, clang found; None if none."""
+    return shlex.split(os.environ.get("CC", "")) or [c for c in (shutil.which(n) for n in ("cc", "gcc", "clang")) if c][:1] \
+        or None
+
+
+def library_file(prefix: str, src: str, flags) -> Path:
+    """Where the library compiled from ``src`` with ``flags`` on this platform lives in the cache (it may not
+    exist yet): ``<cache>/native/<prefix>_<hash>.so``."""
     from cvm_bench.io import cache_dir
 
-    return cache_dir() / "native"
+    tag = hashlib.sha256(f"{src}|{' '.join(flags)}|{sys.platform}|{platform.machine()}".encode()).hexdigest()[:16]
+    return cache_dir() / "native" / f"{prefix}_{tag}{'.dll' if sys.platform == 'win32' else '.so'}"
 
 
-def library_path() -> Path:
-    """Where the compiled library of this source, flags and platform lives (it may not exist yet)."""
-    tag = hashlib.sha256(f"{source()}|{' '.join(FLAGS)}|{sys.platform}|{platform.machine()}".encode()).hexdigest()[:16]
-    suffix = ".dll" if sys.platform == "win32" else ".so"
-    return _cache_root() / f"coverage_{tag}{suffix}"
-
-
-def _compile(path: Path) -> None:
-    cc = shlex.split(os.environ.get("CC", "")) or [c for c in (shutil.which(n) for n in ("cc", "gcc", "clang")) if c][:1]
+def compile_library(path: Path, src: str, filename: str, flags) -> None:
+    """Compile ``src`` (written as ``filename``) into the shared library ``path``, atomically."""
+    cc = compiler()
     if not cc:
         raise RuntimeError("no C compiler found (set $CC, or install one, e.g. `apt-get install gcc`)")
     path.parent.mkdir(parents=True, exist_ok=True)
     with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-        src, out = Path(tmp) / "native.c", Path(tmp) / path.name
-        src.write_text(source())
-        cmd = [*cc, *FLAGS, "-o", str(out), str(src), "-lm"]
+        src_path, out = Path(tmp) / filename, Path(tmp) / path.name
+        src_path.write_text(src)
+        cmd = [*cc, *flags, "-o", str(out), str(src_path), "-lm"]
         res = subprocess.run(cmd, capture_output=True, text=True)
         if res.returncode != 0:
             raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr.strip()[:500]}")
         os.replace(out, path)  # atomic: another process sees no library or the whole one
 
 
+def load_once(state: dict, check, build, unavailable: str):
+    """The cached load of a kernel library: None when :func:`disabled`; else ``state["lib"]``, made once by
+    ``check()`` (bindings against the C: raises, a programming error must not pass as a missing compiler)
+    and ``build()`` (compile if needed, load), or None with one warning (``unavailable`` formatted with the
+    reason) when it cannot be built."""
+    if disabled():
+        return None
+    if "lib" in state:
+        return state["lib"]
+    check()
+    lib = None
+    try:
+        lib = build()
+    except (OSError, RuntimeError) as e:
+        warnings.warn(unavailable.format(e), RuntimeWarning, stacklevel=3)
+    state["lib"] = lib
+    return lib
+
+
+def library_path() -> Path:
+    """Where the compiled library of this source, flags and platform lives (it may not exist yet)."""
+    return library_file("coverage", source(), FLAGS)
+
+
+def _compile(path: Path) -> None:
+    compile_library(path, source(), "native.c", FLAGS)
+
+
 def load() -> Kernels | None:
     """The kernels, compiled on first use; None when disabled (``CVM_BENCH_NATIVE=0``) or when they cannot
     be built (a warning says why, once per process). Raises :class:`BindingError` when the bindings and
     ``native.c`` disagree."""
-    if os.environ.get("CVM_BENCH_NATIVE", "1").strip().lower() in ("0", "false", "no", "off"):
-        return None
-    if "lib" in _state:
-        return _state["lib"]
-    check_signatures(source())  # outside the try below: a binding bug must not pass as a missing compiler
-    lib = None
-    try:
+    def build() -> Kernels:
         path = library_path()
         if not path.exists():
             _compile(path)
-        lib = Kernels(ctypes.CDLL(str(path)), path)
-    except (OSError, RuntimeError) as e:
-        warnings.warn(f"cvm_bench.coverage.native: the C kernels are not available ({e}); coverage runs "
-                      f"its numpy / torch code, several times slower", RuntimeWarning, stacklevel=2)
-        lib = None
-    _state["lib"] = lib
-    return lib
+        return Kernels(ctypes.CDLL(str(path)), path)
+
+    return load_once(_state, lambda: check_signatures(source()), build,
+                     "cvm_bench.coverage.native: the C kernels are not available ({}); coverage runs "
+                     "its numpy / torch code, several times slower")

@@ -38,14 +38,8 @@ import importlib
 import inspect
 import math
 import operator
-import os
-import platform
 import re
-import shlex
-import shutil
-import subprocess
 import sys
-import tempfile
 import textwrap
 import warnings
 import weakref
@@ -55,7 +49,19 @@ from pathlib import Path
 import numpy as np
 import torch
 
-from cvm_bench.coverage.native import Array, BindingError, Bound, Kernel, _prototypes
+from cvm_bench.coverage.native import (
+    Array,
+    BindingError,
+    Bound,
+    Kernel,
+    KernelLibrary,
+    compare_signatures,
+    compile_library,
+    compiler,
+    disabled,
+    library_file,
+    load_once,
+)
 
 __all__ = ["CONSTS", "FLAGS", "MODEL_FINGERPRINT", "SIGNATURES", "check_signatures", "compiler", "disabled",
            "library_path", "load", "model_fingerprint", "native_step", "source"]
@@ -104,42 +110,21 @@ def source() -> str:
 
 def check_signatures(src: str) -> None:
     """Raise :class:`~cvm_bench.coverage.native.BindingError` unless :data:`SIGNATURES` declares exactly the
-    exported functions of ``src`` with their return types and parameters (names, types, directions, order)."""
-    def show(t):
-        if isinstance(t, Array):
-            return f"{'' if t.writes else 'const '}{t.ctype.__name__} *"
-        return "void" if t is None else t.__name__
-
+    exported functions of ``src`` with their return types and parameters (names, types, directions, order),
+    and ``enum Const`` lists :data:`CONSTS` in order."""
     enum = re.search(r"enum\s+Const\s*\{([^}]*)\}", re.sub(r"/\*.*?\*/", " ", src, flags=re.S))
     names = [n.strip().lower() for n in enum.group(1).split(",") if n.strip()] if enum else []
     if names != [*CONSTS, "n_consts"]:
         raise BindingError(f"rover_native.c's enum Const lists {names}, the bindings' CONSTS {list(CONSTS)} "
                            f"(then n_consts)")
-    found = _prototypes(src)
-    if set(found) != set(SIGNATURES):
-        raise BindingError(f"rover_native.c exports {sorted(found)} but the bindings declare {sorted(SIGNATURES)}")
-    for name, (ret, params) in SIGNATURES.items():
-        c_ret, c_params = found[name]
-        if c_ret is not ret:
-            raise BindingError(f"{name} returns {show(c_ret)} in rover_native.c, {show(ret)} in the bindings")
-        if len(c_params) != len(params):
-            raise BindingError(f"{name} takes {len(c_params)} parameters in rover_native.c, {len(params)} in the "
-                               f"bindings")
-        for i, ((cn, ct), (pn, pt)) in enumerate(zip(c_params, params)):
-            if cn != pn or ct != pt:
-                raise BindingError(f"{name} parameter {i}: rover_native.c has {show(ct)} {cn}, the bindings "
-                                   f"{show(pt)} {pn}")
+    compare_signatures("rover_native.c", src, SIGNATURES)
 
 
-class Kernels:
+class Kernels(KernelLibrary):
     """The loaded library: one :class:`~cvm_bench.coverage.native.Kernel` per function of :data:`SIGNATURES`."""
 
+    signatures = SIGNATURES
     rover_step: Kernel
-
-    def __init__(self, lib: ctypes.CDLL, path: Path):
-        self.path = path
-        for name, (ret, params) in SIGNATURES.items():
-            setattr(self, name, Kernel(getattr(lib, name), name, ret, params))
 
 
 _state: dict = {}
@@ -147,58 +132,21 @@ _state: dict = {}
 
 def library_path() -> Path:
     """Where the compiled library of this source, flags and platform lives (it may not exist yet)."""
-    from cvm_bench.io import cache_dir
-
-    tag = hashlib.sha256(f"{source()}|{' '.join(FLAGS)}|{sys.platform}|{platform.machine()}".encode()).hexdigest()[:16]
-    return cache_dir() / "native" / f"rover_{tag}{'.dll' if sys.platform == 'win32' else '.so'}"
-
-
-def compiler() -> list[str] | None:
-    """The C compiler command: ``$CC`` (split as a shell would), else the first of cc, gcc, clang found; None if none."""
-    return shlex.split(os.environ.get("CC", "")) or [c for c in (shutil.which(n) for n in ("cc", "gcc", "clang")) if c][:1] \
-        or None
-
-
-def _compile(path: Path) -> None:
-    cc = compiler()
-    if not cc:
-        raise RuntimeError("no C compiler found (set $CC, or install one, e.g. `apt-get install gcc`)")
-    path.parent.mkdir(parents=True, exist_ok=True)
-    with tempfile.TemporaryDirectory(dir=path.parent) as tmp:
-        src, out = Path(tmp) / "rover_native.c", Path(tmp) / path.name
-        src.write_text(source())
-        cmd = [*cc, *FLAGS, "-o", str(out), str(src), "-lm"]
-        res = subprocess.run(cmd, capture_output=True, text=True)
-        if res.returncode != 0:
-            raise RuntimeError(f"{' '.join(cmd)} failed: {res.stderr.strip()[:500]}")
-        os.replace(out, path)  # atomic: another process sees no library or the whole one
-
-
-def disabled() -> bool:
-    """Whether ``CVM_BENCH_NATIVE`` turns the C kernels off (0 / false / no / off)."""
-    return os.environ.get("CVM_BENCH_NATIVE", "1").strip().lower() in ("0", "false", "no", "off")
+    return library_file("rover", source(), FLAGS)
 
 
 def load() -> Kernels | None:
     """The kernel, compiled on first use; None when disabled (``CVM_BENCH_NATIVE=0``) or when it cannot be
     built (a warning says why, once per process). Raises BindingError when the bindings and the C disagree."""
-    if disabled():
-        return None
-    if "lib" in _state:
-        return _state["lib"]
-    check_signatures(source())  # outside the try below: a binding bug must not pass as a missing compiler
-    lib = None
-    try:
+    def build() -> Kernels:
         path = library_path()
         if not path.exists():
-            _compile(path)
-        lib = Kernels(ctypes.CDLL(str(path)), path)
-    except (OSError, RuntimeError) as e:
-        warnings.warn(f"cvm_bench.sim.rover_native: the C kernel is not available ({e}); the rover's motion runs "
-                      f"its torch code, ~10-100x slower on the CPU", RuntimeWarning, stacklevel=2)
-        lib = None
-    _state["lib"] = lib
-    return lib
+            compile_library(path, source(), "rover_native.c", FLAGS)
+        return Kernels(ctypes.CDLL(str(path)), path)
+
+    return load_once(_state, lambda: check_signatures(source()), build,
+                     "cvm_bench.sim.rover_native: the C kernel is not available ({}); the rover's motion runs "
+                     "its torch code, ~10-100x slower on the CPU")
 
 
 # ---------------------------------------------------------------------------------------------- the hook

@@ -167,8 +167,8 @@ class Suite:
         from cvm_bench.sim import TORCH_TASK_IDS
 
         # a task whose runs are all on the torch simulator needs no ManiSkill registry (nor its import)
-        torch_only = {t for t in self.tasks
-                      if all(r.config.get("sim_backend") == "torch" for r in self.runs() if r.task == t)}
+        not_torch = {r.task for r in self.runs() if r.config.get("sim_backend") != "torch"}
+        torch_only = set(self.tasks) - not_torch
         known_tasks = set(TORCH_TASK_IDS)
         if set(self.tasks) - torch_only:
             from cvm_bench.tasks import load_task_modules

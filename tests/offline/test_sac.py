@@ -13,14 +13,7 @@ import torch.nn.functional as F
 from cvm_bench.agents.types import EnvSpec
 from cvm_bench.offline.sac import SACBC, SACConfig
 
-
-@pytest.fixture(scope="module", autouse=True)
-def one_torch_thread():
-    """Matrices of a few dozen entries: intra-op threads only add synchronisation."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def discrete_spec(dim: int = 2, actions: int = 3) -> EnvSpec:

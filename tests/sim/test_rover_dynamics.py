@@ -22,13 +22,7 @@ from cvm_bench.tasks.rover_spec import DISCRETE_ACTIONS, MAX_ANGULAR, MAX_LINEAR
 TIERS = {"Easy": 11, "Medium": 12, "Hard": 3}  # tier -> layout_seed
 
 
-@pytest.fixture(autouse=True, scope="module")
-def _one_thread():
-    """One torch thread: these batches are small, and a shared machine's second core only adds waiting."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 SCALE = np.array([MAX_LINEAR, MAX_ANGULAR], np.float32)
 
 
@@ -184,9 +178,15 @@ def test_matches_maniskill(recorded):
 
 
 def test_floor_changes_on_the_ramp(recorded):
+    """On the tier with ramps: up and down at the same steps (±2) as ManiSkill. Without ramps: every segment
+    stays on the ground floor on both (no support, slab or wall contact lifts the body)."""
     tier, plan, segs, replays = recorded
     if not plan.ramps:
-        pytest.skip(f"{tier} has no ramp")
+        assert "ramp" not in segs
+        for name, (states, _) in segs.items():
+            for z in (states[:, 2], replays[name][:, 2]):
+                assert np.abs(z).max() < 0.01, (tier, name, np.abs(z).max())
+        return
     states, cmds = segs["ramp"]
     model = replays["ramp"]
     floors = [np.clip(np.round(z / plan.floor_height), 0, plan.num_floors - 1) for z in (states[:, 2], model[:, 2])]

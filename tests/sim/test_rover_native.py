@@ -37,7 +37,7 @@ POS_TOL, YAW_TOL = 1e-4, 1e-4
 
 @pytest.fixture(scope="module")
 def kernel():
-    """The kernel, built here whatever CVM_BENCH_NATIVE says; skipped only without a C compiler."""
+    """The kernel, built here whatever CVM_BENCH_NATIVE says (make setup installs the C compiler it needs)."""
     with pytest.MonkeyPatch.context() as mp:
         mp.delenv("CVM_BENCH_NATIVE", raising=False)
         with warnings.catch_warnings():
@@ -45,18 +45,13 @@ def kernel():
             lib = rover_native.load()
         if lib is None:
             if rover_native.compiler() is None:
-                pytest.skip("no C compiler (set $CC or install gcc): the rover's C kernel cannot be built")
+                pytest.fail("no C compiler (set $CC, or run scripts/setup.sh, which installs gcc): the rover's C "
+                            "kernel cannot be built")
             pytest.fail("a C compiler is here but the rover's C kernel did not build (see the warning of load())")
         yield lib
 
 
-@pytest.fixture(scope="module", autouse=True)
-def one_thread():
-    """The torch path on one thread, as the kernel runs (and its many tiny ops crawl on a shared, busy CPU)."""
-    before = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(before)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 @functools.cache

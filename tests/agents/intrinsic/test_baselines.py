@@ -19,13 +19,7 @@ SMALL = dict(hidden=32, num_updates=2, batch_size=16)  # keeps the baselines' te
 PM_SMALL = dict(buffer_capacity=512)
 
 
-@pytest.fixture(autouse=True)
-def one_thread():
-    """The networks here are tiny: one intra-op thread is faster than two and immune to contention."""
-    n = torch.get_num_threads()
-    torch.set_num_threads(1)
-    yield
-    torch.set_num_threads(n)
+pytestmark = pytest.mark.usefixtures("one_torch_thread")
 
 
 def small_cfg(name: str) -> dict:
