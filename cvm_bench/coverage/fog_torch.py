@@ -14,9 +14,11 @@ which stays the oracle the tests hold this against), computed from tensors; what
 - marking: the fog is uint8 per cell (2 unseen floor, 1 unseen stairwell, 0 seen or nothing to
   see); the visible cells are cleared with one ``index_fill_`` (padded entries point at one
   spare cell past the maps) and newly seen floor cells (v = 2) counted per env.
-- on the CPU, the C kernels of :mod:`~cvm_bench.coverage.native` (when they build) do the wall cast
-  and the search-clear-count of the visible cells in one pass each, with the same float32
-  operations: the same cells and distances as the torch code, ~5x faster at 512 envs;
+- on the CPU, the C kernels of :mod:`~cvm_bench.coverage.native` (when they build) do a reveal
+  in one pass per pose (``torch_reveal``: bins, rays, wall cast, clip, search-clear-count of the
+  visible cells, counters; a pose's work stays in the cache) and the other casts against each
+  pose's own floor (``floor_cast``), with the same float32 / float64 operations: the same cells and
+  distances as the torch code, several times faster (benchmarks/coverage_speed.py);
 - ``compile=True``: ``torch.compile`` the wall cast and the per-bin counts (fixed shapes per N),
   where the C kernels do not run (``native=False``, or an accelerator); opt-in, as the one-off
   compile takes ~15-50 s per N.
@@ -163,10 +165,10 @@ class TorchCoverage:
                  "start": torch.from_numpy(tab.group_start).to(dev), "off": torch.from_numpy(off).to(dev),
                  "cos": torch.from_numpy(tab.cos).to(dev, torch.float32),
                  "sin": torch.from_numpy(tab.sin).to(dev, torch.float32)}
-            if self._native is not None:  # float mode (the torch code's dist <= hit), the table bound once
-                t["reveal_bins"] = self._native.reveal_bins.bind(
-                    stride=tab.key_stride, keys=None, dist=t["dist"], start=t["start"], off=t["off"], di=None, dj=None,
-                    ci=None, cj=None, h=None, w=None)
+            if self._native is not None:  # the table's arguments of the fused reveal, bound once
+                t["torch_reveal"] = self._native.torch_reveal.bind(
+                    nb=tab.num_bins, dtheta=tab.dtheta, cos_t=t["cos"], sin_t=t["sin"], inv_cell=1.0 / self.cell_size,
+                    q=tab.SUB, rng=rng, dist=t["dist"], start=t["start"], off=t["off"])
             if self.dense:
                 length = int(counts.max())
                 slot = np.arange(len(groups)) - tab.group_start[groups]
@@ -206,15 +208,15 @@ class TorchCoverage:
 
     def _cast(self, xs, ys, fl, cos, sin) -> torch.Tensor:
         """(N, R) float32 wall distances of rays (cos, sin (N, R)) from (xs, ys) on floors fl."""
-        if self._native is not None:
-            boxes = self.walls[self._arange, fl].contiguous()
+        if self._native is not None:  # each pose against its own floor of the wall table: no gathered copy
             px, py = xs.float().contiguous(), ys.float().contiguous()
             cos, sin = cos.float().contiguous(), sin.float().contiguous()
             out = torch.empty_like(cos)
             n, r = cos.shape
+            _, f, m, _ = self.walls.shape
             work = torch.empty(2 * r, dtype=torch.float32)
-            self._native.slab_cast(P=n, R=r, M=boxes.shape[1], px=px, py=py, cs=cos, sn=sin, boxes=boxes, out=out,
-                                   work=work)
+            self._native.floor_cast(P=n, R=r, F=f, M=m, px=px, py=py, fl=fl.contiguous(), cs=cos, sn=sin,
+                                    walls=self.walls, out=out, work=work)
             return out
         return self._slab(xs.float(), ys.float(), cos.float(), sin.float(), self.walls[self._arange, fl],
                           per_box=None if self._slab is slab_distances else False)
@@ -261,6 +263,10 @@ class TorchCoverage:
         tab = t["tab"]
         dev, n = self.device, self.num_envs
         sector = self._constant(("sector", fov), lambda: tab.sector(fov))
+        if self._native is not None and not self.dense:  # everything in one C pass per pose
+            done = self._reveal_native(t, xs, ys, yaws, fl, sector, scan)
+            if done is not None:
+                return done
         centre = torch.remainder(torch.round(yaws / tab.dtheta), tab.num_bins).long()  # (N,)
         bins = centre[:, None] + sector[None]  # in (-num_bins, 2 num_bins): wrap without an integer division
         bins = torch.where(bins < 0, bins + tab.num_bins, torch.where(bins >= tab.num_bins, bins - tab.num_bins, bins))
@@ -284,14 +290,6 @@ class TorchCoverage:
         _, f, h, w = self.fog.shape
         base = self._env_base + fl * (h * w) + vf.long().clamp(0, h - 1) * w + uf.long().clamp(0, w - 1)  # (N,)
         group = (sub[:, None] + bins).reshape(-1)  # (N * B,) table group of each (pose, bin)
-        if self._native is not None and not self.dense:  # one C pass: binary search (dist <= hit), clear, count
-            new_cells = torch.zeros(n, dtype=torch.long)
-            group, hit = group.contiguous(), hit.float().contiguous()
-            base = base.contiguous()
-            t["reveal_bins"](P=n, B=nb, group=group, hit=hit, hs=nb, rng=rng, base=base, fog=self._fog_flat,
-                             fog_len=self._fog_flat.numel(), new_cells=new_cells)
-            self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)
-            return (new_cells * self.cell_area_m2).float(), scan_hit
         start = t["start"][group]
         counts = self._counts(t["dist"], start, t["start"][group + 1], hit.reshape(-1), t["search_steps"])  # (N*B,)
         dummy = self._fog_flat.numel() - 1  # one spare cell past the maps: what padded entries point at
@@ -317,6 +315,32 @@ class TorchCoverage:
             new_cells = torch.bincount(env, minlength=n) if n > 1 else floor_cells.numel() * torch.ones(1, dtype=torch.long)
         self.revealed_cells.view(-1).index_add_(0, self._arange * f + fl, new_cells)
         return (new_cells * self.cell_area_m2).float(), scan_hit
+
+    def _reveal_native(self, t, xs, ys, yaws, fl, sector, scan):
+        """The torch code below :meth:`_reveal`'s call of this, in C (``torch_reveal``: the same operations, the
+        same cells, areas and scan); None when a pose is too far out for it (then the torch code runs)."""
+        from cvm_bench.coverage.raycast import scan_offsets
+
+        n = self.num_envs
+        if scan is not None:
+            ang = yaws[:, None] + self._constant(("scan", scan), lambda: scan_offsets(*scan).copy())[None]
+            scan_cs, scan_sn = torch.cos(ang).float(), torch.sin(ang).float()
+        else:
+            scan_cs = scan_sn = torch.zeros((n, 0), dtype=torch.float32)
+        k = scan_cs.shape[1]
+        b = sector.numel()
+        _, f, h, w = self.fog.shape
+        new_cells = torch.empty(n, dtype=torch.long)
+        scan_hit = torch.empty((n, k), dtype=torch.float32)
+        work = torch.empty(5 * (b + k), dtype=torch.float32)
+        code = t["torch_reveal"](P=n, B=b, K=k, x=xs.contiguous(), y=ys.contiguous(), yaw=yaws.contiguous(),
+                                 fl=fl.contiguous(), origin=self._origin, shape=self._hw, env_base=self._env_base, F=f,
+                                 h=h, w=w, M=self.walls.shape[2], walls=self.walls, sector=sector, scan_cs=scan_cs,
+                                 scan_sn=scan_sn, fog=self._fog_flat, fog_len=self._fog_flat.numel(),
+                                 new_cells=new_cells, revealed=self.revealed_cells, scan=scan_hit, work=work)
+        if code != 0:
+            return None
+        return (new_cells * self.cell_area_m2).float(), (scan_hit if scan is not None else None)
 
     def _enumerate(self, t, start, counts, base) -> torch.Tensor:
         """Flat cell indices of entries start[k] .. start[k] + counts[k] - 1 of every (pose, bin) k, shifted by

@@ -18,7 +18,11 @@ work. The kernels of ``native.c`` do the same work in one pass each:
   ``reveal_and_scan`` of :class:`~cvm_bench.coverage.fog.NativeCoverage` is these two and
   ``reveal_bins`` around open3d's cast;
 - ``slab_cast``: the torch path's 2-D ray-vs-box wall cast (kernels.slab_distances), the same
-  float32 operations in the same order.
+  float32 operations in the same order; ``floor_cast`` the same against each pose's own floor of the
+  (N, F, M, 4) wall table (no gathered copy of the walls per call);
+- ``torch_reveal``: the whole of :class:`~cvm_bench.coverage.fog_torch.TorchCoverage`'s per-step
+  reveal (bins, rays, cast, clip, visible prefixes, fog, counters), one pose at a time so that its
+  rays, distances and cells stay in the cache; the same float32 / float64 operations as its torch code.
 
 Bindings: :data:`SIGNATURES` gives every exported function's return type and parameters (name and
 ctypes type, arrays as typed pointers with their direction); :func:`load` sets each function's
@@ -103,6 +107,17 @@ SIGNATURES: dict[str, tuple[type | None, tuple[tuple[str, type | Array], ...]]] 
     "slab_cast": (None, (
         ("P", _i64), ("R", _i64), ("M", _i64), ("px", _in(_f32)), ("py", _in(_f32)), ("cs", _in(_f32)),
         ("sn", _in(_f32)), ("boxes", _in(_f32)), ("out", _out(_f32)), ("work", _out(_f32)))),
+    "floor_cast": (None, (
+        ("P", _i64), ("R", _i64), ("F", _i64), ("M", _i64), ("px", _in(_f32)), ("py", _in(_f32)), ("fl", _in(_i64)),
+        ("cs", _in(_f32)), ("sn", _in(_f32)), ("walls", _in(_f32)), ("out", _out(_f32)), ("work", _out(_f32)))),
+    "torch_reveal": (_i64, (
+        ("P", _i64), ("B", _i64), ("K", _i64), ("x", _in(_f64)), ("y", _in(_f64)), ("yaw", _in(_f64)),
+        ("fl", _in(_i64)), ("origin", _in(_f64)), ("shape", _in(_i64)), ("env_base", _in(_i64)), ("F", _i64),
+        ("h", _i64), ("w", _i64), ("M", _i64), ("walls", _in(_f32)), ("nb", _i64), ("dtheta", _f64),
+        ("sector", _in(_i64)), ("cos_t", _in(_f32)), ("sin_t", _in(_f32)), ("scan_cs", _in(_f32)),
+        ("scan_sn", _in(_f32)), ("inv_cell", _f64), ("q", _i64), ("rng", _f64), ("dist", _in(_f32)),
+        ("start", _in(_i64)), ("off", _in(_i32)), ("fog", _out(_u8)), ("fog_len", _i64), ("new_cells", _out(_i64)),
+        ("revealed", _out(_i64)), ("scan", _out(_f32)), ("work", _out(_f32)))),
 }
 
 _C_TYPES = {"int64_t": _i64, "double": _f64, "float": _f32, "int32_t": _i32, "uint8_t": _u8}
@@ -306,6 +321,8 @@ class Kernels(KernelLibrary):
     step_rays: Kernel
     finish_step: Kernel
     slab_cast: Kernel
+    floor_cast: Kernel
+    torch_reveal: Kernel
 
 
 _state: dict = {}

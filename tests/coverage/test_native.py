@@ -105,12 +105,19 @@ def test_torch_path_gives_the_same_cells_with_and_without_the_kernels(tier):
     slow = make_coverage(plans, device="cpu", native=False)
     assert fast._native is not None and slow._native is None
     rng = np.random.default_rng(2)
-    for _ in range(N_STEPS):
-        pose = [torch.as_tensor(v) for v in random_poses(plans, rng)]
+    for step in range(N_STEPS):  # sensors off their grid and outside the walls every third step
+        pose = [torch.as_tensor(v) for v in random_poses(plans, rng, outside=3 if step % 3 == 0 else 0)]
         a, sa = fast.reveal_and_scan(*pose, num_rays=16)
         b, sb = slow.reveal_and_scan(*pose, num_rays=16)
         torch.testing.assert_close(a, b, rtol=0, atol=0)
         torch.testing.assert_close(sa, sb, rtol=0, atol=0)
+        if step % 4 == 1:  # no scan, a full circle, a shorter range; then a pose far off (the kernel refuses
+            # it and the torch code runs)
+            for kw in (dict(fov_deg=360.0), dict(fov_deg=37.0, max_range=2.5)):
+                torch.testing.assert_close(fast.reveal(*pose, **kw), slow.reveal(*pose, **kw), rtol=0, atol=0)
+            far = [pose[0] + 1e10, *pose[1:]]
+            for u, v in zip(fast.reveal_and_scan(*far, num_rays=4), slow.reveal_and_scan(*far, num_rays=4)):
+                torch.testing.assert_close(u, v, rtol=0, atol=0)
         va = fast.goal_visible(pose[0] + 0.7, pose[1] - 0.4, pose[3], *pose)
         vb = slow.goal_visible(pose[0] + 0.7, pose[1] - 0.4, pose[3], *pose)
         for u, v in zip(va, vb):
