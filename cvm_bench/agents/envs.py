@@ -465,7 +465,10 @@ def make_vec_env(cfg, purpose: str = "train", num_envs: int | None = None, devic
     """Build the ``VecEnv`` of a ``TrainConfig`` for ``purpose`` (``train`` or ``eval``).
 
     Eval envs use ``cfg.env_kwargs`` updated with ``cfg.eval_env_kwargs`` and their own episode
-    seeds; ``ignore_terminations`` is set for the train envs of reward-free runs only.
+    seeds, and never end an episode on success (``ignore_terminations``, ManiSkill's evaluation
+    convention): every evaluation episode runs the full horizon, so coverage is read over the same
+    budget whatever the success (the paper's "fixed number of timesteps"), and success is
+    ``success_once``. The train envs ignore terminations in reward-free runs only.
     """
     if purpose not in PURPOSES:
         raise ValueError(f"unknown purpose {purpose!r}; valid values: {', '.join(PURPOSES)}")
@@ -475,5 +478,5 @@ def make_vec_env(cfg, purpose: str = "train", num_envs: int | None = None, devic
     return build_vec_env(
         cfg.task, num_envs=cfg.num_envs if num_envs is None else num_envs, obs_mode=cfg.obs_mode,
         sim_backend=cfg.sim_backend, vector=cfg.vector, env_kwargs=env_kwargs, device=device or cfg.device,
-        seed=cfg.seed, purpose=purpose, ignore_terminations=bool(cfg.reward_free) and purpose == "train",
+        seed=cfg.seed, purpose=purpose, ignore_terminations=purpose == "eval" or bool(cfg.reward_free),
     )

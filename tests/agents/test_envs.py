@@ -222,6 +222,6 @@ print(sorted(env.kwargs.items()), [m for m in ("mani_skill", "sapien") if m in s
 def test_the_torch_backend_dispatches_to_vec_torch_without_maniskill():
     out = subprocess.run([sys.executable, "-c", _TORCH_DISPATCH], capture_output=True, text=True, check=True).stdout
     assert out.strip() == (
-        "[('device', 'auto'), ('env_kwargs', {'layout_seed': 1, 'max_episode_steps': 9}), ('ignore_terminations', False), "
+        "[('device', 'auto'), ('env_kwargs', {'layout_seed': 1, 'max_episode_steps': 9}), ('ignore_terminations', True), "
         "('num_envs', 3), ('obs_mode', 'state'), ('purpose', 'eval'), ('seed', 4), "
         "('task', 'CVM-RoomCoverage-Easy-v1'), ('vector', 'auto')] []")

@@ -59,3 +59,29 @@ def test_evaluation_is_repeatable_and_leaves_the_global_rngs_alone(capsys):
         evaluator.close()
         trainer.close()
     assert "eval @ it 4" in capsys.readouterr().err  # the progress bar, on stderr
+
+
+@pytest.mark.parametrize("backend", ["torch", "cpu"])
+def test_evaluation_coverage_is_read_at_the_horizon_whatever_the_success(backend):
+    """A goal reached at once (success radius 100 m) still gets its coverage read after the whole horizon:
+    the same coverage and length as episodes that can never succeed, over the same random actions and
+    episode seeds; success counts once per episode. On both room-coverage simulators (ManiSkill's CPU env
+    and the torch simulator, 2 envs)."""
+    horizon = 40
+    out = {}
+    for radius in (100.0, 1e-6):
+        cfg = TrainConfig.for_task("CVM-RoomCoverage-Easy-v1", num_envs=2, sim_backend=backend, eval_episodes=3,
+                                   tensorboard=False, device="cpu",
+                                   env_kwargs={"max_episode_steps": horizon, "layout_seed": 0,
+                                               "success_radius": radius, "success_hold_steps": 2})
+        evaluator = Evaluator(cfg)
+        try:
+            out[radius], records = evaluator.play(None, 3, uniform_random=True)
+        finally:
+            evaluator.close()
+        assert [len(r["trajectory"]) for r in records] == [horizon + 1] * 3  # each record: the whole episode
+        assert [r["success"] for r in records] == [radius > 1] * 3
+    won, never = out[100.0], out[1e-6]
+    assert won["eval/success_once"] == 1.0 and never["eval/success_once"] == 0.0
+    assert won["eval/episode_len"] == never["eval/episode_len"] == horizon
+    assert won["eval/coverage"] == never["eval/coverage"] > 0.05  # read at step 40, not at the success (step 2)
