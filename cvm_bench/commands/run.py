@@ -8,9 +8,12 @@ from pathlib import Path
 
 
 def add_parser(sub) -> None:
+    from importlib import resources
+
+    names = sorted(f.name[:-5] for f in (resources.files("cvm_bench.suites") / "builtin").iterdir()
+                   if f.name.endswith(".toml"))  # what suites.builtin_suites lists, without importing the runner
     p = sub.add_parser("run", help="run a benchmark suite (tasks x methods x seeds), resumable")
-    p.add_argument("suite", help="a built-in suite (quick, paper, ablations, unsupervised, generalization) "
-                                 "or a suite .toml file")
+    p.add_argument("suite", help=f"a built-in suite ({', '.join(names)}) or a suite .toml file")
     p.add_argument("--out", default=None, help="results folder (default: runs/SUITE_NAME)")
     p.add_argument("--ray", default=None, metavar="auto|local|ADDRESS",
                    help="run on Ray: 'auto' (the running cluster, else a new local Ray), 'local' (always a "

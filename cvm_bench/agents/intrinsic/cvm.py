@@ -49,7 +49,17 @@ class CVM(TrainedReward):
       batch is captured with the rollout's encoder (representation drift, App. B); the
       batch joins the policy-mixture buffer as snapshot ``batch.policy_version`` (the last
       K snapshots, ``capacity // K`` transitions each; ``mixture=False`` keeps only this
-      batch); ONE encoder step on 2B mixture samples (Table 8). Returns None.
+      batch); ``num_updates`` encoder steps (default 16, as every baseline's encoder), each on
+      2B mixture samples (Table 8). Returns None.
+
+      Table 8's "one update per policy update" read as one encoder step per PPO iteration
+      gave a 10M-step navigation run 153 encoder steps in all (512 envs x 128 steps per
+      iteration), fewer than a fresh encoder needs to lift its variance floor (~200), while
+      every baseline's encoder took 16 per iteration. Reading a "policy update" as one policy
+      gradient step would be 256 per iteration (8 epochs x 32 minibatches), 16x every
+      baseline's budget and about twice the training cost. The default gives CVM the
+      baselines' budget (equal encoder compute: Table 4's overheads compare like with like);
+      ``num_updates=1`` is the old reading, ``num_updates=256`` the per-gradient-step one.
     - ``metrics()``: ``logdet`` (mean log det Sigma), ``logdet_growth`` (mean of
       log det Sigma_t - log det Sigma_0), ``drift`` and the encoder losses, 0-d tensors.
     - ``score_trajectories(batch)``: the same bonus over M independent trajectories, each
@@ -94,6 +104,7 @@ class CVM(TrainedReward):
         rho: float = 0.5,
         buffer_capacity: int | None = None,
         batch_size: int = 256,
+        num_updates: int = 16,
         lr: float = 3e-4,
         tau: float = 0.005,
         gamma: float = 0.99,
@@ -113,6 +124,8 @@ class CVM(TrainedReward):
             raise ValueError(f"cvm: encoder lr must be >= 0, got {lr}")
         if batch_size < 1:
             raise ValueError(f"cvm: encoder batch_size must be >= 1, got {batch_size}")
+        if isinstance(num_updates, bool) or not isinstance(num_updates, int) or num_updates < 1:
+            raise ValueError(f"cvm: num_updates (encoder steps per update) must be an int >= 1, got {num_updates!r}")
         super().__init__(spec, seed=seed, policy_mixture=True, buffer_capacity=buffer_capacity,
                          mixture_k=K if mixture else 1, mixture_weights=weights, mixture_rho=rho)
         self.phi_dim = int(latent_dim)
@@ -121,6 +134,7 @@ class CVM(TrainedReward):
         self.mixture = bool(mixture)
         self.episodic = bool(episodic)
         self.batch_size = int(batch_size)
+        self.num_updates = num_updates
         self.latent_dim = self.phi_dim if bonus == "ds" else None
         kwargs = {"latent_dim": self.phi_dim, "hidden": hidden}
         if encoder == "behavioral":
@@ -196,12 +210,17 @@ class CVM(TrainedReward):
         if not self.probe.captured:
             self.probe.capture(flatten_time(batch.obs), flatten_time(batch.next_obs), self.phi,
                                generator=self.generator)
-        sample = self.training_data(batch).sample(2 * self.batch_size, self.generator)
-        loss, stats = self.encoder.loss(sample, self.generator)
-        self.step(loss)
-        self.encoder.after_step()
+        data = self.training_data(batch)
+        sums: dict[str, torch.Tensor] = {}
+        for _ in range(self.num_updates):
+            sample = data.sample(2 * self.batch_size, self.generator)
+            loss, stats = self.encoder.loss(sample, self.generator)
+            self.step(loss)
+            self.encoder.after_step()
+            for k, v in stats.items():
+                sums[k] = sums.get(k, 0.0) + torch.as_tensor(v).detach().float()
         self.last_drift.copy_(self.probe.drift(self.phi))
-        self.record(**stats)
+        self.record(**{k: v / self.num_updates for k, v in sums.items()})  # the mean over the steps
 
     def metrics(self) -> dict[str, torch.Tensor]:
         logdet = self.cov.logdet().mean().float()

@@ -328,6 +328,30 @@ def test_update_trains_encoder_and_reports_metrics():
     assert frozen.metrics()["drift"] == 0.0
 
 
+def test_encoder_steps_per_update_are_the_baselines_budget_and_a_kwarg():
+    """Each update takes num_updates encoder steps (default 16, as every baseline's encoder; Table 8's "one
+    update per policy update" as one step per PPO iteration left a 10M-step run with 153 in all); the loss
+    reported is their mean; a bad count is refused by name."""
+    batch = walk_batch()
+    for name in ("cvm", "cvm-dyn", "cvm-tem"):
+        counts = {}
+        for n in (None, 1, 3):
+            mod = make(name, SPEC, **SMALL, **({} if n is None else {"num_updates": n}))
+            mod.compute(batch)
+            mod.update(batch)
+            mod.update(walk_batch(version=1, seed=1))
+            counts[n] = [int(s["step"]) for s in mod.optimizer.state_dict()["state"].values()]
+        assert set(counts[None]) == {32} and set(counts[1]) == {2} and set(counts[3]) == {6}, (name, counts)
+    one, three = make("cvm", SPEC, **SMALL, num_updates=1, seed=3), make("cvm", SPEC, **SMALL, num_updates=3, seed=3)
+    for mod in (one, three):
+        mod.compute(batch)
+        mod.update(batch)
+    assert one.metrics()["encoder_loss"] != three.metrics()["encoder_loss"]  # more steps, another mean loss
+    for bad in (0, -2, 1.5, True, "16"):
+        with pytest.raises(ValueError, match=f"num_updates .* got {bad!r}"):
+            make("cvm", SPEC, **SMALL, num_updates=bad)
+
+
 def test_mixture_buffer_keeps_last_k_snapshots_and_nopm_only_current():
     torch.manual_seed(2)
     pm = make("cvm", SPEC, K=2, **SMALL)
