@@ -179,9 +179,14 @@ class OfflineTrainer:
         col = lambda x: x.reshape(L, 1, *x.shape[1:])  # noqa: E731
         return RolloutBatch(obs={k: col(v) for k, v in d.obs(idx).items()},
                             next_obs={k: col(v) for k, v in d.obs(idx, next_=True).items()},
-                            actions=col(d.actions), rewards=col(d.rewards), terminated=col(d.terminated),
+                            actions=col(d.actions), rewards=col(self._module_rewards(d.rewards)),
+                            terminated=col(d.terminated),
                             truncated=col(last & ~d.terminated), latents=self._latents(d.traj_id).unsqueeze(1)
                             if self.intrinsic.latent_dim else None)
+
+    def _module_rewards(self, rewards: torch.Tensor) -> torch.Tensor:
+        """The task rewards the intrinsic module sees: zeros in reward-free runs (as online), else ``rewards``."""
+        return torch.zeros_like(rewards) if self.cfg.reward_free else rewards
 
     def _latents(self, traj: torch.Tensor) -> torch.Tensor:
         """One Gaussian z per trajectory, (len(traj), latent_dim), from a seeded generator."""
@@ -200,6 +205,7 @@ class OfflineTrainer:
         for _ in range(self.bonus_updates):
             self.intrinsic.update(stream)
         batch, mask = d.padded()
+        batch.rewards = self._module_rewards(batch.rewards)
         if self.intrinsic.latent_dim:
             z = self._latents(torch.arange(d.num_trajectories, device=self.device))
             batch.latents = z.unsqueeze(0).expand(mask.shape[0], -1, -1)

@@ -46,3 +46,25 @@ def test_plain_method_has_no_bonus(grasp_dataset):
     tr.bonus = tr.compute_bonus()
     assert float(tr.bonus.abs().sum()) == 0
     torch.testing.assert_close(tr.rewards(), tr.data.rewards)
+
+
+@pytest.mark.parametrize("method", ["cvm", "eme"])
+def test_reward_free_modules_never_see_the_datasets_rewards(grasp_dataset, method):
+    """The dataset's rewards x0 or x1000: a reward-free run's module trains and scores bit-identically (it
+    sees zeros, as online); without reward_free the same two runs differ (the module does read them)."""
+    def run(scale, reward_free):
+        cfg = TrainConfig.from_dict({"regime": "offline", "dataset": str(grasp_dataset), "method": method,
+                                     "total_steps": 2, "num_steps": 1, "reward_free": reward_free,
+                                     "offline_kwargs": {"bonus_updates": 3}, **offline_defaults(grasp_dataset)})
+        tr = OfflineTrainer(cfg)
+        assert float(tr.data.rewards.abs().sum()) > 0  # the demos' rewards are real
+        tr.data.rewards = tr.data.rewards * scale
+        bonus = tr.compute_bonus()
+        return bonus, {k: v.clone() for k, v in tr.intrinsic.state_dict().items() if torch.is_tensor(v)}
+
+    (b0, s0), (b1, s1) = run(0.0, True), run(1000.0, True)
+    assert torch.equal(b0, b1) and s0.keys() == s1.keys()
+    for k in s0:
+        assert torch.equal(s0[k], s1[k]), k
+    (c0, _), (c1, _) = run(0.0, False), run(1000.0, False)
+    assert not torch.equal(c0, c1)
