@@ -42,8 +42,9 @@ def test_builtin_suites_parse_with_the_documented_shapes():
     assert {"rnd", "rle", "ride", "eme", "e3b", "metra", "hilp", "cvm", "cvm-nopm", "cvm-ld"} <= set(pcpu.methods)
     assert any(r.config.get("reward_free") for r in pcpu.runs()) and not all(r.config.get("reward_free") for r in pcpu.runs())
     paper = load_suite("paper")
-    assert len(paper.tasks) == 6 and len(paper.methods) == 8 and len(paper.seeds) == 10
-    assert len(paper.runs()) == 480 and len({r.run_id for r in paper.runs()}) == 480
+    assert len(paper.tasks) == 6 and len(paper.methods) == 9 and len(paper.seeds) == 10
+    assert "ppo" in paper.methods  # Table 4's throughput baseline
+    assert len(paper.runs()) == 540 and len({r.run_id for r in paper.runs()}) == 540
     unsup = load_suite("unsupervised")
     assert all(r.config["reward_free"] for r in unsup.runs())
     abl = load_suite("ablations")
@@ -166,7 +167,7 @@ def test_paper_suites_fix_one_layout_per_tier_and_joint_position_control():
 def test_generalization_suite_evaluates_on_held_out_layouts():
     s = load_suite("generalization")
     assert set(s.tasks) == {"CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"}
-    assert set(s.methods) == set(load_suite("paper").methods)
+    assert set(s.methods) == set(load_suite("paper").methods) - {"ppo"}  # the paper's 8 methods
     for run in s.runs():
         train_pool = run.config["env_kwargs"]["layout_pool"]
         eval_pool = run.config["eval_env_kwargs"]["layout_pool"]
