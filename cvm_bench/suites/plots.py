@@ -24,7 +24,8 @@ CURVES = {
     "coverage": ((("train/coverage", "map revealed (%)"), ("eval/coverage", "eval map revealed (%)")), 100.0),
     "logdet": ((("intrinsic/logdet_growth", "Δ log det Σ_t = log det Σ_t - log det Σ_0 (Fig. 12)"),
                 ("intrinsic/logdet", "log det Σ_t (Fig. 12)")), 1.0),
-    "drift": ((("intrinsic/drift", "representation drift (Fig. 11)"),), 1.0),
+    "drift": ((("intrinsic/drift_normalized", "representation drift, in typical displacements (Fig. 11)"),
+               ("intrinsic/drift", "representation drift (Fig. 11)")), 1.0),
 }
 
 

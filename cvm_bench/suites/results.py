@@ -34,7 +34,7 @@ from cvm_bench.metrics import SUCCESS_METRICS, Metric, as_metrics
 FINAL_REQUIRED = {"task": str, "method": str, "seed": int, "total_steps": int}
 FINAL_NUMBERS = ("success_rate", "sps")  # required keys, a number or null (no evaluation / no timing)
 FINAL_OPTIONAL_NUMBERS = ("env_steps", "success_at_end", "coverage", "return", "wall_time_s",
-                          "intrinsic/logdet_growth", "intrinsic/drift")
+                          "intrinsic/logdet_growth", "intrinsic/drift", "intrinsic/drift_normalized")
 # final.json keys renamed when the trainer started copying every ``intrinsic/*`` metric as-is:
 # old records' top-level names are read as the new ones.
 FINAL_RENAMED = {"logdet_growth": "intrinsic/logdet_growth", "drift": "intrinsic/drift"}

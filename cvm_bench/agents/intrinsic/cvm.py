@@ -61,7 +61,8 @@ class CVM(TrainedReward):
       baselines' budget (equal encoder compute: Table 4's overheads compare like with like);
       ``num_updates=1`` is the old reading, ``num_updates=256`` the per-gradient-step one.
     - ``metrics()``: ``logdet`` (mean log det Sigma), ``logdet_growth`` (mean of
-      log det Sigma_t - log det Sigma_0), ``drift`` and the encoder losses, 0-d tensors.
+      log det Sigma_t - log det Sigma_0), ``drift`` (and ``drift_normalized``, comparable across
+      encoders of different latent scales: see ``DriftProbe``) and the encoder losses, 0-d tensors.
     - ``score_trajectories(batch)``: the same bonus over M independent trajectories, each
       with its own fresh covariance ``ridge * I`` (the offline regime: Sigma runs along each
       trajectory); the rollout covariance is untouched.
@@ -219,7 +220,9 @@ class CVM(TrainedReward):
             self.encoder.after_step()
             for k, v in stats.items():
                 sums[k] = sums.get(k, 0.0) + torch.as_tensor(v).detach().float()
-        self.last_drift.copy_(self.probe.drift(self.phi))
+        raw, normalized = self.probe.drifts(self.phi)
+        self.last_drift.copy_(raw)
+        self.record(drift_normalized=normalized)
         self.record(**{k: v / self.num_updates for k, v in sums.items()})  # the mean over the steps
 
     def metrics(self) -> dict[str, torch.Tensor]:

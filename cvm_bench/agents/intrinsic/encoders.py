@@ -286,7 +286,12 @@ class DriftProbe(nn.Module):
     ``capture(obs, next_obs, phi)`` stores up to ``size`` transitions (obs dicts of
     (M, *shape)) and their displacements ``dphi_0 = phi(s') - phi(s)`` under the encoder
     of capture time; ``drift(phi)`` returns the 0-d tensor ``mean_i ||dphi_now_i -
-    dphi_0_i||_2`` (exactly 0 while the encoder is unchanged). Restored by ``state_dict``.
+    dphi_0_i||_2`` (exactly 0 while the encoder is unchanged). ``drifts(phi)`` returns it with the
+    normalised drift ``mean_i ||dphi_now_i / s_now - dphi_0_i / s_0||_2``, where s is the RMS
+    displacement length over the probe (``sqrt(mean_i ||dphi_i||^2)``): the change of the
+    displacement field up to its scale, in units of a typical displacement (0 when the encoder
+    only rescales, at most 2), so that encoders of different latent scales (Fig. 11's ablations)
+    can be compared. Restored by ``state_dict``.
     """
 
     def __init__(self, size: int = 256):
@@ -323,6 +328,19 @@ class DriftProbe(nn.Module):
             raise ValueError("DriftProbe.drift: no probe captured yet; call capture() first")
         now = self._dphi_of(phi, self._obs, self._next_obs)
         return (now - self._dphi).norm(dim=-1).mean()
+
+    def drifts(self, phi: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
+        """(drift, normalised drift), 0-d float32 tensors (see the class); raises ValueError before ``capture``."""
+        if self._dphi is None:
+            raise ValueError("DriftProbe.drift: no probe captured yet; call capture() first")
+        now, then = self._dphi_of(phi, self._obs, self._next_obs), self._dphi
+        tiny = torch.finfo(now.dtype).tiny
+
+        def rms(d: torch.Tensor) -> torch.Tensor:
+            return d.square().sum(-1).mean().sqrt().clamp_min(tiny)
+
+        raw = (now - then).norm(dim=-1).mean()
+        return raw, (now / rms(now) - then / rms(then)).norm(dim=-1).mean()
 
     def get_extra_state(self) -> dict:
         return {"obs": self._obs, "next_obs": self._next_obs, "dphi": self._dphi}

@@ -312,7 +312,7 @@ def test_update_trains_encoder_and_reports_metrics():
     before = [p.clone() for p in mod.phi.parameters()]
     assert mod.update(batch) is None  # C1: diagnostics only through metrics()
     stats = mod.metrics()
-    for key in ("logdet", "logdet_growth", "drift", "encoder_loss", "metric_loss", "var_loss"):
+    for key in ("logdet", "logdet_growth", "drift", "drift_normalized", "encoder_loss", "metric_loss", "var_loss"):
         assert isinstance(stats[key], torch.Tensor) and stats[key].dim() == 0, key
     assert stats["drift"] > 0.0  # the encoder moved; the probe was taken before the update
     assert stats["logdet_growth"] > 0.0

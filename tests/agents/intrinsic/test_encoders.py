@@ -156,6 +156,32 @@ def test_drift_probe_zero_when_frozen_positive_after_update():
         DriftProbe(4).drift(enc.phi)
 
 
+def test_normalised_drift_ignores_the_latent_scale():
+    """Fig. 11 across encoders: an encoder that only rescales its latents (x10) has raw drift but no normalised
+    drift; two encoders that change in the same way at different scales have the same normalised drift."""
+    torch.manual_seed(8)
+    enc = Trainer(BehavioralEncoder(STATE_SPEC, hidden=32), lr=1e-3)
+    sample = fixed_sample()
+    probe = DriftProbe(64)
+    probe.capture(sample["obs"], sample["next_obs"], enc.phi, generator=torch.Generator().manual_seed(0))
+    phi = enc.phi
+
+    def scaled(k):
+        return lambda obs: k * phi(obs)
+
+    raw, norm = probe.drifts(scaled(10.0))
+    assert raw > 0.1 and norm < 1e-5
+    assert probe.drifts(phi) == (0.0, 0.0) and torch.equal(probe.drifts(phi)[0], probe.drift(phi))
+    big = DriftProbe(64)  # the same encoder at 100x the scale: 100x the raw drift, the same normalised one
+    big.capture(sample["obs"], sample["next_obs"], scaled(100.0), generator=torch.Generator().manual_seed(0))
+    enc.step(sample)
+    raw, norm = probe.drifts(enc.phi)
+    assert raw > 0 and 0 < norm <= 2.0
+    raw_big, norm_big = big.drifts(scaled(100.0))
+    torch.testing.assert_close(raw_big, 100 * raw, rtol=1e-4, atol=0)
+    torch.testing.assert_close(norm_big, norm, rtol=1e-4, atol=1e-6)
+
+
 def test_objective_state_roundtrip_gives_the_same_loss():
     torch.manual_seed(7)
     a = Trainer(BehavioralEncoder(STATE_SPEC, hidden=32), lr=1e-3)
