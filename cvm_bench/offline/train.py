@@ -7,13 +7,25 @@ and checkpoints ``state_dict``, so an offline run has the online run's directory
 ``metrics.jsonl`` schema, checkpoints, exact ``--resume``, TensorBoard and evaluation. It builds
 no env: the step axis (``env_steps``, TensorBoard, the progress bar) counts gradient updates.
 
-The bonus (once, at the first iteration; kept in the checkpoint)::
+The bonus, interleaved with the learner as in Algorithm 1 (every iteration; kept in the checkpoint)::
 
-    module = intrinsic.make(cfg.method, spec)          # any registered method; ``sac+bc`` (= ``ppo``): no bonus
-    repeat bonus_updates times: module.update(dataset) # encoder / predictor training; with a
-                                                       # policy mixture, the buffer = the dataset
-    b = module.score_trajectories(dataset as (T_max, M))   # Sigma etc. run along each trajectory
-    r = ext_coef * reward_scale * r_data + int_coef * b / std(b)
+    module = intrinsic.make(cfg.method, spec)            # any registered method; ``sac+bc`` (= ``ppo``): no bonus
+    each iteration k:
+        this iteration's share of bonus_updates:         # the run's module updates, spread evenly over
+            module.update(dataset)                       # its iterations (the first share before any scoring)
+        b = module.score_stream(dataset)                 # the current module's bonus of every transition
+        b_hat = b / std(R_b)                             # RND's running-return scaling, as online
+        r = ext_coef * reward_scale * r_data + int_coef * b_hat   # the rewards of this iteration's minibatches
+
+The bonus is re-scored for the whole dataset once per iteration, so the minibatches of an iteration
+see the encoder of that iteration (a per-minibatch re-score cannot work for CVM, whose bonus depends
+on the covariance of the trajectory so far). CVM's Sigma is carried across the trajectories in the
+dataset's collection order (one stream, as online, where Sigma persists across episodes); a restart
+per ~43-step demo made its bonus mostly a falling function of time. Methods with per-episode state
+(E3B's episodic covariance, RIDE's counts, latent-conditioned methods) restart it per trajectory
+(``score_trajectories``). The scaling is the online one (``RewardNormalizer``: the running std of the
+bonus's discounted return along the stream, restarting at each trajectory's end), advanced once per
+iteration.
 
 ``dataset`` above is the whole dataset as one time-major stream (L, 1), trajectory after
 trajectory, with ``truncated``/``terminated`` at each trajectory's end. Latent-conditioned
@@ -35,12 +47,14 @@ import torch
 from cvm_bench.agents import intrinsic as intrinsic_registry
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.intrinsic import registry
+from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.types import Actor, Obs, RolloutBatch
 from cvm_bench.offline import data as offline_data
 from cvm_bench.offline.sac import SACBC, SACConfig
 from cvm_bench.seeding import rng_state, seed_globals, set_rng_state
 
-BONUS_UPDATES = 500  # module.update calls on the dataset before scoring (offline_kwargs["bonus_updates"])
+BONUS_UPDATES = 500  # module.update calls on the dataset over the run, spread evenly over its iterations
+# (offline_kwargs["bonus_updates"])
 # env_kwargs of the dataset that the evaluation env must share (the action / observation spaces)
 _ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
 
@@ -136,7 +150,9 @@ class OfflineTrainer:
         self.no_bonus = registry.canonical(cfg.method) == registry.NO_BONUS  # plain SAC+BC
         self.generator = torch.Generator(device=self.device)
         self.generator.manual_seed(cfg.seed)
-        self.bonus: torch.Tensor | None = None  # (L,) raw bonus, computed at the first iteration
+        self.bonus: torch.Tensor | None = None  # (L,) raw bonus of the current iteration
+        self.scaled_bonus: torch.Tensor | None = None  # (L,) the same, scaled (what the rewards add)
+        self.bonus_normalizer = RewardNormalizer(1, gamma=cfg.int_gamma, device=self.device)
         self.bonus_metrics: dict[str, float] = {}
         self.iteration = 0
         self.env_steps = 0  # gradient updates
@@ -195,47 +211,62 @@ class OfflineTrainer:
         z = torch.randn(self.data.num_trajectories, self.intrinsic.latent_dim, generator=g, device=self.device)
         return z[traj]
 
-    def compute_bonus(self) -> torch.Tensor:
-        """Train the intrinsic module on the dataset, then score every trajectory: (L,) float32."""
+    def module_updates(self, iteration: int) -> int:
+        """The module updates of (0-based) ``iteration``: ``bonus_updates`` spread evenly over the run's iterations."""
+        total, its = self.bonus_updates, max(1, self.cfg.num_iterations)
+        return (iteration + 1) * total // its - iteration * total // its
+
+    def score(self, stream: RolloutBatch) -> torch.Tensor:
+        """The current module's raw bonus of every transition of the dataset stream: (L,) float32."""
         d = self.data
-        if self.no_bonus:
-            return torch.zeros(d.num_transitions, device=self.device)
-        stream = self._stream()
-        t0 = time.perf_counter()
-        for _ in range(self.bonus_updates):
-            self.intrinsic.update(stream)
-        batch, mask = d.padded()
+        if hasattr(self.intrinsic, "score_stream"):  # state carried across trajectories (CVM's Sigma)
+            return self.intrinsic.score_stream(stream).float().reshape(-1)
+        batch, mask = d.padded()  # per-trajectory state (episodic modules): each trajectory from a fresh start
         batch.rewards = self._module_rewards(batch.rewards)
         if self.intrinsic.latent_dim:
             z = self._latents(torch.arange(d.num_trajectories, device=self.device))
             batch.latents = z.unsqueeze(0).expand(mask.shape[0], -1, -1)
-        scores = self.intrinsic.score_trajectories(batch).float()  # (T_max, M)
+        scores = self.intrinsic.score_trajectories(batch).float()  # (T_max, M), zero past each trajectory's end
         t = torch.arange(mask.shape[0], device=self.device).unsqueeze(1)
         flat = (d.starts.unsqueeze(0) + t)[mask]  # transition index of every valid cell
         bonus = torch.zeros(d.num_transitions, device=self.device)
         bonus[flat] = scores[mask]
+        return bonus
+
+    def compute_bonus(self) -> torch.Tensor:
+        """This iteration's module updates, then the current module's raw bonus of every transition: (L,) float32.
+        Also sets ``scaled_bonus`` (advancing the running-return scaling once) and ``bonus_metrics``."""
+        d = self.data
+        if self.no_bonus:
+            self.scaled_bonus = torch.zeros(d.num_transitions, device=self.device)
+            return self.scaled_bonus.clone()
+        stream = self._stream()
+        t0 = time.perf_counter()
+        for _ in range(self.module_updates(self.iteration)):
+            self.intrinsic.update(stream)
+        bonus = self.score(stream)
+        if self.cfg.normalize_bonus:
+            self.scaled_bonus = self.bonus_normalizer(bonus.reshape(-1, 1), dones=stream.dones)[:, 0]
+        else:
+            self.scaled_bonus = bonus.clone()
         self.bonus_metrics = {f"intrinsic/{k}": float(v) for k, v in self.intrinsic.metrics().items()}
         self.bonus_metrics["offline/bonus_fit_s"] = time.perf_counter() - t0
         return bonus
 
     def rewards(self) -> torch.Tensor:
-        """(L,) training rewards: ext_coef * reward_scale * r_data + int_coef * b / std(b)."""
+        """(L,) training rewards: ext_coef * reward_scale * r_data + int_coef * the scaled bonus (``compute_bonus``)."""
         cfg = self.cfg
         r = cfg.effective_ext_coef * cfg.reward_scale * self.data.rewards
         if not self.no_bonus:
-            b = self.bonus
-            scale = b.std().clamp_min(1e-8) if cfg.normalize_bonus else torch.ones((), device=b.device)
-            r = r + cfg.int_coef * b / scale
+            r = r + cfg.int_coef * self.scaled_bonus
         return r
 
     # --- one iteration -------------------------------------------------------------------------
     def iterate(self) -> dict[str, Any]:
         """``cfg.num_steps`` gradient updates; returns the metrics row of this iteration."""
         t0 = time.perf_counter()
-        first = self.bonus is None
-        if first:
+        if not self.no_bonus or self.bonus is None:  # the bonus of this iteration's module (plain: zeros, once)
             self.bonus = self.compute_bonus()
-        if not hasattr(self, "_rewards"):
             self._rewards = self.rewards()
         d, B = self.data, self.sac_cfg.batch_size
         sums: dict[str, torch.Tensor] = {}
@@ -255,6 +286,7 @@ class OfflineTrainer:
             x = float(v) / self.cfg.num_steps
             row[k] = x if math.isfinite(x) else None
         row["offline/bonus_mean"] = float(self.bonus.mean())
+        row["offline/scaled_bonus_mean"] = float(self.scaled_bonus.mean())
         row.update(self.bonus_metrics)
         return row
 
@@ -265,7 +297,8 @@ class OfflineTrainer:
             "iteration": self.iteration, "env_steps": self.env_steps, "time_s": self.time_s,
             "train_time_s": self.train_time_s, "learner": self.learner.state_dict(),
             "optim": self.learner.optim_state(), "intrinsic": self.intrinsic.state_dict(),
-            "bonus": self.bonus, "bonus_metrics": dict(self.bonus_metrics),
+            "bonus": self.bonus, "scaled_bonus": self.scaled_bonus, "rewards": getattr(self, "_rewards", None),
+            "bonus_normalizer": self.bonus_normalizer.state_dict(), "bonus_metrics": dict(self.bonus_metrics),
             "rng": {**rng_state(portable=True), "generator": self.generator.get_state()},
         }
 
@@ -275,6 +308,13 @@ class OfflineTrainer:
         self.learner.load_optim_state(state["optim"])
         self.intrinsic.load_state_dict(state["intrinsic"])
         self.bonus = state["bonus"]
+        if "scaled_bonus" not in state:
+            raise ValueError("this offline checkpoint predates the interleaved bonus (no 'scaled_bonus'); "
+                             "start the run again")
+        self.scaled_bonus = state["scaled_bonus"]
+        if state["rewards"] is not None:
+            self._rewards = state["rewards"]
+        self.bonus_normalizer.load_state_dict(state["bonus_normalizer"])
         self.bonus_metrics = dict(state["bonus_metrics"])
         for k in ("iteration", "env_steps"):
             setattr(self, k, int(state[k]))

@@ -1,5 +1,7 @@
 """The intrinsic bonus over a dataset: every paper method, right shapes, finite, per-trajectory."""
 
+import copy
+
 import pytest
 import torch
 
@@ -28,17 +30,63 @@ def test_bonus_shape_and_finite_on_both_domains(grasp_dataset, nav_dataset, meth
         assert r.shape == b.shape and bool(torch.isfinite(r).all())
 
 
-def test_cvm_sigma_runs_along_each_trajectory(grasp_dataset):
-    """Trajectory j's CVM bonus does not depend on the other trajectories (fresh Sigma per trajectory),
-    and its first step is scored against Sigma_0 = ridge * I."""
+def test_cvm_sigma_is_carried_across_the_trajectories_in_collection_order(grasp_dataset):
+    """CVM's offline bonus is one stream over the dataset, Sigma carried from trajectory to trajectory (as
+    online across episodes): trajectory 2's bonus equals the stream's scan of trajectories 0..2 from
+    Sigma_0 = ridge * I, not a fresh start of its own; an episodic CVM restarts at every trajectory."""
+    from cvm_bench.agents.intrinsic.covariance import CVMBonus
+
     tr = _trainer(grasp_dataset, "cvm")
     b = tr.compute_bonus()
-    d = tr.data
-    batch, mask = d.padded(torch.tensor([2]))
-    alone = tr.intrinsic.score_trajectories(batch)[:, 0][mask[:, 0]]
+    d, mod = tr.data, tr.intrinsic
     s, n = int(d.starts[2]), int(d.lengths[2])
-    torch.testing.assert_close(b[s:s + n], alone.float())
-    assert not torch.allclose(b[s:s + n], b[int(d.starts[3]):int(d.starts[3]) + n])
+    stream = tr._stream()
+    dphi = mod.displacements(stream)  # (L, 1, n)
+    ref = CVMBonus(mod.phi_dim, beta=mod.cov.beta, ridge=mod.cov.ridge, num_envs=1).scan(dphi[: s + n])
+    torch.testing.assert_close(b[s:s + n], ref[s:, 0].float())
+    batch, mask = d.padded(torch.tensor([2]))
+    alone = mod.score_trajectories(batch)[:, 0][mask[:, 0]]
+    assert not torch.allclose(b[s:s + n], alone.float())  # not restarted at the trajectory's start
+    cfg = TrainConfig.from_dict({"regime": "offline", "dataset": str(grasp_dataset), "method": "cvm",
+                                 "method_kwargs": {"episodic": True}, "total_steps": 2, "num_steps": 1,
+                                 "offline_kwargs": {"bonus_updates": 3}, **offline_defaults(grasp_dataset)})
+    epi = OfflineTrainer(cfg)
+    e = epi.compute_bonus()
+    torch.testing.assert_close(e[s:s + n], epi.intrinsic.score_trajectories(batch)[:, 0][mask[:, 0]].float())
+
+
+def test_the_bonus_is_interleaved_with_the_learner_and_resumes_exactly(grasp_dataset):
+    """Algorithm 1 offline: every iteration trains the module (bonus_updates spread over the run) and
+    re-scores the dataset with it, scaled as online (RND's running-return std); a resumed trainer
+    continues with the same bonus, rewards and module."""
+    def trainer():
+        cfg = TrainConfig.from_dict({"regime": "offline", "dataset": str(grasp_dataset), "method": "cvm",
+                                     "total_steps": 8, "num_steps": 2, "offline_kwargs": {"bonus_updates": 6},
+                                     "method_kwargs": {"num_updates": 2}, **offline_defaults(grasp_dataset)})
+        return OfflineTrainer(cfg)
+
+    tr = trainer()
+    assert [tr.module_updates(k) for k in range(4)] == [1, 2, 1, 2] and sum(tr.module_updates(k) for k in range(4)) == 6
+    bonuses, rewards = [], []
+    for _ in range(2):
+        tr.iterate()
+        bonuses.append(tr.bonus.clone())
+        rewards.append(tr._rewards.clone())
+    assert not torch.equal(bonuses[0], bonuses[1])  # the encoder trained between the two iterations
+    steps = [int(s["step"]) for s in tr.intrinsic.optimizer.state_dict()["state"].values()]
+    assert set(steps) == {2 * (1 + 2)}  # 3 module updates of 2 encoder steps each
+    expect = tr.data.rewards + tr.cfg.int_coef * tr.scaled_bonus
+    torch.testing.assert_close(rewards[1], expect)
+    assert 0 < float(tr.scaled_bonus.mean()) < float(tr.bonus.mean())  # scaled by the return's std (> 1 here)
+    state = copy.deepcopy(tr.state_dict())  # as a checkpoint on disk: not the live tensors
+    tr.iterate()
+    other = trainer()
+    other.load_state_dict(state)
+    other.iterate()
+    assert torch.equal(other.bonus, tr.bonus) and torch.equal(other._rewards, tr._rewards)
+    for k, v in tr.intrinsic.state_dict().items():
+        if torch.is_tensor(v):
+            assert torch.equal(v, other.intrinsic.state_dict()[k]), k
 
 
 def test_plain_method_has_no_bonus(grasp_dataset):

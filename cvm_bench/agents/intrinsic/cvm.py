@@ -63,6 +63,8 @@ class CVM(TrainedReward):
     - ``metrics()``: ``logdet`` (mean log det Sigma), ``logdet_growth`` (mean of
       log det Sigma_t - log det Sigma_0), ``drift`` (and ``drift_normalized``, comparable across
       encoders of different latent scales: see ``DriftProbe``) and the encoder losses, 0-d tensors.
+    - ``score_stream(batch)``: the same over M streams of consecutive trajectories, Sigma carried
+      across them (the offline regime: the dataset in collection order).
     - ``score_trajectories(batch)``: the same bonus over M independent trajectories, each
       with its own fresh covariance ``ridge * I`` (the offline regime: Sigma runs along each
       trajectory); the rollout covariance is untouched.
@@ -201,6 +203,21 @@ class CVM(TrainedReward):
         if self.bonus_kind == "ds" and latents is None:
             latents = self.schedule.for_trajectories(batch.dones, self.seed)
         return mask_after_end(self._variant(dphi, fresh.scan(dphi), latents), batch.dones)
+
+    @torch.no_grad()
+    def score_stream(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M) bonus of M streams of consecutive trajectories (the offline regime: a dataset in its
+        collection order), each from its own Sigma_0 = ridge * I carried across its trajectories, as the
+        rollout covariance is carried across episodes (restarted at ``batch.dones`` only when
+        ``episodic``); the rollout covariance is untouched."""
+        dphi = self.displacements(batch)
+        fresh = CVMBonus(self.phi_dim, beta=self.cov.beta, ridge=self.cov.ridge, mode=self.cov.mode,
+                         num_envs=dphi.shape[1], episodic=self.episodic, device=self.device, dtype=self.cov.dtype,
+                         validate=self.cov.validate)
+        latents = batch.latents
+        if self.bonus_kind == "ds" and latents is None:
+            latents = self.schedule.for_trajectories(batch.dones, self.seed)
+        return self._variant(dphi, fresh.scan(dphi, batch.dones), latents)
 
     # ------------------------------------------------------------------ training
     def logdet_growth(self) -> torch.Tensor:
