@@ -146,4 +146,4 @@ def test_a_metric_added_to_a_task_reaches_the_logs_final_json_and_the_leaderboar
     assert [(r.method, r.rank) for r in table.rows] == [("rnd", 1), ("ppo", 2)]
     assert table.rows[1].cells[0].stat.mean == pytest.approx(final["eval/tcp_to_cube"])
     assert table.rows[0].cells[0].bold and "lower is better" in table.caption
-    assert [t.key.split("-")[0] for t in tables if not t.key.startswith("throughput")] == ["success", "tcp"]
+    assert [t.key.split("-")[0] for t in tables if not t.key.startswith("throughput")] == ["success", "aggregate", "tcp"]

@@ -20,8 +20,12 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
+import numpy as np
+
 from cvm_bench.metrics import SUCCESS_METRICS, Metric
+from cvm_bench.suites import stats
 from cvm_bench.suites.results import ADHOC_SUITE, LEGACY_METRICS, Group, Stat, stat, union_metrics
+from cvm_bench.suites.stats import Interval
 from cvm_bench.tasks import cvm_task_ids, task_fact
 
 BASELINE_METHOD = "ppo"  # plain PPO: the throughput baseline
@@ -44,12 +48,18 @@ class Cell:
     """One table entry: a statistic shown as ``mean ± spread`` (``spread``: "std", "sem" or None)."""
 
     stat: Stat | None
-    unit: str = "%"          # "%" (value already x100), "steps/s" or ""
+    unit: str = "%"          # "%" (value already x100), "steps/s", "p" (a probability) or ""
     spread: str | None = "std"
     bold: bool = False
     show_n: bool = True      # append "(n=K)" when K differs from the table's usual seed count
+    interval: Interval | None = None  # an aggregate with its confidence interval (then ``stat`` is None)
 
     def text(self, n_expected: int | None = None) -> str:
+        if self.interval is not None:
+            v = self.interval
+            if self.unit == "%":
+                return f"{100 * v.value:.1f}% [{100 * v.low:.1f}, {100 * v.high:.1f}]"
+            return f"{v.value:.2f} [{v.low:.2f}, {v.high:.2f}]"
         s = self.stat
         if s is None:
             return "—"
@@ -105,10 +115,14 @@ def _bold_best(rows: list[Row], n_cols: int, higher_is_better: bool = True) -> N
 
 
 def _rank(rows: list[Row], n_cols: int, higher_is_better: bool = True) -> list[Row]:
-    """Sort rows by the mean of their column means (best first), set ``rank`` (ties share a rank)."""
+    """Sort rows (best first) by ``extra["rank_by"]`` where every row has one (the IQM of its runs), else by the
+    mean of their column means; set ``rank`` (ties share a rank)."""
     worst = -math.inf if higher_is_better else math.inf
+    by_key = all(r.extra.get("rank_by") is not None for r in rows)
 
     def avg(r: Row) -> float:
+        if by_key:
+            return r.extra["rank_by"]
         vals = [c.stat.mean for c in r.cells[:n_cols] if c.stat is not None]
         return sum(vals) / len(vals) if vals else worst
 
@@ -158,20 +172,22 @@ class MetricTable:
 
 
 _GENERIC_CAPTION = ("{doc}: the final evaluation's `{name}` per run, mean ± std over seeds; {budget} {unit} per "
-                    "run. Methods ranked by their average over tasks ({order} is better; last column); the best "
-                    "entry of each column is bold.")
+                    "run. Methods ranked by the IQM of all their runs ({order} is better; the last column is the "
+                    "average over tasks); the best entry of each column is bold.")
 
 METRIC_TABLES: dict[str, MetricTable] = {
     "success_once": MetricTable(
         key="success", title="Success rate", scale=100.0, unit="%", all_tasks=True,
         caption=("{which}-style: final-evaluation success rate (success once per episode), mean ± std over "
-                 "seeds; {budget} {unit} per run. Methods ranked by their average over tasks (last column); "
+                 "seeds; {budget} {unit} per run. Methods ranked by the IQM of all their runs (the aggregate "
+                 "table gives it with its confidence interval; the last column is the average over tasks); "
                  "the best entry of each column is bold.")),
     "coverage": MetricTable(
         key="coverage", title="Exploration coverage", scale=100.0, unit="%", spread="sem",
         summary="Mean over tiers", per_seed_summary=True,
         caption=("Fig. 6/9-style: map revealed (%) in the final evaluation, mean ± standard error over seeds; "
-                 "the last column averages the tiers per seed (only seeds that ran every tier).")),
+                 "the last column averages the tiers per seed (only seeds that ran every tier). Methods ranked by "
+                 "the IQM of all their runs.")),
 }
 """The paper's tables (Table 2/3, Fig. 6/9) by metric name; any other metric gets ``metric_table_spec``'s default."""
 
@@ -211,7 +227,10 @@ def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Met
             cells.append(Cell(Stat(mean=sum(means) / len(means), std=None, n=len(means)) if means else None,
                               unit=spec.unit, spread=None, show_n=False))
         sims = sorted({r.simulator for t in tasks if (t, label) in by for r in by[(t, label)].runs})
-        rows.append(Row(method=label, cells=cells, sim=", ".join(sims)))
+        pooled = [r.metric(metric.name) for t in tasks if (t, label) in by for r in by[(t, label)].runs]
+        pooled = [float(v) for v in pooled if v is not None and math.isfinite(v)]
+        rank_by = float(stats.iqm(np.asarray(pooled))) if pooled else None  # the IQM of every run of the row
+        rows.append(Row(method=label, cells=cells, sim=", ".join(sims), extra={"rank_by": rank_by}))
     _rank(rows, len(tasks), metric.higher_is_better)
     _bold_best(rows, len(tasks) + 1, metric.higher_is_better)
     budget = sorted({g.runs[0].config.get("total_steps") for g in shown})
@@ -224,6 +243,83 @@ def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Met
         title=f"{spec.title}{_suite_title(suite, reward_free, groups)}",
         caption=caption,
         columns=[short_task(t) for t in tasks] + [spec.summary],
+        rows=rows,
+    )
+
+
+AGGREGATE_METRICS = ("success_once", "coverage")  # the metrics whose scores lie in [0, 1]: aggregated over tasks
+MIN_SEEDS = 3  # fewer runs per task than this: the aggregate table warns that its intervals mean little
+
+
+def _is_ppo(g: Group) -> bool:
+    return all(r.method == BASELINE_METHOD for r in g.runs)
+
+
+def _is_cvm(g: Group) -> bool:
+    return all(r.method.startswith("cvm") for r in g.runs)
+
+
+def aggregate_table(groups: list[Group], suite: str, reward_free: bool, metric: Metric,
+                    n_resamples: int = stats.BOOTSTRAP_SAMPLES) -> Table | None:
+    """Robust aggregates over tasks of one [0, 1] metric (``AGGREGATE_METRICS``): per method, the IQM, mean and
+    optimality gap of all its runs with 95% stratified-bootstrap intervals (:mod:`cvm_bench.suites.stats`), and
+    the probability that one of its runs beats one of plain PPO's and of the best baseline's (the method that is
+    neither PPO nor a CVM variant with the highest IQM). Ranked by IQM; in every column, each entry whose
+    interval overlaps the best entry's is bold. None when no run reports the metric."""
+    if metric.name not in AGGREGATE_METRICS:
+        return None
+    reporting = [g for g in groups if any(r.metric(metric.name) is not None for r in g.runs)]
+    if not reporting:
+        return None
+    tasks = sorted({g.task for g in reporting}, key=task_sort_key)
+    labels = sorted({g.label for g in reporting})
+    scores = {lab: {g.task: [float(v) for v in (r.metric(metric.name) for r in g.runs) if v is not None]
+                    for g in reporting if g.label == lab} for lab in labels}
+    agg = {lab: stats.aggregate(scores[lab], n_resamples) for lab in labels}
+    labels = [lab for lab in labels if agg[lab]]
+    sign = 1.0 if metric.higher_is_better else -1.0
+    ppo = next((g.label for g in reporting if _is_ppo(g)), None)
+    baselines = sorted({g.label for g in reporting if not _is_ppo(g) and not _is_cvm(g)} & set(labels),
+                       key=lambda lab: (-sign * agg[lab]["iqm"].value, lab))
+    best_base = baselines[0] if baselines else None
+    rows = []
+    for lab in labels:
+        cells = [Cell(None, unit="%", interval=agg[lab][k]) for k in ("iqm", "mean", "optimality_gap")]
+        for ref in (ppo, best_base):
+            poi = stats.probability_of_improvement(scores[lab], scores[ref], n_resamples) if ref else None
+            if poi is not None and not metric.higher_is_better:
+                poi = Interval(1 - poi.value, 1 - poi.high, 1 - poi.low, poi.runs)
+            cells.append(Cell(None, unit="p", interval=poi) if poi is not None else Cell(None))
+        sims = sorted({r.simulator for g in reporting if g.label == lab for r in g.runs})
+        rows.append(Row(method=lab, cells=cells, sim=", ".join(sims), extra={"rank_by": agg[lab]["iqm"].value}))
+    _rank(rows, 1, metric.higher_is_better)
+    # bold: every interval that overlaps the best one of its column (optimality gap: lower is better)
+    for j, better in enumerate((sign, sign, -sign, 1.0, 1.0)):
+        ivs = [(r, r.cells[j].interval) for r in rows if r.cells[j].interval is not None]
+        if len(ivs) < 2:
+            continue
+        best = max(ivs, key=lambda x: better * x[1].value)[1]
+        for r, iv in ivs:
+            r.cells[j].bold = iv.overlaps(best)
+    seeds = {g.task: len([r for r in g.runs if r.metric(metric.name) is not None]) for g in reporting}
+    runs_per_task = min(seeds.values())
+    spec = metric_table_spec(metric)
+    warn = (f"WARNING: {runs_per_task} run(s) per task for some method: with fewer than {MIN_SEEDS} the intervals "
+            f"say little. ") if runs_per_task < MIN_SEEDS else ""
+    n_runs = sum(len(g.runs) for g in reporting)
+    caption = (f"{warn}Aggregates over {len(tasks)} task(s) of the final evaluation's `{metric.name}` "
+               f"({metric.doc or metric.name}): every run of a method pooled ({n_runs} runs in all, "
+               f"{min(seeds.values())}-{max(seeds.values())} per task and method). IQM = interquartile mean; "
+               f"optimality gap = mean shortfall from 100%; 95% stratified-bootstrap intervals in brackets "
+               f"({n_resamples} bootstrap samples, runs resampled within each task). P(> X): the probability that "
+               f"a run of the method beats a run of X on the same task, averaged over tasks"
+               f"{f' (best baseline: {best_base})' if best_base else ''}. Ranked by IQM; bold: every entry whose "
+               f"interval overlaps the best entry's.")
+    return Table(
+        key=f"aggregate-{spec.key}-{suite}-{'rf' if reward_free else 'sup'}".replace("(", "").replace(")", ""),
+        title=f"{spec.title}, aggregate over tasks{_suite_title(suite, reward_free, groups)}",
+        caption=caption,
+        columns=["IQM", "Mean", "Optimality gap", f"P(> {ppo or BASELINE_METHOD})", "P(> best baseline)"],
         rows=rows,
     )
 
@@ -323,9 +419,11 @@ def build_tables(groups: list[Group], throughput: list[tuple[Path, dict]] = ()) 
     for suite, rf in keys:
         gs = [g for g in groups if g.suite == suite and g.reward_free == rf]
         for metric in union_metrics(r for g in gs for r in g.runs):
-            t = metric_table(gs, suite, rf, metric) if metric.table else None
-            if t is not None:
-                tables.append(t)
+            if not metric.table:
+                continue
+            for t in (metric_table(gs, suite, rf, metric), aggregate_table(gs, suite, rf, metric)):
+                if t is not None:
+                    tables.append(t)
     for path, data in throughput:
         tables.append(throughput_table_from_json(data, source=path.name))
     if not throughput:
@@ -366,15 +464,20 @@ def render_csv(tables: list[Table]) -> str:
     """One tidy row per cell: table, rank, method, sim, column, mean, std, sem, n, unit."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["table", "rank", "method", "sim", "column", "mean", "std", "sem", "n", "unit"])
+    w.writerow(["table", "rank", "method", "sim", "column", "mean", "std", "sem", "n", "unit", "ci_low", "ci_high"])
     fmt = lambda x: "" if x is None else f"{x:.6g}"  # noqa: E731
     for t in tables:
         for r in t.rows:
             for col, c in zip(t.columns, r.cells):
-                s = c.stat
+                s, iv = c.stat, c.interval
+                if iv is not None:  # an aggregate: its value (x100 for percent, as the table prints it) and interval
+                    k = 100.0 if c.unit == "%" else 1.0
+                    w.writerow([t.key, r.rank if t.ranked else "", r.method, r.sim or "", col, fmt(k * iv.value),
+                                "", "", iv.runs, c.unit, fmt(k * iv.low), fmt(k * iv.high)])
+                    continue
                 w.writerow([t.key, r.rank if t.ranked else "", r.method, r.sim or "", col,
                             fmt(s.mean if s else None), fmt(s.std if s else None), fmt(s.sem if s else None),
-                            s.n if s else 0, c.unit])
+                            s.n if s else 0, c.unit, "", ""])
     return buf.getvalue()
 
 

@@ -222,8 +222,9 @@ def test_declared_metrics_become_tables_ranked_in_their_direction(tmp_path, make
         final.update({"metrics": declared, "eval/success_once": 0.5, "eval/collisions": value, "eval/hidden": 1.0})
         (d / "final.json").write_text(json.dumps(final))
     tables = _tables(tmp_path)
-    assert [t.key for t in tables if not t.key.startswith("throughput")] == ["success-runs-sup", "collisions-runs-sup"]
-    coll = tables[1]
+    assert [t.key for t in tables if not t.key.startswith("throughput")] == [
+        "success-runs-sup", "aggregate-success-runs-sup", "collisions-runs-sup"]
+    coll = tables[2]
     assert coll.title == "Collisions per step" and "lower is better" in coll.caption
     assert [(r.method, r.rank, r.cells[0].stat.mean, r.cells[0].bold) for r in coll.rows] == [
         ("ppo", 1, 0.1, True), ("cvm", 2, 0.2, False)]
@@ -234,3 +235,52 @@ def test_declared_metrics_become_tables_ranked_in_their_direction(tmp_path, make
     bad.write_text(json.dumps(final))
     loaded = results.load_runs(tmp_path)
     assert [e.path for e in loaded.errors] == [bad] and "aggregate='median'" in str(loaded.errors[0])
+
+
+def test_aggregate_table_iqm_intervals_probability_of_improvement_and_warning(tmp_path, make_run):
+    """Hand-checked aggregates: IQM / mean / optimality gap of all runs pooled over tasks, stratified-bootstrap
+    intervals that contain them, P(> ppo) from the per-task pairwise comparisons, ranking by IQM, bold by
+    interval overlap, and a warning in the caption with fewer than 3 seeds."""
+    from cvm_bench.suites import stats
+
+    vals = {"cvm": {EASY: [0.5, 0.7, 0.9, 0.6], GRASP: [0.8, 1.0, 0.9, 0.7]},
+            "rnd": {EASY: [0.4, 0.5, 0.6, 0.5], GRASP: [0.6, 0.7, 0.8, 0.9]},
+            "ppo": {EASY: [0.1, 0.2, 0.3, 0.0], GRASP: [0.5, 0.4, 0.6, 0.3]}}
+    for method, by_task in vals.items():
+        for task, xs in by_task.items():
+            for seed, x in enumerate(xs):
+                make_run(tmp_path, task, method, seed, x)
+    tables = _tables(tmp_path)
+    agg = next(t for t in tables if t.key.startswith("aggregate-success"))
+    assert agg.columns == ["IQM", "Mean", "Optimality gap", "P(> ppo)", "P(> best baseline)"]
+    rows = {r.method: r for r in agg.rows}
+    assert [r.method for r in agg.rows] == ["cvm", "rnd", "ppo"]  # by IQM
+    cvm = sorted(vals["cvm"][EASY] + vals["cvm"][GRASP])  # 8 runs: the IQM is the mean of the middle 4
+    iqm, gap = rows["cvm"].cells[0].interval, rows["cvm"].cells[2].interval
+    assert iqm.value == pytest.approx(sum(cvm[2:6]) / 4) and iqm.low <= iqm.value <= iqm.high and iqm.runs == 8
+    assert rows["cvm"].cells[1].interval.value == pytest.approx(sum(cvm) / 8)
+    assert gap.value == pytest.approx(1 - sum(cvm) / 8)
+    # P(cvm > ppo): every cvm run beats every ppo run on Easy (1.0); on Grasp 15.5 of 16 pairs... computed here
+    g = sum((a > b) + 0.5 * (a == b) for a in vals["cvm"][GRASP] for b in vals["ppo"][GRASP]) / 16
+    assert rows["cvm"].cells[3].interval.value == pytest.approx((1.0 + g) / 2)
+    assert rows["ppo"].cells[3].interval.value == pytest.approx(0.5)  # itself
+    assert "best baseline: rnd" in agg.caption and rows["rnd"].cells[4].interval.value == pytest.approx(0.5)
+    # bold: the best IQM, and every other whose interval overlaps it; ppo's does not
+    best = rows["cvm"].cells[0].interval
+    assert rows["cvm"].cells[0].bold and rows["rnd"].cells[0].bold == rows["rnd"].cells[0].interval.overlaps(best)
+    assert not rows["ppo"].cells[0].bold
+    assert "WARNING" not in agg.caption and f"{stats.BOOTSTRAP_SAMPLES} bootstrap samples" in agg.caption
+    md = leaderboard.render_md([agg])
+    assert f"| 1 | cvm | ManiSkill | **{100 * iqm.value:.1f}% [{100 * iqm.low:.1f}, {100 * iqm.high:.1f}]** |" in md
+    again = next(t for t in _tables(tmp_path) if t.key.startswith("aggregate-success"))
+    assert [c.interval for c in again.rows[0].cells] == [c.interval for c in agg.rows[0].cells]  # seeded
+    csv_rows = list(csv.DictReader(io.StringIO(leaderboard.render_csv([agg]))))
+    first = next(r for r in csv_rows if r["method"] == "cvm" and r["column"] == "IQM")
+    assert float(first["mean"]) == pytest.approx(100 * iqm.value) and float(first["ci_low"]) <= float(first["mean"])
+    # two seeds: the table says its intervals mean little
+    few = tmp_path / "few"
+    for method in ("cvm", "ppo"):
+        for seed in (0, 1):
+            make_run(few, EASY, method, seed, 0.3 + 0.2 * seed + (0.3 if method == "cvm" else 0))
+    agg2 = next(t for t in _tables(few) if t.key.startswith("aggregate-success"))
+    assert agg2.caption.startswith("WARNING: 2 run(s) per task") and "fewer than 3" in agg2.caption
