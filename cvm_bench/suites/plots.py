@@ -117,6 +117,61 @@ def plot_metric(groups: list[Group], metric: str, path: str | Path, title: str) 
     return True
 
 
+PROFILE_METRICS = ("success_once", "coverage")  # [0, 1] scores: a performance profile each
+
+
+def plot_profile(groups: list[Group], metric: str, path: str | Path, title: str) -> bool:
+    """Performance profile of ``metric`` (Agarwal et al., 2021): per method (label), the fraction of its runs,
+    pooled over the tasks, whose final score exceeds tau, for tau in [0, 1]; False when no run reports it."""
+    import matplotlib
+
+    matplotlib.use("Agg")
+    import matplotlib.pyplot as plt
+
+    from cvm_bench.suites.stats import performance_profile
+
+    taus = np.linspace(0.0, 1.0, 101)
+    fig, ax = plt.subplots(figsize=(6.0, 4.0), dpi=100)
+    drawn = 0
+    for label in sorted({g.label for g in groups}):
+        scores = {g.task: [float(v) for v in (r.metric(metric) for r in g.runs) if v is not None]
+                  for g in groups if g.label == label}
+        n = sum(len(v) for v in scores.values())
+        if not n:
+            continue
+        ax.step(100 * taus, performance_profile(scores, taus), where="post", lw=1.8, label=f"{label} (n={n})")
+        drawn += 1
+    if not drawn:
+        plt.close(fig)
+        return False
+    ax.set_xlabel(f"final {metric} tau (%)")
+    ax.set_ylabel(f"fraction of runs with {metric} > tau", fontsize=9)
+    ax.set_ylim(-0.02, 1.02)
+    ax.set_title(title, fontsize=10)
+    ax.grid(alpha=0.3)
+    ax.legend(fontsize=8)
+    fig.tight_layout()
+    Path(path).parent.mkdir(parents=True, exist_ok=True)
+    io.atomic_write(path, lambda f: fig.savefig(f, format="png"))
+    plt.close(fig)
+    return True
+
+
+def make_profiles(groups: list[Group], out_dir: str | Path) -> list[PlotInfo]:
+    """A performance profile per (suite, regime) and metric of PROFILE_METRICS, runs pooled over tasks."""
+    out_dir = Path(out_dir)
+    infos = []
+    for suite, rf in sorted({(g.suite, g.reward_free) for g in groups}):
+        gs = [g for g in groups if (g.suite, g.reward_free) == (suite, rf)]
+        for metric in PROFILE_METRICS:
+            name = f"{suite}{'-rf' if rf else ''}__profile__{metric}.png".replace("(", "").replace(")", "")
+            title = (f"performance profile: {metric}" + (" (reward-free)" if rf else "")
+                     + ("" if suite == ADHOC_SUITE else f" — suite {suite}"))
+            if plot_profile(gs, metric, out_dir / name, title):
+                infos.append(PlotInfo(out_dir / name, "", f"profile-{metric}", title, suite, rf))
+    return infos
+
+
 def make_plots(groups: list[Group], out_dir: str | Path) -> list[PlotInfo]:
     """Every metric of CURVES for every (suite, regime, task) that has it; returns the PNGs written."""
     out_dir = Path(out_dir)

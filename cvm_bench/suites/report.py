@@ -81,6 +81,7 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
         shutil.rmtree(out_dir / sub, ignore_errors=True)
     tables = leaderboard.build_tables(groups, throughput)
     plot_infos = plots.make_plots(groups, out_dir / "plots")
+    profile_infos = plots.make_profiles(groups, out_dir / "plots")
     map_files, notes = _maps(groups, out_dir / "maps")
     e = html.escape
 
@@ -99,6 +100,15 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
                      + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
     parts.append("<h2>Leaderboard</h2>")
     parts.append(leaderboard.render_html_tables(tables))
+    if profile_infos:
+        parts.append("<h2>Performance profiles</h2><p class='caption'>Per method, the fraction of its runs (every "
+                     "task pooled) whose final score exceeds tau: a curve above another is better at every "
+                     "threshold (Agarwal et al., 2021).</p><div class='grid'>")
+        for p in profile_infos:
+            rel = p.path.relative_to(out_dir).as_posix()
+            parts.append(f"<figure class='plot profile'><img src='{e(rel)}' alt='{e(p.title)}' width='600' "
+                         f"height='400'><figcaption>{e(p.title)}</figcaption></figure>")
+        parts.append("</div>")
     if plot_infos:
         parts.append("<h2>Learning curves</h2><p class='caption'>Mean over seeds, shaded ± one standard error; "
                      "seeds interpolated onto a common env-step grid.</p><div class='grid'>")
@@ -119,5 +129,5 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
     out_dir.mkdir(parents=True, exist_ok=True)
     index = out_dir / "index.html"
     io.atomic_write_text(index, "\n".join(parts))
-    return ReportInfo(index=index, tables=len(tables), plots=[p.path for p in plot_infos],
+    return ReportInfo(index=index, tables=len(tables), plots=[p.path for p in profile_infos + plot_infos],
                       maps=[m for m, _ in map_files], errors=[str(x) for x in loaded.errors] + notes)

@@ -48,12 +48,16 @@ def report_index(tmp_path_factory):
 
 
 def test_report_loads_in_chromium_with_every_image(report_index, tmp_path, capsys):
-    assert len(list((report_index.parent / "plots").glob("*.png"))) == 4  # success, coverage, log det, drift
+    # learning curves (success, coverage, log det, drift) and two performance profiles (success, coverage)
+    assert len(list((report_index.parent / "plots").glob("*.png"))) == 6
+    assert len(list((report_index.parent / "plots").glob("*__profile__*.png"))) == 2
     check_report_files(report_index, {"cvm", "ppo", "rnd"})
     # one launch: every image of the report loads, and a planted missing image is caught (the check can fail)
     dom = check_report_in_browser(report_index, tmp_path, {"cvm", "ppo", "rnd"})
-    assert "Exploration coverage" in dom and "Learning curves" in dom
+    assert "Exploration coverage" in dom and "Learning curves" in dom and "Performance profiles" in dom
     assert len(re.findall(r"<figure class=.plot.>", dom)) == 4
+    assert len(re.findall(r"<figure class=.plot profile.>", dom)) == 2
+    assert "aggregate over tasks" in dom and "IQM" in dom
 
 
 def test_report_file_check_can_fail(report_index, tmp_path):
