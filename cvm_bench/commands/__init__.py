@@ -21,6 +21,7 @@ from cvm_bench.commands import (
     collect,
     coverage_map,
     doctor,
+    export,
     leaderboard,
     report,
     run,
@@ -29,7 +30,7 @@ from cvm_bench.commands import (
     train,
 )
 
-COMMANDS = (doctor, solve, collect, train, run, leaderboard, report, coverage_map, throughput)
+COMMANDS = (doctor, solve, collect, train, run, leaderboard, export, report, coverage_map, throughput)
 
 
 def build_parser() -> argparse.ArgumentParser:

@@ -9,18 +9,30 @@ from pathlib import Path
 
 def add_parser(sub) -> None:
     p = sub.add_parser("leaderboard", help="paper-style tables (success, coverage, throughput) from run folders")
-    p.add_argument("dir", help="a results folder (searched recursively for run folders)")
+    p.add_argument("dir", nargs="+", help="results folders (searched recursively for run folders) or results "
+                                          "bundles (`cvm-bench export`); several are merged")
+    p.add_argument("--reference", default=None, metavar="NAME",
+                   help="place the runs against the project's shipped results of suite NAME (e.g. quick): "
+                        "refused when a run's config differs from the reference's in anything but the method")
     p.add_argument("--format", default="md", choices=["md", "csv", "html"])
     p.add_argument("--out", default=None, help="write the tables to this file as well")
     p.add_argument("--strict", action="store_true", help="exit 1 when a run record is corrupt")
     p.set_defaults(func=run)
 
 
-def load_groups(root: str, strict: bool = False):
-    """(groups, throughput files, n_errors) for ``root``; every problem is printed to stderr, by name."""
-    from cvm_bench.suites import leaderboard, results
+def load_groups(root, strict: bool = False, reference: str | None = None):
+    """(groups, throughput files, n_errors) for ``root`` (one path or several, merged), placed against the
+    shipped ``reference`` results if given; every problem is printed to stderr, by name."""
+    from cvm_bench.suites import bundle, leaderboard, results
 
-    loaded = results.load_runs(root)
+    roots = [root] if isinstance(root, (str, Path)) else list(root)
+    loaded = results.LoadResult()
+    for r in roots:
+        one = results.load_runs(r)
+        loaded.records += one.records
+        loaded.errors += one.errors
+        loaded.warnings += one.warnings
+    root = ", ".join(map(str, roots))
     for e in loaded.errors:
         print(f"warning: skipped a corrupt run record: {e}", file=sys.stderr)
     for e in loaded.warnings:
@@ -31,17 +43,21 @@ def load_groups(root: str, strict: bool = False):
     if strict and (loaded.errors or loaded.warnings):
         raise ValueError(f"{len(loaded.errors) + len(loaded.warnings)} corrupt run record(s) under {root} "
                          f"(see warnings above)")
-    groups = results.pool(loaded.finished)
-    return groups, leaderboard.load_throughput_files(root), len(loaded.errors)
+    finished = loaded.finished
+    if reference is not None:
+        finished = bundle.place_against_reference(finished, bundle.load_reference(reference).finished)
+    groups = results.pool(finished)
+    throughput = [t for r in roots if Path(r).is_dir() for t in leaderboard.load_throughput_files(r)]
+    return groups, throughput, len(loaded.errors)
 
 
 def run(args: argparse.Namespace) -> int:
     from cvm_bench import io
     from cvm_bench.suites import leaderboard
 
-    groups, tp, _ = load_groups(args.dir, args.strict)
+    groups, tp, _ = load_groups(args.dir, args.strict, args.reference)
     if not groups and not tp:
-        raise ValueError(f"no finished runs under {args.dir}")
+        raise ValueError(f"no finished runs under {', '.join(args.dir)}")
     text = leaderboard.render(leaderboard.build_tables(groups, tp), args.format)
     print(text)
     if args.out:

@@ -401,6 +401,8 @@ def throughput_table_from_runs(groups: list[Group], suite: str, reward_free: boo
 def load_throughput_files(root: str | Path) -> list[tuple[Path, dict]]:
     """Every ``throughput*.json`` under ``root`` written by ``cvm-bench throughput --out``."""
     out = []
+    if not Path(root).is_dir():  # a results bundle holds runs only
+        return out
     for p in sorted(Path(root).rglob("throughput*.json")):
         try:
             data = json.loads(p.read_text())

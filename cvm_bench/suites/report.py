@@ -48,7 +48,7 @@ def _maps(groups: list[results.Group], out_dir: Path) -> tuple[list[tuple[Path, 
     """One map per (suite, task, method): the lowest seed's first evaluation episode."""
     out, notes = [], []
     for g in groups:
-        run = next((r for r in g.runs if maps.episode_files(r.path)), None)
+        run = next((r for r in g.runs if r.embedded is None and maps.episode_files(r.path)), None)
         if run is None:
             continue
         try:
@@ -71,7 +71,9 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
     ValueError) when runs cannot be pooled.
     """
     root = Path(root)
-    out_dir = Path(out_dir) if out_dir else root / "report"
+    if out_dir is None:  # a results folder's report/, or <bundle>-report/ beside a results bundle
+        out_dir = root / "report" if root.is_dir() else root.with_name(f"{root.stem}-report")
+    out_dir = Path(out_dir)
     loaded = results.load_runs(root)
     groups = results.pool(loaded.finished)
     throughput = leaderboard.load_throughput_files(root)

@@ -127,6 +127,7 @@ class RunRecord:
     config: dict[str, Any]
     final: dict[str, Any] | None
     bench: dict[str, Any] | None = None
+    embedded: dict[str, Any] | None = None  # a results bundle's run: its curves and usage, held in memory
 
     @property
     def task(self) -> str:
@@ -177,7 +178,7 @@ class RunRecord:
     def steps_per_cpu_s(self) -> float | None:
         """Env steps per CPU second of training (runner's ``usage.json``); None without it."""
         try:
-            u = json.loads((self.path / "usage.json").read_text())
+            u = self.embedded["usage"] if self.embedded is not None else json.loads((self.path / "usage.json").read_text())
             return float(u["env_steps"]) / float(u["cpu_s"]) if u["cpu_s"] > 0 else None
         except (OSError, ValueError, KeyError, TypeError):
             return None
@@ -196,6 +197,9 @@ class RunRecord:
         return float(v) if isinstance(v, (int, float)) and not isinstance(v, bool) else None
 
     def curves(self) -> dict[str, list[float]]:
+        if self.embedded is not None:
+            return {k: [math.nan if v is None else float(v) for v in vals]
+                    for k, vals in (self.embedded.get("curves") or {}).items()}
         p = self.path / "metrics.jsonl"
         return read_curves(p) if p.exists() else {}
 
@@ -207,20 +211,26 @@ def load_run(path: str | Path) -> RunRecord:
     if not cfg_path.exists():
         raise RecordError(cfg_path, "missing (not a training-run directory, or the run never started)")
     config = _read_json(cfg_path)
+    bench = _read_json(path / "bench.json") if (path / "bench.json").exists() else None
+    fin_path = path / "final.json"
+    final = _read_json(fin_path) if fin_path.exists() else None
+    if fin_path.exists() and final is None:
+        raise RecordError(fin_path, "must hold a JSON object, got NoneType")
+    return check_record(path, config, final, bench, cfg_path, fin_path, path / "bench.json")
+
+
+def check_record(path: Path, config: Any, final: Any, bench: Any, cfg_path: Path | str, fin_path: Path | str,
+                 bench_path: Path | str, embedded: dict | None = None) -> RunRecord:
+    """A :class:`RunRecord` from a run's parsed config.json / final.json (None: unfinished) / bench.json (None),
+    after every check of its contents; RecordError names the file (``*_path``) and the problem."""
     if not isinstance(config, dict):
         raise RecordError(cfg_path, f"must hold a JSON object, got {type(config).__name__}")
     for k in ("task", "method", "seed", "total_steps"):
         if k not in config:
             raise RecordError(cfg_path, f"missing key {k!r}")
-    bench = None
-    if (path / "bench.json").exists():
-        bench = _read_json(path / "bench.json")
-        if not isinstance(bench, dict):
-            raise RecordError(path / "bench.json", "must hold a JSON object")
-    final = None
-    fin_path = path / "final.json"
-    if fin_path.exists():
-        final = _read_json(fin_path)
+    if bench is not None and not isinstance(bench, dict):
+        raise RecordError(bench_path, "must hold a JSON object")
+    if final is not None:
         if not isinstance(final, dict):
             raise RecordError(fin_path, f"must hold a JSON object, got {type(final).__name__}")
         for old, new in FINAL_RENAMED.items():
@@ -253,7 +263,7 @@ def load_run(path: str | Path) -> RunRecord:
         for k in ("task", "method", "seed"):
             if final[k] != config[k]:
                 raise RecordError(fin_path, f"{k!r} is {final[k]!r} but config.json says {config[k]!r}")
-    return RunRecord(path=path, config=config, final=final, bench=bench)
+    return RunRecord(path=path, config=config, final=final, bench=bench, embedded=embedded)
 
 
 def find_run_dirs(root: str | Path) -> list[Path]:
@@ -285,7 +295,12 @@ class LoadResult:
 
 
 def load_runs(root: str | Path) -> LoadResult:
-    """Load every run under ``root``; unreadable records go to ``errors``, the rest still load."""
+    """Load every run under ``root`` (a results folder, or a results bundle file of ``cvm-bench export``);
+    unreadable records go to ``errors``, the rest still load."""
+    if Path(root).is_file():
+        from cvm_bench.suites.bundle import load_bundle
+
+        return load_bundle(root)
     res = LoadResult()
     for d in find_run_dirs(root):
         try:
