@@ -18,13 +18,11 @@ from pathlib import Path
 from typing import Any
 
 from cvm_bench.suites import results
-from cvm_bench.suites.results import LoadResult, RecordError, RunRecord
+from cvm_bench.suites.results import BUNDLE_FORMAT, BUNDLE_VERSION, LoadResult, RecordError, RunRecord, load_bundle
 
 __all__ = ["BUNDLE_FORMAT", "BUNDLE_VERSION", "ReferenceError", "check_against_reference", "export", "load_bundle",
            "load_reference", "place_against_reference", "reference_names"]
 
-BUNDLE_FORMAT = "cvm-bench-results"
-BUNDLE_VERSION = 1
 YOURS = " (yours)"  # appended to the labels of a user's runs placed against a reference
 
 
@@ -60,48 +58,6 @@ def export(root: str | Path) -> dict[str, Any]:
                      "curves": curves})
     return {"format": BUNDLE_FORMAT, "version": BUNDLE_VERSION, "source": root.name, "runs": runs,
             "errors": [str(e) for e in loaded.errors]}
-
-
-def load_bundle(path: str | Path) -> LoadResult:
-    """A bundle file's runs as a :class:`~cvm_bench.suites.results.LoadResult` (a run folder's equivalent)."""
-    path = Path(path)
-    try:
-        data = json.loads(path.read_text())
-    except OSError as e:
-        raise ValueError(f"{path}: cannot read it ({e.strerror})") from None
-    except json.JSONDecodeError as e:
-        raise ValueError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno}); a results "
-                         f"bundle is written by `cvm-bench export DIR`") from None
-    if not isinstance(data, dict) or data.get("format") != BUNDLE_FORMAT:
-        raise ValueError(f"{path}: not a cvm-bench results bundle (its 'format' must be {BUNDLE_FORMAT!r}); "
-                         f"give a results folder or a file written by `cvm-bench export DIR`")
-    if data.get("version") != BUNDLE_VERSION:
-        raise ValueError(f"{path}: results bundle version {data.get('version')!r}; this cvm-bench reads version "
-                         f"{BUNDLE_VERSION}")
-    runs = data.get("runs")
-    if not isinstance(runs, list):
-        raise ValueError(f"{path}: 'runs' must be a list, got {type(runs).__name__}")
-    res = LoadResult()
-    for i, run in enumerate(runs):
-        where = f"{path}: runs[{i}]"
-        if not isinstance(run, dict):
-            res.errors.append(RecordError(where, f"must be an object, got {type(run).__name__}"))
-            continue
-        name = str(run.get("run", i))
-        where = f"{where} ({name})"
-        curves = run.get("curves") or {}
-        if not isinstance(curves, dict) or not all(isinstance(v, list) for v in curves.values()):
-            res.errors.append(RecordError(where, "'curves' must map keys to lists of numbers"))
-            continue
-        try:
-            rec = results.check_record(Path(f"{path}::{name}"), run.get("config"), run.get("final"), run.get("bench"),
-                                       f"{where} config", f"{where} final", f"{where} bench",
-                                       embedded={"curves": curves, "usage": run.get("usage")})
-        except RecordError as e:
-            res.errors.append(e)
-            continue
-        res.records.append(rec)
-    return res
 
 
 def reference_names() -> list[str]:

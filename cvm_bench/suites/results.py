@@ -298,8 +298,6 @@ def load_runs(root: str | Path) -> LoadResult:
     """Load every run under ``root`` (a results folder, or a results bundle file of ``cvm-bench export``);
     unreadable records go to ``errors``, the rest still load."""
     if Path(root).is_file():
-        from cvm_bench.suites.bundle import load_bundle
-
         return load_bundle(root)
     res = LoadResult()
     for d in find_run_dirs(root):
@@ -313,6 +311,52 @@ def load_runs(root: str | Path) -> LoadResult:
             rec.curves()
         except RecordError as e:
             res.warnings.append(e)
+    return res
+
+
+BUNDLE_FORMAT = "cvm-bench-results"  # results bundles: cvm_bench.suites.bundle writes them
+BUNDLE_VERSION = 1
+
+
+def load_bundle(path: str | Path) -> LoadResult:
+    """A bundle file's runs as a :class:`~cvm_bench.suites.results.LoadResult` (a run folder's equivalent)."""
+    path = Path(path)
+    try:
+        data = json.loads(path.read_text())
+    except OSError as e:
+        raise ValueError(f"{path}: cannot read it ({e.strerror})") from None
+    except json.JSONDecodeError as e:
+        raise ValueError(f"{path}: not valid JSON ({e.msg} at line {e.lineno} column {e.colno}); a results "
+                         f"bundle is written by `cvm-bench export DIR`") from None
+    if not isinstance(data, dict) or data.get("format") != BUNDLE_FORMAT:
+        raise ValueError(f"{path}: not a cvm-bench results bundle (its 'format' must be {BUNDLE_FORMAT!r}); "
+                         f"give a results folder or a file written by `cvm-bench export DIR`")
+    if data.get("version") != BUNDLE_VERSION:
+        raise ValueError(f"{path}: results bundle version {data.get('version')!r}; this cvm-bench reads version "
+                         f"{BUNDLE_VERSION}")
+    runs = data.get("runs")
+    if not isinstance(runs, list):
+        raise ValueError(f"{path}: 'runs' must be a list, got {type(runs).__name__}")
+    res = LoadResult()
+    for i, run in enumerate(runs):
+        where = f"{path}: runs[{i}]"
+        if not isinstance(run, dict):
+            res.errors.append(RecordError(where, f"must be an object, got {type(run).__name__}"))
+            continue
+        name = str(run.get("run", i))
+        where = f"{where} ({name})"
+        curves = run.get("curves") or {}
+        if not isinstance(curves, dict) or not all(isinstance(v, list) for v in curves.values()):
+            res.errors.append(RecordError(where, "'curves' must map keys to lists of numbers"))
+            continue
+        try:
+            rec = check_record(Path(f"{path}::{name}"), run.get("config"), run.get("final"), run.get("bench"),
+                                       f"{where} config", f"{where} final", f"{where} bench",
+                                       embedded={"curves": curves, "usage": run.get("usage")})
+        except RecordError as e:
+            res.errors.append(e)
+            continue
+        res.records.append(rec)
     return res
 
 
