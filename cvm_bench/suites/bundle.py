@@ -18,7 +18,14 @@ from pathlib import Path
 from typing import Any
 
 from cvm_bench.suites import results
-from cvm_bench.suites.results import BUNDLE_FORMAT, BUNDLE_VERSION, LoadResult, RecordError, RunRecord, load_bundle
+from cvm_bench.suites.results import (
+    BUNDLE_FORMAT,
+    BUNDLE_VERSION,
+    LoadResult,
+    RecordError,
+    RunRecord,
+    load_bundle,
+)
 
 __all__ = ["BUNDLE_FORMAT", "BUNDLE_VERSION", "ReferenceError", "check_against_reference", "export", "load_bundle",
            "load_reference", "place_against_reference", "reference_names"]
