@@ -103,3 +103,20 @@ def test_runs_are_placed_against_a_reference_and_refused_when_configured_otherwi
     monkeypatch.undo()
     with pytest.raises(ValueError, match="unknown reference 'nope'"):
         bundle.load_reference("nope")
+
+
+def test_the_shipped_quick_reference_is_the_quick_suite_as_defined_now():
+    """cvm_bench/suites/reference/quick.json holds one finished run of every run of the `quick` suite, each with
+    the config hash the suite gives it today (a changed suite must be measured again and re-exported)."""
+    from cvm_bench.suites.suite import load_suite
+
+    assert "quick" in bundle.reference_names()
+    ref = bundle.load_reference("quick")
+    assert not ref.errors and len(ref.finished) == len(ref.records)
+    got = {(r.task, r.label, r.seed): r.final["config_hash"] for r in ref.finished}
+    want = {(s.task, s.entry, s.seed): s.config_hash for s in load_suite("quick").runs()}
+    assert got == want
+    assert {r.suite for r in ref.finished} == {"quick"}
+    groups = results.pool(ref.finished)
+    tables = leaderboard.build_tables(groups)
+    assert {t.key for t in tables} >= {"success-quick-sup", "aggregate-coverage-quick-sup"}
