@@ -16,7 +16,7 @@ import pytest
 from cvm_bench import commands
 from cvm_bench.commands import main
 
-VERBS = ("doctor", "solve", "collect", "train", "run", "leaderboard", "report", "coverage-map", "throughput")
+VERBS = ("doctor", "solve", "collect", "train", "run", "leaderboard", "export", "report", "coverage-map", "throughput")
 
 
 def test_every_verb_is_one_explicit_module():
@@ -139,6 +139,7 @@ def test_out_that_is_a_file_is_one_line_in_every_command(tmp_path, results_dir, 
     cases = {
         "run": ["run", "quick", "--out", str(blocker), "--no-progress"],
         "leaderboard": ["leaderboard", str(results_dir), "--out", str(blocker / "t.md")],
+        "export": ["export", str(results_dir), "--out", str(blocker / "r.json")],
         "report": ["report", str(results_dir), "--out", str(blocker)],
         "train": ["train", "--task", "PushCube-v1", "--steps", "64", "--out", str(blocker)],
         "throughput": ["throughput", "--task", "PushCube-v1", "--methods", "ppo", "--steps", "1",

@@ -120,3 +120,21 @@ def test_the_shipped_quick_reference_is_the_quick_suite_as_defined_now():
     groups = results.pool(ref.finished)
     tables = leaderboard.build_tables(groups)
     assert {t.key for t in tables} >= {"success-quick-sup", "aggregate-coverage-quick-sup"}
+
+
+def test_export_and_leaderboard_of_a_bundle_as_subprocesses(tmp_path, make_run):
+    import subprocess
+    import sys
+
+    for seed in (0, 1, 2):
+        make_run(tmp_path / "runs", EASY, "cvm", seed, 0.5, coverage=0.4)
+    out = subprocess.run([sys.executable, "-m", "cvm_bench", "export", str(tmp_path / "runs")], capture_output=True,
+                         text=True, check=True).stdout
+    assert json.loads(out)["format"] == "cvm-bench-results"
+    (tmp_path / "r.json").write_text(out)
+    table = subprocess.run([sys.executable, "-m", "cvm_bench", "leaderboard", str(tmp_path / "r.json")],
+                           capture_output=True, text=True, check=True).stdout
+    assert "| 1 | cvm |" in table and "IQM" in table
+    bad = subprocess.run([sys.executable, "-m", "cvm_bench", "export", str(tmp_path / "r.json")],
+                         capture_output=True, text=True)
+    assert bad.returncode == 2 and "is not a results folder" in bad.stderr
