@@ -29,6 +29,9 @@ from cvm_bench.suites.stats import Interval
 from cvm_bench.tasks import cvm_task_ids, task_fact
 
 BASELINE_METHOD = "ppo"  # plain PPO: the throughput baseline
+# the plain learner's names (the intrinsic registry's NO_BONUS and its alias; named here, so that the tables never
+# import the registry and torch; tests/suites/test_leaderboard.py holds the two together)
+PLAIN_METHODS = ("ppo", "sac+bc")
 FORMATS = ("md", "csv", "html")
 
 
@@ -252,7 +255,8 @@ MIN_SEEDS = 3  # fewer runs per task than this: the aggregate table warns that i
 
 
 def _is_ppo(g: Group) -> bool:
-    return all(r.method == BASELINE_METHOD for r in g.runs)
+    """Runs of the plain learner (PPO online, SAC+BC offline)."""
+    return all(r.method in PLAIN_METHODS for r in g.runs)
 
 
 def _is_cvm(g: Group) -> bool:

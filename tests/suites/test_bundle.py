@@ -105,21 +105,21 @@ def test_runs_are_placed_against_a_reference_and_refused_when_configured_otherwi
         bundle.load_reference("nope")
 
 
-def test_the_shipped_quick_reference_is_the_quick_suite_as_defined_now():
-    """cvm_bench/suites/reference/quick.json holds one finished run of every run of the `quick` suite, each with
-    the config hash the suite gives it today (a changed suite must be measured again and re-exported)."""
+@pytest.mark.parametrize("name", ["quick", "offline-quick"])
+def test_the_shipped_references_are_their_suites_as_defined_now(name):
+    """cvm_bench/suites/reference/NAME.json holds one finished run of every run of suite NAME, each with the
+    config hash the suite gives it today (a changed suite must be measured again and re-exported)."""
     from cvm_bench.suites.suite import load_suite
 
-    assert "quick" in bundle.reference_names()
-    ref = bundle.load_reference("quick")
+    assert set(bundle.reference_names()) == {"quick", "offline-quick"}
+    ref = bundle.load_reference(name)
     assert not ref.errors and len(ref.finished) == len(ref.records)
     got = {(r.task, r.label, r.seed): r.final["config_hash"] for r in ref.finished}
-    want = {(s.task, s.entry, s.seed): s.config_hash for s in load_suite("quick").runs()}
+    want = {(s.task, s.entry, s.seed): s.config_hash for s in load_suite(name).runs()}
     assert got == want
-    assert {r.suite for r in ref.finished} == {"quick"}
-    groups = results.pool(ref.finished)
-    tables = leaderboard.build_tables(groups)
-    assert {t.key for t in tables} >= {"success-quick-sup", "aggregate-coverage-quick-sup"}
+    assert {r.suite for r in ref.finished} == {name}
+    tables = leaderboard.build_tables(results.pool(ref.finished))
+    assert {t.key for t in tables} >= {f"success-{name}-sup", f"aggregate-success-{name}-sup"}
 
 
 def test_export_and_leaderboard_of_a_bundle_as_subprocesses(tmp_path, make_run):

@@ -284,3 +284,11 @@ def test_aggregate_table_iqm_intervals_probability_of_improvement_and_warning(tm
             make_run(few, EASY, method, seed, 0.3 + 0.2 * seed + (0.3 if method == "cvm" else 0))
     agg2 = next(t for t in _tables(few) if t.key.startswith("aggregate-success"))
     assert agg2.caption.startswith("WARNING: 2 run(s) per task") and "fewer than 3" in agg2.caption
+
+
+def test_the_plain_learners_names_are_the_registrys():
+    from cvm_bench.agents.intrinsic import registry
+
+    assert {registry.canonical(m) for m in leaderboard.PLAIN_METHODS} == {registry.NO_BONUS}
+    assert set(leaderboard.PLAIN_METHODS) == {n for n in registry.names(aliases=True)
+                                              if registry.canonical(n) == registry.NO_BONUS}
