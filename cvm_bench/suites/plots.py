@@ -107,6 +107,13 @@ def plot_metric(groups: list[Group], metric: str, path: str | Path, title: str) 
         return False
     ax.set_xlabel("env steps")
     ax.set_ylabel(" / ".join(label for k, label in candidates if k in used), fontsize=9)
+    return _finish(fig, ax, title, path)
+
+
+def _finish(fig, ax, title: str, path: str | Path) -> bool:
+    """Title, grid and legend; the figure written atomically as a PNG at ``path`` and closed. True."""
+    import matplotlib.pyplot as plt
+
     ax.set_title(title, fontsize=10)
     ax.grid(alpha=0.3)
     ax.legend(fontsize=8)
@@ -147,14 +154,7 @@ def plot_profile(groups: list[Group], metric: str, path: str | Path, title: str)
     ax.set_xlabel(f"final {metric} tau (%)")
     ax.set_ylabel(f"fraction of runs with {metric} > tau", fontsize=9)
     ax.set_ylim(-0.02, 1.02)
-    ax.set_title(title, fontsize=10)
-    ax.grid(alpha=0.3)
-    ax.legend(fontsize=8)
-    fig.tight_layout()
-    Path(path).parent.mkdir(parents=True, exist_ok=True)
-    io.atomic_write(path, lambda f: fig.savefig(f, format="png"))
-    plt.close(fig)
-    return True
+    return _finish(fig, ax, title, path)
 
 
 def make_profiles(groups: list[Group], out_dir: str | Path) -> list[PlotInfo]:

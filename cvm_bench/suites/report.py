@@ -102,21 +102,19 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
                      + "".join(f"<li>{e(n)}</li>" for n in notes) + "</ul>")
     parts.append("<h2>Leaderboard</h2>")
     parts.append(leaderboard.render_html_tables(tables))
-    if profile_infos:
-        parts.append("<h2>Performance profiles</h2><p class='caption'>Per method, the fraction of its runs (every "
-                     "task pooled) whose final score exceeds tau: a curve above another is better at every "
-                     "threshold (Agarwal et al., 2021).</p><div class='grid'>")
-        for p in profile_infos:
+    sections = (
+        ("Performance profiles", "plot profile", profile_infos,
+         "Per method, the fraction of its runs (every task pooled) whose final score exceeds tau: a curve above "
+         "another is better at every threshold (Agarwal et al., 2021)."),
+        ("Learning curves", "plot", plot_infos,
+         "Mean over seeds, shaded ± one standard error; seeds interpolated onto a common env-step grid."))
+    for heading, css, infos, caption in sections:
+        if not infos:
+            continue
+        parts.append(f"<h2>{heading}</h2><p class='caption'>{e(caption)}</p><div class='grid'>")
+        for p in infos:
             rel = p.path.relative_to(out_dir).as_posix()
-            parts.append(f"<figure class='plot profile'><img src='{e(rel)}' alt='{e(p.title)}' width='600' "
-                         f"height='400'><figcaption>{e(p.title)}</figcaption></figure>")
-        parts.append("</div>")
-    if plot_infos:
-        parts.append("<h2>Learning curves</h2><p class='caption'>Mean over seeds, shaded ± one standard error; "
-                     "seeds interpolated onto a common env-step grid.</p><div class='grid'>")
-        for p in plot_infos:
-            rel = p.path.relative_to(out_dir).as_posix()
-            parts.append(f"<figure class='plot'><img src='{e(rel)}' alt='{e(p.title)}' width='600' height='400'>"
+            parts.append(f"<figure class='{css}'><img src='{e(rel)}' alt='{e(p.title)}' width='600' height='400'>"
                          f"<figcaption>{e(p.title)}</figcaption></figure>")
         parts.append("</div>")
     if map_files:
