@@ -305,15 +305,15 @@ def aggregate_table(groups: list[Group], suite: str, reward_free: bool, metric: 
         best = max(ivs, key=lambda x: better * x[1].value)[1]
         for r, iv in ivs:
             r.cells[j].bold = iv.overlaps(best)
-    seeds = {g.task: len([r for r in g.runs if r.metric(metric.name) is not None]) for g in reporting}
-    runs_per_task = min(seeds.values())
+    counts = [len([r for r in g.runs if r.metric(metric.name) is not None]) for g in reporting]  # per task, method
+    runs_per_task = min(counts)
     spec = metric_table_spec(metric)
     warn = (f"WARNING: {runs_per_task} run(s) per task for some method: with fewer than {MIN_SEEDS} the intervals "
             f"say little. ") if runs_per_task < MIN_SEEDS else ""
     n_runs = sum(len(g.runs) for g in reporting)
     caption = (f"{warn}Aggregates over {len(tasks)} task(s) of the final evaluation's `{metric.name}` "
                f"({metric.doc or metric.name}): every run of a method pooled ({n_runs} runs in all, "
-               f"{min(seeds.values())}-{max(seeds.values())} per task and method). IQM = interquartile mean; "
+               f"{min(counts)}-{max(counts)} per task and method). IQM = interquartile mean; "
                f"optimality gap = mean shortfall from 100%; 95% stratified-bootstrap intervals in brackets "
                f"({n_resamples} bootstrap samples, runs resampled within each task). P(> X): the probability that "
                f"a run of the method beats a run of X on the same task, averaged over tasks"

@@ -284,6 +284,9 @@ def test_aggregate_table_iqm_intervals_probability_of_improvement_and_warning(tm
             make_run(few, EASY, method, seed, 0.3 + 0.2 * seed + (0.3 if method == "cvm" else 0))
     agg2 = next(t for t in _tables(few) if t.key.startswith("aggregate-success"))
     assert agg2.caption.startswith("WARNING: 2 run(s) per task") and "fewer than 3" in agg2.caption
+    make_run(few, EASY, "rnd", 0, 0.5)  # one method with one run: the warning and the range say so
+    agg3 = next(t for t in _tables(few) if t.key.startswith("aggregate-success"))
+    assert agg3.caption.startswith("WARNING: 1 run(s) per task") and "1-2 per task and method" in agg3.caption
 
 
 def test_the_plain_learners_names_are_the_registrys():
