@@ -204,6 +204,11 @@ def test_throughput_refuses_zero_envs(capsys):
     (["CVM-Grasp-v1", "--env-kwargs", "[3]"], "--env-kwargs must be a JSON object, got '[3]'"),
     (["CVM-Grasp-v1", "--episodes", "0"], "episodes must be an int >= 1, got 0"),
     (["PushCube-v1", "--episodes", "1"], "no solver for task 'PushCube-v1'"),
+    (["CVM-Grasp-v1", "--env-kwargs", '{"bogus_key": 1}'], "collect env_kwargs: CVM-Grasp-v1 takes no argument "
+                                                            "'bogus_key'; valid: "),
+    (["CVM-Grasp-v1", "--env-kwargs", '{"max_episode_steps": "ten"}'], "collect env_kwargs['max_episode_steps']"),
+    (["CVM-RoomCoverage-Easy-v1", "--sim-backend", "torch", "--env-kwargs", '{"camera_size": 64}'],
+     "collect env_kwargs: CVM-RoomCoverage-Easy-v1 takes no argument 'camera_size'"),
 ])
 def test_collect_bad_input_is_one_line(tmp_path, capsys, args, message):
     assert main(["collect", *args, "--out", str(tmp_path / "ds")]) == 2

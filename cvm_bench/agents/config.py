@@ -403,10 +403,18 @@ def check_kwargs(cfg: TrainConfig) -> None:
                              f"valid: {', '.join(sorted(params)) or '(none)'}")
         check_value(f"TrainConfig.method_kwargs[{k!r}] of {cfg.method!r}", v, params[k])
 
-    if cfg.sim_backend == "torch":  # the torch simulator's class: no ManiSkill import
+    for field_name in ("env_kwargs", "eval_env_kwargs"):
+        check_env_kwargs(cfg.task, cfg.sim_backend, getattr(cfg, field_name, {}) or {}, f"TrainConfig.{field_name}")
+
+
+def check_env_kwargs(task: str, sim_backend: str, kwargs: dict[str, Any], where: str) -> None:
+    """Check ``gym.make(task, **kwargs)``'s keyword names and types against the task's constructor (the torch
+    simulator's class for ``sim_backend="torch"``), without building anything; ValueError naming ``where``, the
+    key and the valid ones. A task outside ManiSkill's registry is left to the caller's task check."""
+    if sim_backend == "torch":  # the torch simulator's class: no ManiSkill import
         from cvm_bench.sim import task_class
 
-        env_params, _ = _init_parameters(task_class(cfg.task))
+        env_params, _ = _init_parameters(task_class(task))
         env_var_kw = False  # its **unsupported only collects names to refuse
     else:
         from mani_skill.utils.registration import REGISTERED_ENVS
@@ -414,15 +422,13 @@ def check_kwargs(cfg: TrainConfig) -> None:
         from cvm_bench.tasks import load_task_modules
 
         load_task_modules()
-        if cfg.task not in REGISTERED_ENVS:
+        if task not in REGISTERED_ENVS:
             return  # a task outside ManiSkill's registry: the trainer's check_task names the valid ones
-        env_params, env_var_kw = _init_parameters(REGISTERED_ENVS[cfg.task].cls)
+        env_params, env_var_kw = _init_parameters(REGISTERED_ENVS[task].cls)
     env_params.update({"max_episode_steps": int, "disable_env_checker": bool})  # gym.make's own keywords
-    for field_name in ("env_kwargs", "eval_env_kwargs"):
-        for k, v in (getattr(cfg, field_name, {}) or {}).items():
-            if k not in env_params:
-                if env_var_kw:
-                    continue
-                raise ValueError(f"TrainConfig.{field_name}: {cfg.task} takes no argument {k!r}; "
-                                 f"valid: {', '.join(sorted(env_params))}")
-            check_value(f"TrainConfig.{field_name}[{k!r}] of {cfg.task}", v, env_params[k])
+    for k, v in kwargs.items():
+        if k not in env_params:
+            if env_var_kw:
+                continue
+            raise ValueError(f"{where}: {task} takes no argument {k!r}; valid: {', '.join(sorted(env_params))}")
+        check_value(f"{where}[{k!r}] of {task}", v, env_params[k])

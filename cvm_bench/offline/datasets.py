@@ -289,6 +289,11 @@ def collect(
     episodes = default_episodes(task) if episodes is None else episodes
     _check_inputs(task, episodes, obs_mode, action_noise, seed)
     extra = dict(env_kwargs or {})
+    from cvm_bench.agents.config import check_env_kwargs
+
+    # as train checks them (the key, the valid ones), before anything is written
+    check_env_kwargs(task, extra.get("sim_backend", "cpu"), {k: v for k, v in extra.items() if k != "sim_backend"},
+                     "collect env_kwargs")
     out = Path(out_dir) if out_dir is not None else default_dataset_dir(task, obs_mode, action_noise, seed, extra)
     _check_writable(out)
     from cvm_bench.tasks.solutions import get_solver
