@@ -192,17 +192,22 @@ class CVM(TrainedReward):
         cvm = self.cov.scan(dphi, batch.dones if self.episodic else None)
         return self._variant(dphi, cvm, batch.latents)
 
-    @torch.no_grad()
-    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
-        """(T, M) bonus of M trajectories, each scanned from its own Sigma_0 = ridge * I (see base)."""
+    def _fresh_scan(self, batch: RolloutBatch, dones: torch.Tensor | None, episodic: bool) -> torch.Tensor:
+        """The bonus of ``batch``'s columns, each scanned from its own Sigma_0 = ridge * I (reset at ``dones`` when
+        ``episodic``); the rollout covariance is untouched."""
         dphi = self.displacements(batch)
         fresh = CVMBonus(self.phi_dim, beta=self.cov.beta, ridge=self.cov.ridge, mode=self.cov.mode,
-                         num_envs=dphi.shape[1], device=self.device, dtype=self.cov.dtype,
+                         num_envs=dphi.shape[1], episodic=episodic, device=self.device, dtype=self.cov.dtype,
                          validate=self.cov.validate)
         latents = batch.latents
         if self.bonus_kind == "ds" and latents is None:
             latents = self.schedule.for_trajectories(batch.dones, self.seed)
-        return mask_after_end(self._variant(dphi, fresh.scan(dphi), latents), batch.dones)
+        return self._variant(dphi, fresh.scan(dphi, dones), latents)
+
+    @torch.no_grad()
+    def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
+        """(T, M) bonus of M trajectories, each scanned from its own Sigma_0 = ridge * I (see base)."""
+        return mask_after_end(self._fresh_scan(batch, None, False), batch.dones)
 
     @torch.no_grad()
     def score_stream(self, batch: RolloutBatch) -> torch.Tensor:
@@ -210,14 +215,7 @@ class CVM(TrainedReward):
         collection order), each from its own Sigma_0 = ridge * I carried across its trajectories, as the
         rollout covariance is carried across episodes (restarted at ``batch.dones`` only when
         ``episodic``); the rollout covariance is untouched."""
-        dphi = self.displacements(batch)
-        fresh = CVMBonus(self.phi_dim, beta=self.cov.beta, ridge=self.cov.ridge, mode=self.cov.mode,
-                         num_envs=dphi.shape[1], episodic=self.episodic, device=self.device, dtype=self.cov.dtype,
-                         validate=self.cov.validate)
-        latents = batch.latents
-        if self.bonus_kind == "ds" and latents is None:
-            latents = self.schedule.for_trajectories(batch.dones, self.seed)
-        return self._variant(dphi, fresh.scan(dphi, batch.dones), latents)
+        return self._fresh_scan(batch, batch.dones, self.episodic)
 
     # ------------------------------------------------------------------ training
     def logdet_growth(self) -> torch.Tensor:

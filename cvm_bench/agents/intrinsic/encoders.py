@@ -324,10 +324,7 @@ class DriftProbe(nn.Module):
 
     def drift(self, phi: nn.Module) -> torch.Tensor:
         """0-d float32 tensor; raises ValueError before ``capture``."""
-        if self._dphi is None:
-            raise ValueError("DriftProbe.drift: no probe captured yet; call capture() first")
-        now = self._dphi_of(phi, self._obs, self._next_obs)
-        return (now - self._dphi).norm(dim=-1).mean()
+        return self.drifts(phi)[0]
 
     def drifts(self, phi: nn.Module) -> tuple[torch.Tensor, torch.Tensor]:
         """(drift, normalised drift), 0-d float32 tensors (see the class); raises ValueError before ``capture``."""
