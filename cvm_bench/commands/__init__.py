@@ -6,9 +6,11 @@ and ``run(args) -> int``. A new verb is one module plus its import and its entry
 imports (torch, ManiSkill, SAPIEN) happen inside ``run``, so ``cvm-bench --help``
 answers at once.
 
-Errors: a ``ValueError`` (bad input) prints ``cvm-bench VERB: error: ...`` and exits 2;
-any ``OSError`` (unwritable or missing path, read-only filesystem, full disk) prints one
-line naming the path and exits 1. ``CVM_BENCH_DEBUG=1`` shows the traceback instead.
+Errors (``cvm_bench.errors``), each one line ``cvm-bench VERB: error: ...``: a ``ValueError`` (bad
+input) exits 2; a ``CorruptFileError`` (a damaged or inconsistent file: names it and what is wrong)
+and any other ``OSError`` (unwritable or missing path, read-only filesystem, full disk) exit 1;
+a ``DivergenceError`` (non-finite training quantities) exits 4; Ctrl-C exits 130.
+``CVM_BENCH_DEBUG=1`` shows the traceback instead.
 """
 
 from __future__ import annotations
@@ -60,11 +62,23 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # unknown command/option: usage + exit 2 (argparse)
     debug = bool(os.environ.get("CVM_BENCH_DEBUG"))
+    from cvm_bench.errors import DIVERGED_EXIT, INTERRUPTED_EXIT, CorruptFileError, DivergenceError
+
     try:
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
-        return 130
+        return INTERRUPTED_EXIT
+    except DivergenceError as e:
+        if debug:
+            raise
+        print(f"cvm-bench {args.command}: error: {e}", file=sys.stderr)
+        return DIVERGED_EXIT
+    except CorruptFileError as e:
+        if debug:
+            raise
+        print(f"cvm-bench {args.command}: error: {e}", file=sys.stderr)
+        return 1
     except ValueError as e:  # bad input: a clear message
         if debug:
             raise

@@ -8,7 +8,6 @@ as s_{t+1}. Transitions are numbered in trajectory order (trajectory 0's steps f
 
 from __future__ import annotations
 
-import json
 from dataclasses import dataclass
 from pathlib import Path
 
@@ -95,31 +94,157 @@ class OfflineData:
         return batch, mask
 
 
+# the observation keys a dataset of each obs mode must hold (FlattenRGBDObservationWrapper's layout)
+_OBS_KEYS = {"state": ("state",), "rgb": ("rgb",), "depth": ("depth",), "rgbd": ("rgb", "depth")}
+_ARRAYS = ("actions", "rewards", "terminated", "truncated", "success")  # (T, ...) rows per trajectory
+_CARD_FIELDS = {"task": str, "obs_mode": str, "episodes": int, "transitions": int, "action_space": dict,
+                "env_kwargs": dict}
+
+
+def _read_card_and_meta(d: Path) -> tuple[dict, dict]:
+    """card.json and trajectories.json, parsed and checked against each other (CorruptFileError naming the file
+    and the field)."""
+    from cvm_bench.errors import CorruptFileError, read_json
+
+    card_path, json_path = d / CARD_NAME, d / JSON_NAME
+    card = read_json(card_path, "a dataset card (an object)")
+    for field, kind in _CARD_FIELDS.items():
+        if field not in card:
+            raise CorruptFileError(card_path, f"has no {field!r} field")
+        if not isinstance(card[field], kind) or isinstance(card[field], bool):
+            raise CorruptFileError(card_path, f"field {field!r} is {card[field]!r}, expected a {kind.__name__}")
+    if card["obs_mode"] not in _OBS_KEYS:
+        raise CorruptFileError(card_path, f"field 'obs_mode' is {card['obs_mode']!r}; valid values: "
+                                          f"{', '.join(_OBS_KEYS)}")
+    meta = read_json(json_path, "ManiSkill trajectory metadata (an object with env_info and episodes)")
+    env_info, episodes = meta.get("env_info"), meta.get("episodes")
+    if not isinstance(env_info, dict) or "env_id" not in env_info:
+        raise CorruptFileError(json_path, "has no env_info.env_id")
+    if not isinstance(episodes, list):
+        raise CorruptFileError(json_path, f"field 'episodes' is {type(episodes).__name__}, expected a list")
+    if not episodes:
+        raise CorruptFileError(json_path, "lists no episodes")
+    if env_info["env_id"] != card["task"]:
+        raise CorruptFileError(json_path, f"env_info.env_id is {env_info['env_id']!r} but {CARD_NAME} says task "
+                                          f"{card['task']!r}: the files belong to different datasets")
+    if len(episodes) != card["episodes"]:
+        raise CorruptFileError(json_path, f"lists {len(episodes)} episodes but {CARD_NAME} says {card['episodes']}")
+    for i, ep in enumerate(episodes):
+        if not isinstance(ep, dict) or isinstance(ep.get("episode_id"), bool) or not isinstance(ep.get("episode_id"), int):
+            raise CorruptFileError(json_path, f"episodes[{i}] has no integer episode_id")
+    mode = card["env_kwargs"].get("control_mode")
+    for i, ep in enumerate(episodes):
+        if ep.get("control_mode", mode) != mode:
+            raise CorruptFileError(json_path, f"episodes[{i}] control_mode is {ep.get('control_mode')!r} but "
+                                              f"{CARD_NAME} says {mode!r}")
+    return card, meta
+
+
+def _read_trajectories(d: Path, card: dict, meta: dict) -> tuple[dict[str, list], dict[str, list], list[int]]:
+    """Every trajectory of trajectories.h5 (the ones trajectories.json lists), checked: the groups and arrays are
+    there, obs holds T + 1 rows and the others T, the obs keys and shapes agree across trajectories and with the
+    card's obs mode, actions match the card's action space, the counts match the card."""
+    import h5py
+
+    from cvm_bench.errors import CorruptFileError
+
+    h5_path = d / H5_NAME
+    space = card["action_space"]
+    try:
+        f = h5py.File(h5_path, "r")
+    except OSError as e:  # h5py: truncated, garbage, not HDF5
+        raise CorruptFileError(h5_path, f"not a readable HDF5 file ({e})") from None
+    frames: dict[str, list[np.ndarray]] = {}
+    cols: dict[str, list[np.ndarray]] = {k: [] for k in _ARRAYS}
+    lengths: list[int] = []
+    shapes: dict[str, tuple] = {}
+    try:
+        with f:
+            for ep in meta["episodes"]:
+                name = f"traj_{ep['episode_id']}"
+                where = f"{name} (listed in {JSON_NAME})"
+                if name not in f or not isinstance(f[name], h5py.Group):
+                    raise CorruptFileError(h5_path, f"has no group {where}")
+                g = f[name]
+                for k in ("obs", *_ARRAYS):
+                    if k not in g:
+                        raise CorruptFileError(h5_path, f"{name} has no {k!r} array")
+                if not isinstance(g["obs"], h5py.Group) or not len(g["obs"]):
+                    raise CorruptFileError(h5_path, f"{name}/obs holds no observation arrays")
+                T = int(g["actions"].shape[0]) if g["actions"].shape else 0
+                if T < 1:
+                    raise CorruptFileError(h5_path, f"{name} holds no actions")
+                for k in _ARRAYS[1:]:
+                    if not g[k].shape or g[k].shape[0] != T:
+                        raise CorruptFileError(h5_path, f"{name}/{k} has {g[k].shape[:1] or 'no'} rows, expected "
+                                                        f"{T} (one per action)")
+                keys = sorted(g["obs"])
+                if not shapes:
+                    need = [k for k in _OBS_KEYS[card["obs_mode"]] if k not in keys]
+                    if need:
+                        raise CorruptFileError(h5_path, f"{name}/obs has keys {keys}, but obs_mode "
+                                                        f"{card['obs_mode']!r} ({CARD_NAME}) needs {need}")
+                    shapes = {k: tuple(g["obs"][k].shape[1:]) for k in keys}
+                elif keys != sorted(shapes):
+                    raise CorruptFileError(h5_path, f"{name}/obs has keys {keys}, the first trajectory {sorted(shapes)}")
+                for k in keys:
+                    arr = g["obs"][k]
+                    if arr.shape[0] != T + 1:
+                        raise CorruptFileError(h5_path, f"{name}/obs/{k} has {arr.shape[0]} rows, expected {T + 1} "
+                                                        f"(actions + 1: the reset observation first)")
+                    if tuple(arr.shape[1:]) != shapes[k]:
+                        raise CorruptFileError(h5_path, f"{name}/obs/{k} rows have shape {tuple(arr.shape[1:])}, "
+                                                        f"the first trajectory's {shapes[k]}")
+                    frames.setdefault(k, []).append(arr[:])
+                for k in _ARRAYS:
+                    cols[k].append(g[k][:])
+                _check_actions(h5_path, name, cols["actions"][-1], space)
+                if ep.get("elapsed_steps", T) != T:
+                    raise CorruptFileError(d / JSON_NAME, f"{name}: elapsed_steps is {ep['elapsed_steps']} but "
+                                                          f"{H5_NAME} holds {T} actions")
+                lengths.append(T)
+    except CorruptFileError:
+        raise
+    except (OSError, KeyError, ValueError, TypeError) as e:  # h5py reading a damaged dataset
+        raise CorruptFileError(h5_path, f"cannot be read ({type(e).__name__}: {e})") from None
+    if sum(lengths) != card["transitions"]:
+        raise CorruptFileError(d / CARD_NAME, f"says {card['transitions']} transitions but {H5_NAME} holds "
+                                              f"{sum(lengths)}")
+    return frames, cols, lengths
+
+
+def _check_actions(h5_path: Path, name: str, actions: np.ndarray, space: dict) -> None:
+    from cvm_bench.errors import CorruptFileError
+
+    if "num_actions" in space:
+        n = int(space["num_actions"])
+        if not np.issubdtype(actions.dtype, np.integer):
+            raise CorruptFileError(h5_path, f"{name}/actions are {actions.dtype}, expected integers (Discrete({n}))")
+        if actions.size and (actions.min() < 0 or actions.max() >= n):
+            raise CorruptFileError(h5_path, f"{name}/actions hold values outside [0, {n})")
+        return
+    dim = len(space.get("low", ()))
+    if actions.ndim != 2 or actions.shape[1] != dim:
+        raise CorruptFileError(h5_path, f"{name}/actions have shape {actions.shape}, expected (T, {dim}) "
+                                        f"(the card's action space)")
+    if not np.isfinite(actions).all():
+        raise CorruptFileError(h5_path, f"{name}/actions hold non-finite values")
+
+
 def load(dataset_dir: str | Path, device: torch.device | str = "cpu") -> OfflineData:
     """Load ``trajectories.h5`` / ``.json`` / ``card.json`` of a dataset directory onto ``device``.
 
-    Raises ValueError when the directory holds no complete dataset (run ``cvm-bench collect``).
+    Raises ValueError when the directory holds no complete dataset (run ``cvm-bench collect``), and
+    ``CorruptFileError`` (exit 1 on the command line) naming the file and what is wrong when the files are
+    damaged, incomplete or at odds with each other (see :func:`_read_card_and_meta`, :func:`_read_trajectories`).
     """
-    import h5py
-
     d = Path(dataset_dir)
     missing = [n for n in (H5_NAME, JSON_NAME, CARD_NAME) if not (d / n).is_file()]
     if missing:
         raise ValueError(f"dataset directory {str(d)!r} lacks {', '.join(missing)}; "
                          f"create it with `cvm-bench collect TASK --out {d}`")
-    card = json.loads((d / CARD_NAME).read_text())
-    meta = json.loads((d / JSON_NAME).read_text())
-    frames: dict[str, list[np.ndarray]] = {}
-    cols: dict[str, list[np.ndarray]] = {k: [] for k in ("actions", "rewards", "terminated", "truncated", "success")}
-    lengths = []
-    with h5py.File(d / H5_NAME, "r") as f:
-        for ep in meta["episodes"]:
-            g = f[f"traj_{ep['episode_id']}"]
-            for k in g["obs"]:
-                frames.setdefault(k, []).append(g["obs"][k][:])
-            for k in cols:
-                cols[k].append(g[k][:])
-            lengths.append(int(g["actions"].shape[0]))
+    card, meta = _read_card_and_meta(d)
+    frames, cols, lengths = _read_trajectories(d, card, meta)
     dev = torch.device(device)
     lengths_t = torch.tensor(lengths, dtype=torch.int64)
     starts = torch.cumsum(lengths_t, 0) - lengths_t
@@ -134,9 +259,9 @@ def load(dataset_dir: str | Path, device: torch.device | str = "cpu") -> Offline
         frames={k: torch.from_numpy(np.concatenate(v)).to(dev) for k, v in frames.items()},
         obs_index=obs_index.to(dev), actions=actions_t.to(dev),
         rewards=torch.from_numpy(np.concatenate(cols["rewards"]).astype(np.float32)).to(dev),
-        terminated=torch.from_numpy(np.concatenate(cols["terminated"])).to(dev),
-        truncated=torch.from_numpy(np.concatenate(cols["truncated"])).to(dev),
-        success=torch.from_numpy(np.concatenate(cols["success"])).to(dev),
+        terminated=torch.from_numpy(np.concatenate(cols["terminated"]).astype(bool)).to(dev),
+        truncated=torch.from_numpy(np.concatenate(cols["truncated"]).astype(bool)).to(dev),
+        success=torch.from_numpy(np.concatenate(cols["success"]).astype(bool)).to(dev),
         traj_id=traj_id.to(dev), lengths=lengths_t.to(dev), starts=starts.to(dev),
         card=card, env_info=meta["env_info"], discrete=discrete,
     )

@@ -244,9 +244,25 @@ def _write_npz(path: Path, arrays: dict[str, np.ndarray], meta: dict) -> None:
 
 
 def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
-    with np.load(path) as z:
-        arrays = {k: z[k] for k in z.files if k != "__meta__"}
-        meta = json.loads(bytes(z["__meta__"]).decode())
+    """One episode shard; CorruptFileError naming it when it is damaged (delete it and re-run ``collect``:
+    that episode alone is rolled out again)."""
+    import zipfile
+
+    from cvm_bench.errors import CorruptFileError
+
+    try:
+        with np.load(path) as z:
+            arrays = {k: z[k] for k in z.files if k != "__meta__"}
+            meta = json.loads(bytes(z["__meta__"]).decode())
+    except (zipfile.BadZipFile, ValueError, KeyError, EOFError, UnicodeDecodeError, OSError) as e:
+        if isinstance(e, OSError) and not isinstance(e, CorruptFileError) and e.errno is not None:
+            raise  # the filesystem's error (unreadable, vanished), not a damaged file
+        raise CorruptFileError(path, f"damaged episode shard ({type(e).__name__}: {e}); delete it and re-run "
+                                     f"collect to roll that episode out again") from None
+    need = [k for k in ("actions", "rewards", "terminated", "truncated", "success") if k not in arrays]
+    if need or not any(k.startswith("obs/") for k in arrays) or not isinstance(meta, dict) or "episode_seed" not in meta:
+        raise CorruptFileError(path, f"incomplete episode shard (missing {need or 'obs/* or its metadata'}); "
+                                     f"delete it and re-run collect to roll that episode out again")
     return arrays, meta
 
 
@@ -325,7 +341,9 @@ def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progres
     episode_seeds, obs_mode, make_kwargs = params["episode_seeds"], params["obs_mode"], params["env_kwargs"]
     manifest = out / "collect.json"
     if manifest.exists():
-        old = json.loads(manifest.read_text())
+        from cvm_bench.errors import read_json
+
+        old = read_json(manifest, "the collection's settings (an object); delete it to start the dataset over")
         diff = sorted(k for k in params if old.get(k) != params[k])
         if diff:
             raise ValueError(f"{out} holds a dataset collected with other settings ({', '.join(diff)} differ); "
@@ -341,8 +359,11 @@ def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progres
                   obs_mode, progress)
     card_path = out / CARD_NAME
     if card_path.exists():
-        card = json.loads(card_path.read_text())
-        if card.get("episodes") == episodes and (out / H5_NAME).exists():
+        try:
+            card = json.loads(card_path.read_text())
+        except ValueError:  # damaged: the shards are the truth, the files are assembled again below
+            card = None
+        if isinstance(card, dict) and card.get("episodes") == episodes and (out / H5_NAME).exists():
             return card
     return _assemble(out, params, episodes)
 

@@ -36,7 +36,6 @@ seeded by the run seed, so the same seed gives the same run on CPU.
 
 from __future__ import annotations
 
-import json
 import math
 import time
 from pathlib import Path
@@ -65,7 +64,9 @@ def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
     if not card_path.is_file():
         raise ValueError(f"{str(dataset_dir)!r} is not a dataset directory (no {offline_data.CARD_NAME}); "
                          f"create one with `cvm-bench collect TASK --out DIR`")
-    card = json.loads(card_path.read_text())
+    from cvm_bench.offline.data import _read_card_and_meta
+
+    card, _ = _read_card_and_meta(Path(dataset_dir))  # CorruptFileError naming the file and field
     env_kwargs = {k: v for k, v in card["env_kwargs"].items() if k not in _ENV_KEYS_IGNORED}
     return {"task": card["task"], "obs_mode": card["obs_mode"], "env_kwargs": env_kwargs}
 
@@ -98,11 +99,12 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float 
 
 def _check_matches(cfg: TrainConfig, dataset_dir: Path) -> None:
     want = offline_defaults(dataset_dir)
-    bad = [k for k in ("task", "obs_mode") if getattr(cfg, k) != want[k]]
-    bad += [f"env_kwargs[{k!r}]" for k, v in want["env_kwargs"].items() if cfg.env_kwargs.get(k) != v]
+    bad = [f"{k} {getattr(cfg, k)!r} (dataset: {want[k]!r})" for k in ("task", "obs_mode") if getattr(cfg, k) != want[k]]
+    bad += [f"env_kwargs[{k!r}] {cfg.env_kwargs.get(k)!r} (dataset: {v!r})" for k, v in want["env_kwargs"].items()
+            if cfg.env_kwargs.get(k) != v]
     if bad:
-        raise ValueError(f"the run's {', '.join(bad)} differ from dataset {dataset_dir} ({want}); "
-                         f"evaluation must use the dataset's env")
+        raise ValueError(f"the run's {'; '.join(bad)} differ from dataset {dataset_dir}; "
+                         f"evaluation must use the dataset's env (leave these unset to take the dataset's)")
 
 
 def action_bounds(data: offline_data.OfflineData, margin: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
