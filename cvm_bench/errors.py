@@ -41,7 +41,7 @@ class DivergenceError(RuntimeError):
     def __init__(self, quantity: str, iteration: int, checkpoint: str | None):
         self.quantity, self.iteration, self.checkpoint = quantity, int(iteration), checkpoint
         where = f"last good checkpoint: {checkpoint}" if checkpoint else "no checkpoint was taken before it"
-        super().__init__(f"training diverged: {quantity} is not finite at iteration {iteration} ({where})")
+        super().__init__(f"training diverged at iteration {iteration}: not finite: {quantity} ({where})")
 
     def __reduce__(self):
         return (type(self), (self.quantity, self.iteration, self.checkpoint))

@@ -264,10 +264,13 @@ class ActorCritic(nn.Module):
         return self.critic(self.features(obs, latent))
 
     def distribution(self, feat: torch.Tensor):
+        """The policy's distribution at ``feat``. No argument validation: it reads the host (2-3 syncs per call on
+        a GPU), and non-finite outputs are the divergence guard's to report (``cvm_bench.divergence``), once per
+        iteration, naming what diverged."""
         if self.discrete:
-            return Categorical(logits=self.actor(feat))
+            return Categorical(logits=self.actor(feat), validate_args=False)
         mean = self.actor(feat)
-        return Normal(mean, self.actor_logstd.expand_as(mean).exp())
+        return Normal(mean, self.actor_logstd.expand_as(mean).exp(), validate_args=False)
 
     def act(
         self,

@@ -41,6 +41,8 @@ from cvm_bench.agents.networks import ActorCritic
 from cvm_bench.agents.types import Actor, Obs, RolloutBatch
 from cvm_bench.metrics import EpisodeStats, Metric
 from cvm_bench.seeding import derive_seed, rng_state, seed_globals, set_rng_state
+from cvm_bench.divergence import PREFIX as GUARD
+from cvm_bench.divergence import health_scalars, nonfinite
 
 
 class PPOTrainer:
@@ -80,6 +82,7 @@ class PPOTrainer:
         # return, length and the task's declared metrics of the episodes in progress, (N,) each
         self.episode = EpisodeStats(self.env.metrics, cfg.num_envs, self.device)
         self.iteration = 0  # iterations completed
+        self.nonfinite: list[str] = []  # what the last iteration found not finite (cvm_bench/divergence.py)
         self.env_steps = 0
         self.time_s = 0.0  # wall time of the run (over resumes)
         self.train_time_s = 0.0  # time spent collecting + updating (SPS denominator)
@@ -287,11 +290,13 @@ class PPOTrainer:
         self.env_steps += self.cfg.batch_size
         dt = time.perf_counter() - t0
         self.train_time_s += dt
-        return self._metrics_row(batch, sums, bonus_raw, bonus, losses, dt)
+        return self._metrics_row(batch, sums, bonus_raw, bonus, losses, advantages, dt)
 
-    def _metrics_row(self, batch, sums, bonus_raw, bonus, losses, dt: float) -> dict[str, Any]:
-        """Every scalar of the iteration in ONE device->host copy; ``intrinsic/k`` for each ``metrics()`` key k."""
+    def _metrics_row(self, batch, sums, bonus_raw, bonus, losses, advantages, dt: float) -> dict[str, Any]:
+        """Every scalar of the iteration in ONE device->host copy; ``intrinsic/k`` for each ``metrics()`` key k.
+        Also sets ``nonfinite`` (the divergence guard's verdict, ``cvm_bench/divergence.py``) from the same copy."""
         scalars: dict[str, torch.Tensor] = {f"sum/{k}": v for k, v in sums.items()}
+        scalars.update(health_scalars({"policy": self.agent}, {"bonus": bonus_raw, "advantages": advantages}))
         scalars["train/reward_mean"] = batch.rewards.mean()
         scalars["intrinsic/bonus_mean"] = bonus_raw.mean()
         scalars["intrinsic/bonus_norm_mean"] = bonus.mean()
@@ -301,6 +306,9 @@ class PPOTrainer:
             scalars[f"losses/{k}"] = v.to(self.device, torch.float32)
         names = list(scalars)
         host = dict(zip(names, torch.stack([scalars[k].reshape(()).float() for k in names]).tolist()))
+        # explained_variance is NaN by definition when the returns do not vary: not a divergence
+        self.nonfinite = nonfinite(host, [k for k in host if k.startswith("losses/") and k != "losses/explained_variance"])
+        host = {k: v for k, v in host.items() if not k.startswith(GUARD)}
 
         row: dict[str, Any] = {"iteration": self.iteration, "env_steps": self.env_steps,
                                "charts/SPS": self.cfg.batch_size / max(dt, 1e-9)}

@@ -48,6 +48,8 @@ from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.intrinsic import registry
 from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.types import Actor, Obs, RolloutBatch
+from cvm_bench.divergence import PREFIX as GUARD
+from cvm_bench.divergence import health_scalars, nonfinite
 from cvm_bench.offline import data as offline_data
 from cvm_bench.offline.sac import SACBC, SACConfig
 from cvm_bench.seeding import rng_state, seed_globals, set_rng_state
@@ -157,6 +159,7 @@ class OfflineTrainer:
         self.bonus_normalizer = RewardNormalizer(1, gamma=cfg.int_gamma, device=self.device)
         self.bonus_metrics: dict[str, float] = {}
         self.iteration = 0
+        self.nonfinite: list[str] = []  # what the last iteration found not finite (cvm_bench/divergence.py)
         self.env_steps = 0  # gradient updates
         self.time_s = 0.0
         self.train_time_s = 0.0
@@ -284,11 +287,16 @@ class OfflineTrainer:
         self.env_steps += self.cfg.num_steps
         row: dict[str, Any] = {"iteration": self.iteration, "env_steps": self.env_steps,
                                "charts/SPS": self.cfg.num_steps / max(dt, 1e-9)}
-        for k, v in sums.items():  # one host sync per iteration
-            x = float(v) / self.cfg.num_steps
-            row[k] = x if math.isfinite(x) else None
-        row["offline/bonus_mean"] = float(self.bonus.mean())
-        row["offline/scaled_bonus_mean"] = float(self.scaled_bonus.mean())
+        scalars = {**sums, "offline/bonus_mean": self.bonus.mean(), "offline/scaled_bonus_mean": self.scaled_bonus.mean(),
+                   **health_scalars({"learner": self.learner}, {"bonus": self.bonus})}
+        names = list(scalars)  # one host copy per iteration, the divergence guard's flags with it
+        host = dict(zip(names, torch.stack([torch.as_tensor(scalars[k]).reshape(()).float() for k in names]).tolist()))
+        for k in sums:
+            host[k] /= self.cfg.num_steps
+        self.nonfinite = nonfinite(host, [*sums, "offline/bonus_mean", "offline/scaled_bonus_mean"])
+        for k, x in host.items():
+            if not k.startswith(GUARD):
+                row[k] = x if math.isfinite(x) else None
         row.update(self.bonus_metrics)
         return row
 

@@ -8,6 +8,7 @@ waits, and reads the outcome from the exit code:
     ALREADY_DONE_EXIT  final.json appeared before it got the lock           -> "already-done"
     BUSY_EXIT          another process holds the run's lock (suites/lock)   -> "busy"
     MISMATCH_EXIT      the folder holds a run of another config             -> "failed"
+    DIVERGED_EXIT      training diverged (cvm_bench.errors; the log names what) -> "failed"
     anything else      a crash (the log, ``RUN_DIR/runner.log``, tells)     -> "failed"
 
 ``worker_main`` (the child) dies with its parent (``PR_SET_PDEATHSIG``), takes the run's lock for
@@ -176,7 +177,13 @@ def worker_main(run_dir: str, request: str | None, threads: int) -> int:
     ckpts = checkpoint_paths(d)
     print(f"resuming from {ckpts[-1].relative_to(d)}" if ckpts else "starting", flush=True)
     t0, cpu0 = time.perf_counter(), _cpu_seconds()
-    final = train(cfg, d, resume=True, progress=False)
+    from cvm_bench.errors import DIVERGED_EXIT, DivergenceError
+
+    try:
+        final = train(cfg, d, resume=True, progress=False)
+    except DivergenceError as e:  # one line in the log; its checkpoints stay as they were
+        print(f"{bench['run_id']}: {e}", flush=True)
+        return DIVERGED_EXIT
     wall, cpu = time.perf_counter() - t0, _cpu_seconds() - cpu0
     # CPU seconds of each train() call (this process + its reaped env workers): unlike wall time,
     # they hardly move when other jobs share the machine. Read by `cvm-bench throughput` and the

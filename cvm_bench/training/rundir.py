@@ -194,6 +194,7 @@ def _run_loop(trainer: Trainer, evaluator: Evaluator, out: Path, progress: bool)
             while trainer.iteration < cfg.num_iterations:
                 row = trainer.iterate()
                 it = trainer.iteration
+                _stop_if_diverged(trainer, out, it)  # before anything of the iteration is written
                 records: list[dict] = []
                 if it in eval_its:
                     ev, records = evaluator.play(trainer.actor, eval_episodes, it, progress=progress)
@@ -224,6 +225,19 @@ def _run_loop(trainer: Trainer, evaluator: Evaluator, out: Path, progress: bool)
     final = final_record(cfg, trainer, last_row, trainer.episode_metrics or evaluator.metrics)
     atomic_write_text(out / "final.json", json.dumps(final, indent=2) + "\n")
     return final
+
+
+def _stop_if_diverged(trainer: Trainer, out: Path, iteration: int) -> None:
+    """DivergenceError naming the first non-finite quantity of the iteration (``trainer.nonfinite``, found by the
+    divergence guard on the metrics row's host copy), the iteration and the newest checkpoint, which stays the
+    newest: nothing of the diverged iteration is written."""
+    bad = list(getattr(trainer, "nonfinite", None) or ())
+    if not bad:
+        return
+    from cvm_bench.errors import DivergenceError
+
+    ckpts = checkpoint_paths(out)
+    raise DivergenceError(", ".join(bad), iteration, str(ckpts[-1]) if ckpts else None)
 
 
 def _eval_horizon(cfg: TrainConfig, trainer: Trainer) -> int | None:

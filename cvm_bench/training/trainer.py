@@ -46,6 +46,9 @@ class Trainer(Protocol):
     time_s: float
     train_time_s: float
     """Seconds spent in ``iterate`` (the denominator of ``final.json``'s ``sps``)."""
+    nonfinite: list[str]
+    """What the last ``iterate`` found not finite (losses, parameters, advantages, bonus; ``cvm_bench.divergence``):
+    the loop stops the run on any, with a ``DivergenceError``."""
 
     @property
     def max_episode_steps(self) -> int | None:
