@@ -225,11 +225,11 @@ def test_collect_subprocess_smoke(tmp_path):
          "--env-kwargs", '{"max_episode_steps": 12, "layout_seed": 0}', "--out", str(out), "--json"],
         capture_output=True, text=True, timeout=300, env={**os.environ, "CVM_BENCH_CACHE": str(tmp_path / "cache")})
     assert proc.returncode == 0, proc.stderr[-3000:]
-    card = json.loads(proc.stdout.strip().splitlines()[-1])
+    card = json.loads(proc.stdout)  # --json: one JSON object alone on stdout
     assert card == json.loads((out / "card.json").read_text())
     assert card["task"] == "CVM-RoomCoverage-Easy-v1" and card["episodes"] == 1 and card["seeds"] == [4, 4]  # first, last
     assert card["transitions"] == 12 and card["size_mb"] > 0  # the solver does not finish in 12 steps
-    assert f"dataset: {out}" in proc.stdout
+    assert f"dataset: {out}" in proc.stderr
     meta = json.loads((out / "trajectories.json").read_text())
     assert meta["env_info"]["env_id"] == "CVM-RoomCoverage-Easy-v1" and meta["episodes"][0]["episode_seed"] == 4
     assert (out / "trajectories.h5").stat().st_size > 0

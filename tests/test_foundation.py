@@ -23,7 +23,8 @@ def _cli(*args, timeout=600):
 
 def test_doctor_json_reports_usable_render_device():
     out = _cli("doctor", "--json")
-    report = json.loads(out.stdout.strip().splitlines()[-1])
+    report = json.loads(out.stdout)  # one JSON object alone: the human report is on stderr
+    assert "physx cpu" in out.stderr
     assert out.returncode == 0, out.stdout + out.stderr
     assert report["ok"] is True
     assert report["render_device"], report["vulkan_devices"]
@@ -53,8 +54,8 @@ def test_doctor_without_vulkan_says_what_is_missing_and_how_to_fix(monkeypatch, 
     monkeypatch.setenv("VK_ICD_FILENAMES", "/nonexistent/icd.json")
     monkeypatch.setenv("VK_DRIVER_FILES", "/nonexistent/icd.json")
     assert main(["doctor", "--json"]) == 1
-    out = capsys.readouterr().out
-    report = json.loads(out.strip().splitlines()[-1])
+    captured = capsys.readouterr()
+    report, out = json.loads(captured.out), captured.err
     assert report["ok"] is False and report["render_device"] is None and not report["cpu_render"]["ok"]
     assert any("setup_vulkan.sh" in p for p in report["problems"])
     assert "PROBLEMS" in out

@@ -29,7 +29,7 @@ def test_solve_json_video_trajectories(tmp_path):
         tmp_path=tmp_path,
     )  # fmt: skip
     assert out.returncode == 0, out.stderr[-2000:]
-    summary = json.loads(out.stdout.strip().splitlines()[-1])
+    summary = json.loads(out.stdout)  # --json: one JSON object alone on stdout
     assert summary["task"] == "CVM-Grasp-v1" and summary["episodes"] == 1 and summary["seed"] == 3
     assert summary["success_rate"] == 1.0 and summary["successes"] == [True]
     assert "coverage" not in summary and summary["seconds"] > 0

@@ -39,10 +39,10 @@ from cvm_bench.agents.gae import compute_gae, flatten_time
 from cvm_bench.agents.intrinsic.normalize import RewardNormalizer
 from cvm_bench.agents.networks import ActorCritic
 from cvm_bench.agents.types import Actor, Obs, RolloutBatch
-from cvm_bench.metrics import EpisodeStats, Metric
-from cvm_bench.seeding import derive_seed, rng_state, seed_globals, set_rng_state
 from cvm_bench.divergence import PREFIX as GUARD
 from cvm_bench.divergence import health_scalars, nonfinite
+from cvm_bench.metrics import EpisodeStats, Metric
+from cvm_bench.seeding import derive_seed, rng_state, seed_globals, set_rng_state
 
 
 class PPOTrainer:

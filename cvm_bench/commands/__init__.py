@@ -11,11 +11,15 @@ input) exits 2; a ``CorruptFileError`` (a damaged or inconsistent file: names it
 and any other ``OSError`` (unwritable or missing path, read-only filesystem, full disk) exit 1;
 a ``DivergenceError`` (non-finite training quantities) exits 4; Ctrl-C exits 130.
 ``CVM_BENCH_DEBUG=1`` shows the traceback instead.
+
+``--json`` (every verb that has it): stdout holds one JSON object and nothing else (``emit_json``);
+the human-readable report goes to stderr.
 """
 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import os
 import sys
 
@@ -50,6 +54,13 @@ def build_parser() -> argparse.ArgumentParser:
     return parser
 
 
+def emit_json(args: argparse.Namespace, obj) -> None:
+    """A verb's ``--json`` result: one JSON object, alone on stdout (``main`` sends everything else to stderr)."""
+    import json
+
+    print(json.dumps(obj), file=getattr(args, "json_stream", sys.stdout), flush=True)
+
+
 def os_error_message(e: OSError) -> str:
     """One line for an OSError: what failed and on which path (``[Errno 28] ...: 'runs/x'``)."""
     what = e.strerror or type(e).__name__
@@ -65,6 +76,10 @@ def main(argv: list[str] | None = None) -> int:
     from cvm_bench.errors import DIVERGED_EXIT, INTERRUPTED_EXIT, CorruptFileError, DivergenceError
 
     try:
+        if getattr(args, "json", False):  # stdout holds the one JSON object alone; the human report goes to stderr
+            args.json_stream = sys.stdout
+            with contextlib.redirect_stdout(sys.stderr):
+                return int(args.func(args) or 0)
         return int(args.func(args) or 0)
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)

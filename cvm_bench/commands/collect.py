@@ -31,7 +31,7 @@ def add_parser(sub) -> None:
     p.add_argument("--env-kwargs", default="{}", help='extra gym.make kwargs as JSON, e.g. \'{"max_episode_steps": 300}\'')
     p.add_argument("--sim-backend", choices=("cpu", "torch"), default=None,
                    help="cpu: ManiSkill's CPU sim (default); torch: the batched torch simulator (room coverage)")
-    p.add_argument("--json", action="store_true", help="print the dataset card as one JSON object last")
+    p.add_argument("--json", action="store_true", help="print the dataset card as one JSON object alone on stdout (the report goes to stderr)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
 
@@ -55,5 +55,7 @@ def run(args: argparse.Namespace) -> int:
           f"solver success {card['success_rate']:.2f}, {card['size_mb']:.2f} MB")
     print(f"dataset: {out}")
     if args.json:
-        print(json.dumps(card))
+        from cvm_bench.commands import emit_json
+
+        emit_json(args, card)
     return 0

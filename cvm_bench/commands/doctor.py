@@ -28,7 +28,7 @@ FIX_LAVAPIPE = (
 
 def add_parser(sub) -> None:
     p = sub.add_parser("doctor", help="report which sim/render backends work here, and why not")
-    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.add_argument("--json", action="store_true", help="print one JSON object alone on stdout (the report goes to stderr)")
     p.add_argument("--timeout", type=float, default=180.0, help="seconds per probe (child process)")
     p.set_defaults(func=run)
 
@@ -299,5 +299,7 @@ def run(args: argparse.Namespace) -> int:
     report = collect(timeout=args.timeout)
     _print_human(report)
     if args.json:
-        print(json.dumps(report))
+        from cvm_bench.commands import emit_json
+
+        emit_json(args, report)
     return 0 if report["ok"] else 1

@@ -13,7 +13,6 @@ when the solver reports coverage. Task-agnostic: any task with a registered solv
 from __future__ import annotations
 
 import argparse
-import json
 import os
 import sys
 import time
@@ -25,7 +24,7 @@ def add_parser(sub) -> None:
     p.add_argument("task", help="task id with a registered solver, e.g. CVM-Grasp-v1")
     p.add_argument("--episodes", type=int, default=20, help="number of episodes (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i")
-    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.add_argument("--json", action="store_true", help="print one JSON object alone on stdout (the report goes to stderr)")
     p.add_argument("--video", metavar="DIR", help="write one MP4 per episode into DIR")
     p.add_argument(
         "--save-trajectories",
@@ -159,5 +158,7 @@ def run(args: argparse.Namespace) -> int:
     if args.save_trajectories:
         print(f"trajectories: {Path(args.save_trajectories) / (args.task + '_solver.h5')}")
     if args.json:
-        print(json.dumps(summary))
+        from cvm_bench.commands import emit_json
+
+        emit_json(args, summary)
     return 0

@@ -3,7 +3,6 @@
 from __future__ import annotations
 
 import argparse
-import json
 from pathlib import Path
 
 
@@ -29,7 +28,7 @@ def add_parser(sub) -> None:
     p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE",
                    help="override a TrainConfig field for every run (as `train --set`), e.g. --set sim_backend=torch")
     p.add_argument("--out", default=None, help="also write DIR/throughput_TASK.json (read by leaderboard/report)")
-    p.add_argument("--json", action="store_true", help="print one JSON object as the last line")
+    p.add_argument("--json", action="store_true", help="print one JSON object alone on stdout (the report goes to stderr)")
     p.set_defaults(func=run)
 
 
@@ -53,5 +52,7 @@ def run(args: argparse.Namespace) -> int:
         io.atomic_write_json(path, res)
         print(f"wrote {path}")
     if args.json:
-        print(json.dumps(res))
+        from cvm_bench.commands import emit_json
+
+        emit_json(args, res)
     return 0

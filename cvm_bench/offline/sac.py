@@ -82,13 +82,33 @@ class SACConfig:
         """
         if domain not in PRESETS:
             raise ValueError(f"unknown domain {domain!r}; valid values: {', '.join(PRESETS)}")
-        valid = [f.name for f in fields(cls)]
-        unknown = sorted(set(overrides) - set(valid))
-        if unknown:
-            raise ValueError(f"unknown offline setting(s) {unknown}; valid keys: {', '.join(valid)}")
+        cls.check_overrides(overrides)
         if "hidden" in overrides:
             overrides["hidden"] = tuple(int(h) for h in overrides["hidden"])
         return cls(**{**PRESETS[domain], **overrides})
+
+    @classmethod
+    def check_overrides(cls, overrides: dict, where: str = "offline_kwargs") -> None:
+        """ValueError naming ``where``, the key and the valid ones for an unknown key, or a value whose type does
+        not fit the field (``hidden``: a list of ints >= 1; numbers finite): before anything is built or collected."""
+        import math
+
+        from cvm_bench.agents.config import check_value
+
+        annotations = {f.name: f.type for f in fields(cls)}
+        unknown = sorted(set(overrides) - set(annotations))
+        if unknown:
+            raise ValueError(f"unknown {where} key(s) {unknown}; valid keys: {', '.join(annotations)} "
+                             f"(and dataset_episodes, dataset_noise, bonus_updates)")
+        for k, v in overrides.items():
+            if k == "hidden":
+                if not isinstance(v, (list, tuple)) or not v or not all(
+                        isinstance(h, int) and not isinstance(h, bool) and h >= 1 for h in v):
+                    raise ValueError(f"{where}[{k!r}] must be a non-empty list of ints >= 1, got {v!r}")
+                continue
+            check_value(f"{where}[{k!r}]", v, annotations[k])
+            if isinstance(v, float) and not math.isfinite(v):
+                raise ValueError(f"{where}[{k!r}] must be finite, got {v!r}")
 
     def to_dict(self) -> dict:
         return asdict(self)

@@ -60,6 +60,26 @@ BONUS_UPDATES = 500  # module.update calls on the dataset over the run, spread e
 _ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
 
 
+DATASET_KEYS = ("dataset_episodes", "dataset_noise", "bonus_updates")  # offline_kwargs that are not SACConfig's
+
+
+def check_offline_kwargs(offline_kwargs: dict) -> None:
+    """ValueError naming the key, and the valid ones, for an ``offline_kwargs`` entry that is unknown or of the
+    wrong type; checks everything :class:`OfflineTrainer` reads, without building or collecting anything."""
+    from cvm_bench.offline.datasets import check_episodes, check_noise
+
+    kwargs = dict(offline_kwargs)
+    if "dataset_episodes" in kwargs:
+        check_episodes(kwargs.pop("dataset_episodes"), "offline_kwargs['dataset_episodes']")
+    if "dataset_noise" in kwargs:
+        check_noise(kwargs.pop("dataset_noise"), "offline_kwargs['dataset_noise']")
+    if "bonus_updates" in kwargs:
+        n = kwargs.pop("bonus_updates")
+        if isinstance(n, bool) or not isinstance(n, int) or n < 0:
+            raise ValueError(f"offline_kwargs['bonus_updates'] must be an int >= 0, got {n!r}")
+    SACConfig.check_overrides(kwargs)
+
+
 def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
     """TrainConfig keys an offline run takes from its dataset: task, obs_mode, env_kwargs (control mode, ...)."""
     card_path = Path(dataset_dir) / offline_data.CARD_NAME
@@ -133,6 +153,7 @@ class OfflineTrainer:
         self.cfg = cfg
         self.device = torch.device("cpu" if cfg.device == "auto" else cfg.device)
         kwargs = dict(cfg.offline_kwargs)
+        check_offline_kwargs(kwargs)  # before an "auto" dataset is collected
         self.dataset_dir = resolve_dataset(cfg, kwargs.pop("dataset_episodes", None),
                                            kwargs.pop("dataset_noise", 0.0))
         self.data = offline_data.load(self.dataset_dir, self.device)

@@ -223,6 +223,15 @@ class Suite:
                     raise SuiteError(f"suite file {self.path or self.name}: methods entry {spec.entry!r} "
                                      f"(run {spec.run_id}): {e}") from None
                 check_kwargs(cfg)
+                if cfg.regime == "offline":
+                    from cvm_bench.training.trainer import check_regime_inputs
+
+                    try:
+                        check_regime_inputs(cfg)  # offline_kwargs (names, types)
+                    except ValueError as e:
+                        raise SuiteError(f"suite file {self.path or self.name}: "
+                                         f"{self.origin(spec.task, spec.entry, 'offline_kwargs')} "
+                                         f"(run {spec.run_id}): {e}") from None
             except SuiteError:
                 raise
             except ValueError as e:

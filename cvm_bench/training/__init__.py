@@ -8,7 +8,7 @@ The suites and the CLI call ``train``; nothing below this package imports it.
 
 from cvm_bench.training.checkpoints import check_config, checkpoint_paths, load_checkpoint, save_checkpoint
 from cvm_bench.training.rundir import final_record, run_metadata, train
-from cvm_bench.training.trainer import Trainer, check_method, make_trainer
+from cvm_bench.training.trainer import Trainer, check_method, check_regime_inputs, make_trainer
 
 __all__ = ["Trainer", "check_config", "check_method", "checkpoint_paths", "final_record", "load_checkpoint",
-           "make_trainer", "run_metadata", "save_checkpoint", "train"]
+           "check_regime_inputs", "make_trainer", "run_metadata", "save_checkpoint", "train"]

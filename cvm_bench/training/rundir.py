@@ -44,7 +44,7 @@ from cvm_bench.training.checkpoints import (
     newest_intact_checkpoint,
     save_checkpoint,
 )
-from cvm_bench.training.trainer import Trainer, check_method, make_trainer
+from cvm_bench.training.trainer import Trainer, check_regime_inputs, make_trainer
 
 
 def run_metadata() -> dict[str, Any]:
@@ -134,7 +134,7 @@ def train(cfg: TrainConfig, out_dir: str | Path, resume: bool = False, progress:
     final_path = out / "final.json"
     if not resume and (final_path.exists() or checkpoint_paths(out)):
         raise ValueError(f"run directory {out} already holds a run; pass resume=True (--resume) or choose another --out")
-    check_method(cfg.method, cfg.regime)
+    check_regime_inputs(cfg)
     if resume and final_path.exists():
         try:
             final = json.loads(final_path.read_text())

@@ -88,6 +88,16 @@ def check_method(method: str, regime: str = "online") -> str:
     return method
 
 
+def check_regime_inputs(cfg: TrainConfig) -> None:
+    """``check_method``, and for the offline regime its ``offline_kwargs`` (names and types): ValueError naming
+    the key before anything is built or collected (the run loop and a suite's validation both call it)."""
+    check_method(cfg.method, cfg.regime)
+    if cfg.regime == "offline":
+        from cvm_bench.offline.train import check_offline_kwargs
+
+        check_offline_kwargs(cfg.offline_kwargs)
+
+
 def make_trainer(cfg: TrainConfig) -> PPOTrainer | OfflineTrainer:
     """The trainer of ``cfg.regime`` for ``cfg`` (``cfg.method`` checked first)."""
     check_method(cfg.method, cfg.regime)

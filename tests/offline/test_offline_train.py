@@ -3,6 +3,8 @@ the offline flags' errors. (`cvm-bench train`'s one real subprocess run is tests
 
 import json
 
+import pytest
+
 from cvm_bench.commands import main
 
 TIMING = {"time_s", "charts/SPS", "sps", "wall_time_s", "offline/bonus_fit_s"}
@@ -62,3 +64,26 @@ def test_offline_flags_are_checked(grasp_dataset, tmp_path, capsys):
         assert main(base + args) == 2, args
         err = capsys.readouterr().err
         assert match in err and len(err.strip().splitlines()) == 1, err
+
+
+@pytest.mark.parametrize("kwargs, match", [
+    ({"actor_lr": "fast"}, r"offline_kwargs\['actor_lr'\] must be float, got 'fast'"),
+    ({"batch_size": 2.5}, r"offline_kwargs\['batch_size'\] must be int, got 2.5"),
+    ({"q_normalize": 1}, r"offline_kwargs\['q_normalize'\] must be bool, got 1"),
+    ({"hidden": [64, "x"]}, r"offline_kwargs\['hidden'\] must be a non-empty list of ints >= 1"),
+    ({"tau": float("nan")}, r"offline_kwargs\['tau'\] must be finite"),
+    ({"bonus_updates": -1}, r"offline_kwargs\['bonus_updates'\] must be an int >= 0, got -1"),
+    ({"actor_learning_rate": 1e-3}, r"unknown offline_kwargs key\(s\) \['actor_learning_rate'\]; valid keys: algo"),
+])
+def test_offline_kwargs_are_checked_before_any_dataset_is_collected(tmp_path, monkeypatch, kwargs, match):
+    """A wrongly typed or unknown offline_kwargs value: a named error from train() before the "auto" dataset of
+    the run is collected (the cache stays empty)."""
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.training import train
+
+    monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path / "cache"))
+    cfg = TrainConfig(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset="auto", total_steps=10,
+                      num_steps=10, offline_kwargs=kwargs)
+    with pytest.raises(ValueError, match=match):
+        train(cfg, tmp_path / "run", progress=False)
+    assert not (tmp_path / "cache").exists()
