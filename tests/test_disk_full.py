@@ -4,6 +4,7 @@ line, never torch's RuntimeError; the run resumes afterwards from the last intac
 from __future__ import annotations
 
 import errno
+
 import pytest
 import torch
 
