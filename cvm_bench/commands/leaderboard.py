@@ -16,7 +16,7 @@ def add_parser(sub) -> None:
                         "refused when a run's config differs from the reference's in anything but the method")
     p.add_argument("--format", default="md", choices=["md", "csv", "html"])
     p.add_argument("--out", default=None, help="write the tables to this file as well")
-    p.add_argument("--strict", action="store_true", help="exit 1 when a run record is corrupt")
+    p.add_argument("--strict", action="store_true", help="refuse corrupt run records and seeds trained under different software versions")
     p.set_defaults(func=run)
 
 
@@ -46,7 +46,11 @@ def load_groups(root, strict: bool = False, reference: str | None = None):
     finished = loaded.finished
     if reference is not None:
         finished = bundle.place_against_reference(finished, bundle.load_reference(reference).finished)
-    groups = results.pool(finished)
+    groups = results.pool(finished, strict=strict)
+    for g in groups:
+        if g.mixed_versions:
+            print(f"warning: the seeds of {g.label!r} on {g.task} were trained under different versions: "
+                  f"{g.mixed_versions} (marked in the tables; --strict refuses them)", file=sys.stderr)
     throughput = [t for r in roots if Path(r).is_dir() for t in leaderboard.load_throughput_files(r)]
     return groups, throughput, len(loaded.errors)
 

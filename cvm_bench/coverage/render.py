@@ -167,6 +167,8 @@ def gif_bytes(frames: list[np.ndarray], fps: float = 10.0) -> bytes:
     if not frames:
         raise ValueError("gif_bytes needs at least one frame")
     durations = [1000.0 / fps] * (len(frames) - 1) + [max(1000.0, 1000.0 / fps)]
+    if len(frames) == 1:  # an episode of 0 or 1 poses: a one-frame GIF (PIL wants a number, not a list, here)
+        return iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=durations[0], loop=0)
     return iio.imwrite("<bytes>", np.stack(frames), extension=".gif", duration=durations, loop=0)
 
 

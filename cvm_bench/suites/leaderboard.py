@@ -202,6 +202,9 @@ def metric_table_spec(metric: Metric) -> MetricTable:
     return MetricTable(key=metric.name.replace("_", "-"), title=metric.doc or metric.name, caption=_GENERIC_CAPTION)
 
 
+MIXED_MARK = " [mixed versions]"  # a row whose seeds ran under different software versions (results.version_mix)
+
+
 def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Metric) -> Table | None:
     """The table of one declared metric over the suite's groups; None when no run reports it."""
     spec = metric_table_spec(metric)
@@ -233,7 +236,9 @@ def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Met
         pooled = [r.metric(metric.name) for t in tasks if (t, label) in by for r in by[(t, label)].runs]
         pooled = [float(v) for v in pooled if v is not None and math.isfinite(v)]
         rank_by = float(stats.iqm(np.asarray(pooled))) if pooled else None  # the IQM of every run of the row
-        rows.append(Row(method=label, cells=cells, sim=", ".join(sims), extra={"rank_by": rank_by}))
+        mixed = any(by[(t, label)].mixed_versions for t in tasks if (t, label) in by)
+        rows.append(Row(method=label + (MIXED_MARK if mixed else ""), cells=cells, sim=", ".join(sims),
+                        extra={"rank_by": rank_by}))
     _rank(rows, len(tasks), metric.higher_is_better)
     _bold_best(rows, len(tasks) + 1, metric.higher_is_better)
     budget = sorted({g.runs[0].config.get("total_steps") for g in shown})

@@ -417,6 +417,25 @@ def check_poolable(runs: Sequence[RunRecord]) -> None:
                            f"appear more than once ({', '.join(paths)})")
 
 
+VERSION_KEYS = ("cvm_bench", "mani_skill", "sapien", "torch")
+"""The software versions (config.json ``versions``) whose change can change a run's numbers: seeds run under
+different ones are marked in the tables, and refused with ``strict``."""
+
+
+def version_mix(runs: Sequence[RunRecord]) -> str | None:
+    """"cvm_bench 0.1.0 (runs/a), 0.2.0 (runs/b)" when the runs were trained under different versions of one of
+    ``VERSION_KEYS`` (the first such package); None when they agree (an unrecorded version counts as one)."""
+    for key in VERSION_KEYS:
+        seen: dict[str, Path] = {}
+        for r in runs:
+            versions = r.config.get("versions")
+            v = versions.get(key) if isinstance(versions, dict) else None
+            seen.setdefault(str(v) if v is not None else "unrecorded", r.path)
+        if len(seen) > 1:
+            return f"{key} " + ", ".join(f"{v} ({p})" for v, p in seen.items())
+    return None
+
+
 def check_comparable(runs: Sequence[RunRecord]) -> None:
     """Raise PoolingError when methods in one task column ran under different budgets or task configs."""
     diff = _first_difference(runs, TASK_FIELDS)
@@ -452,6 +471,11 @@ class Group:
         """The metrics the runs declare, in declaration order (the first run's declaration of a name wins)."""
         return union_metrics(self.runs)
 
+    @property
+    def mixed_versions(self) -> str | None:
+        """:func:`version_mix` of the runs: which package's versions differ between the seeds, or None."""
+        return version_mix(self.runs)
+
 
 def _scaled(s: Stat | None, scale: float) -> Stat | None:
     if s is None:
@@ -468,8 +492,10 @@ def union_metrics(runs: Iterable[RunRecord]) -> tuple[Metric, ...]:
     return tuple(out.values())
 
 
-def pool(records: Iterable[RunRecord]) -> list[Group]:
-    """Group finished runs by (suite, reward_free, task, label); checks them (PoolingError) and returns the groups."""
+def pool(records: Iterable[RunRecord], strict: bool = False) -> list[Group]:
+    """Group finished runs by (suite, reward_free, task, label); checks them (PoolingError) and returns the groups.
+    Seeds trained under different software versions (``version_mix``) are pooled and marked in the tables
+    (``Group.mixed_versions``); ``strict`` refuses them."""
     by_key: dict[tuple, list[RunRecord]] = {}
     for r in records:
         if r.finished:
@@ -478,6 +504,10 @@ def pool(records: Iterable[RunRecord]) -> list[Group]:
     for (suite, rf, task, label), runs in sorted(by_key.items()):
         runs.sort(key=lambda r: r.seed)
         check_poolable(runs)
+        mix = version_mix(runs) if strict else None
+        if mix:
+            raise PoolingError(f"refusing to pool runs of {label!r} on {task} trained under different versions: "
+                               f"{mix} (--strict)")
         groups.append(Group(suite=suite, reward_free=rf, task=task, label=label, runs=runs))
     by_column: dict[tuple, list[RunRecord]] = {}
     for g in groups:

@@ -81,6 +81,15 @@ def test_episode_gif_has_growing_coverage(tmp_path):
         episode_image({"trajectory": []})
 
 
+@pytest.mark.parametrize("poses", [0, 1])
+def test_episode_gif_of_an_episode_of_0_or_1_poses_is_one_frame(tmp_path, poses):
+    plan = FloorPlan.generate("1F6R-easy", 1)
+    rec = record_for(plan)
+    rec = {**rec, "trajectory": rec["trajectory"][:poses]}
+    frames = iio.imread(episode_gif(rec, tmp_path / "ep.gif", num_frames=5, scale=1), index=None)
+    assert frames.shape[0] == 1 and np.array_equal(frames[0][..., :3], episode_image(rec, scale=1))
+
+
 def test_from_record_rebuilds_the_map_of_the_replayed_trajectory():
     plan = FloorPlan.generate("1F6R-easy", 2)
     rec = record_for(plan)

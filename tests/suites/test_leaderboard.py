@@ -123,6 +123,23 @@ def test_method_settings_do_not_block_comparison_but_split_within_a_method(tmp_p
         results.pool(results.load_runs(tmp_path).finished)
 
 
+def test_seeds_of_different_versions_are_marked_and_refused_with_strict(tmp_path, make_run, capsys):
+    make_run(tmp_path, EASY, "cvm", 0, 0.5, versions={"torch": "x", "cvm_bench": "0.1.0"})
+    odd = make_run(tmp_path, EASY, "cvm", 1, 0.7, versions={"torch": "x", "cvm_bench": "0.2.0"})
+    make_run(tmp_path, EASY, "ppo", 0, 0.2, versions={"torch": "x", "cvm_bench": "0.1.0"})
+    make_run(tmp_path, EASY, "ppo", 1, 0.2, versions={"torch": "x", "cvm_bench": "0.1.0"})
+    groups = {g.label: g for g in results.pool(results.load_runs(tmp_path).finished)}
+    assert groups["ppo"].mixed_versions is None
+    assert groups["cvm"].mixed_versions.startswith("cvm_bench 0.1.0") and str(odd) in groups["cvm"].mixed_versions
+    assert main(["leaderboard", str(tmp_path)]) == 0
+    out = capsys.readouterr()
+    assert "| cvm [mixed versions] |" in out.out and "| ppo |" in out.out
+    assert "'cvm' on CVM-RoomCoverage-Easy-v1 were trained under different versions: cvm_bench 0.1.0" in out.err
+    assert main(["leaderboard", str(tmp_path), "--strict"]) == 2
+    err = capsys.readouterr().err
+    assert "refusing to pool runs of 'cvm'" in err and "0.2.0" in err and "--strict" in err
+
+
 def test_corrupt_records_are_named_and_the_others_still_aggregate(runs_dir, capsys):
     bad_json = runs_dir / f"{EASY}__cvm__s2" / "final.json"
     bad_json.write_text('{"task": "CVM-Ro')
