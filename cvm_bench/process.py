@@ -1,4 +1,4 @@
-"""Child processes that die with their parent: the one ``PR_SET_PDEATHSIG`` helper.
+"""Child processes that die with their parent (the one ``PR_SET_PDEATHSIG`` helper), and Ctrl-C that is never lost.
 
 Two kinds of children call :func:`die_with_parent` first thing: the CPU vector envs' spawned
 workers (``agents/env_worker.py``) and the suite runner's training processes
@@ -42,3 +42,35 @@ def die_with_parent(parent_pid: int | None = None) -> None:
         return
     if os.getppid() != parent_pid:  # the parent died before prctl took effect
         os._exit(1)
+
+
+# ------------------------------------------------------------------------------ Ctrl-C, never swallowed
+_interrupted = False
+
+
+def _on_sigint(signum, frame):
+    global _interrupted
+    _interrupted = True
+    raise KeyboardInterrupt
+
+
+def install_sigint_handler() -> None:
+    """SIGINT raises KeyboardInterrupt as Python's default does, and also remembers that it came: an interrupt
+    that lands inside a destructor (SAPIEN tearing a scene down between episodes) is printed by Python as
+    "Exception ignored ..." and dropped, but :func:`check_interrupted` and the command line still see it. Main
+    thread only (a no-op elsewhere)."""
+    import threading
+
+    if threading.current_thread() is threading.main_thread():
+        signal.signal(signal.SIGINT, _on_sigint)
+
+
+def interrupted() -> bool:
+    """Whether a SIGINT arrived since :func:`install_sigint_handler` (swallowed or not)."""
+    return _interrupted
+
+
+def check_interrupted() -> None:
+    """Raise KeyboardInterrupt when a SIGINT arrived and was swallowed: long loops call it once per item."""
+    if _interrupted:
+        raise KeyboardInterrupt

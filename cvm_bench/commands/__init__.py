@@ -74,13 +74,19 @@ def main(argv: list[str] | None = None) -> int:
     args = parser.parse_args(argv)  # unknown command/option: usage + exit 2 (argparse)
     debug = bool(os.environ.get("CVM_BENCH_DEBUG"))
     from cvm_bench.errors import DIVERGED_EXIT, INTERRUPTED_EXIT, CorruptFileError, DivergenceError
+    from cvm_bench.process import install_sigint_handler, interrupted
 
+    install_sigint_handler()  # a Ctrl-C swallowed inside a destructor still stops the verb
     try:
         if getattr(args, "json", False):  # stdout holds the one JSON object alone; the human report goes to stderr
             args.json_stream = sys.stdout
             with contextlib.redirect_stdout(sys.stderr):
-                return int(args.func(args) or 0)
-        return int(args.func(args) or 0)
+                rc = int(args.func(args) or 0)
+        else:
+            rc = int(args.func(args) or 0)
+        if interrupted():  # the verb finished, but a Ctrl-C came and was swallowed on the way: not a success
+            raise KeyboardInterrupt
+        return rc
     except KeyboardInterrupt:
         print("interrupted", file=sys.stderr)
         return INTERRUPTED_EXIT

@@ -108,7 +108,10 @@ def solve(
         from tqdm import tqdm
 
         bar = tqdm(range(episodes), desc=task, unit="ep", file=sys.stderr, disable=not progress)
+        from cvm_bench.process import check_interrupted
+
         for i in bar:
+            check_interrupted()  # a Ctrl-C swallowed while the last episode's scene was torn down
             result = _to_builtin(solve_episode(env, seed + i))
             if "success" not in result:
                 raise RuntimeError(f"the solver of {task} returned no 'success': {result}")

@@ -113,12 +113,41 @@ class CoverageMap:
     def from_record(cls, record: dict, steps: int | None = None) -> CoverageMap:
         """The map of an episode record (the room-coverage env's: plan, trajectory, cell_size, fov_deg,
         max_range), rebuilt by revealing the first ``steps`` poses (None: all) of its trajectory."""
-        plan = FloorPlan.from_dict(_record_field(record, "plan"))
+        check_record(record)
+        try:
+            plan = FloorPlan.from_dict(_record_field(record, "plan"))
+        except ValueError as e:
+            raise ValueError(f"episode record's 'plan': {e}") from None
         cov = cls(plan, cell_size=float(record.get("cell_size", 0.05)), fov_deg=float(record.get("fov_deg", 90.0)),
                   max_range=float(record.get("max_range", 5.0)))
         traj = record_trajectory(record)
         cov.reveal_path(traj if steps is None else traj[:steps])
         return cov
+
+
+def _number(v) -> bool:
+    return not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating)) and bool(np.isfinite(v))
+
+
+def check_record(record) -> None:
+    """ValueError naming the field, its value and what it must be, for an episode record (``eval/episode_XXX.json``)
+    whose optional fields hold the wrong kind of value: ``cell_size``/``fov_deg``/``max_range`` (numbers > 0),
+    ``start``/``goal`` ([x, y, floor] numbers or null), ``coverage``/``revealed_area_m2`` (numbers >= 0 or null),
+    ``success`` (true/false or null). ``plan`` and ``trajectory`` are checked where they are read."""
+    _record_field(record, "plan")
+    for key in ("cell_size", "fov_deg", "max_range"):
+        if key in record and not (_number(record[key]) and record[key] > 0):
+            raise ValueError(f"episode record's {key!r} must be a number > 0, got {record[key]!r}")
+    for key in ("start", "goal"):
+        v = record.get(key)
+        if v is not None and not (isinstance(v, (list, tuple)) and len(v) in (2, 3) and all(_number(x) for x in v)):
+            raise ValueError(f"episode record's {key!r} must be [x, y, floor] (numbers) or null, got {v!r}")
+    for key in ("coverage", "revealed_area_m2"):
+        v = record.get(key)
+        if v is not None and not (_number(v) and v >= 0):
+            raise ValueError(f"episode record's {key!r} must be a number >= 0 or null, got {v!r}")
+    if record.get("success") is not None and not isinstance(record["success"], (bool, np.bool_)):
+        raise ValueError(f"episode record's 'success' must be true, false or null, got {record['success']!r}")
 
 
 def record_trajectory(record: dict) -> np.ndarray:

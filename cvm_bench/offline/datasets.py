@@ -383,7 +383,10 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seeds:
     try:
         bar = tqdm(ids, total=ids.stop, initial=ids.start, desc=f"collect {task}", unit="ep", file=sys.stderr,
                    disable=not progress, dynamic_ncols=True)
+        from cvm_bench.process import check_interrupted
+
         for i in bar:
+            check_interrupted()  # a Ctrl-C swallowed while the last episode's scene was torn down
             rng = np.random.default_rng([seed, i, 7919])
             rec = _Recorder(env, noise, rng)
             result = solve_episode(rec, seeds[i])

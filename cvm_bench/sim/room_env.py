@@ -37,12 +37,14 @@ from cvm_bench.coverage.fog_torch import TorchCoverage
 from cvm_bench.seeding import episode_seed, hash31
 from cvm_bench.sim.spaces import batch_action_space, flatten_obs, space_of
 from cvm_bench.tasks.actions import check_array_action
+from cvm_bench.tasks.env_api import check_reset_args
 from cvm_bench.tasks.room_records import EpisodeRecords
 from cvm_bench.tasks.room_task import (
     DENSE_SUCCESS_REWARD,
     RoomTier,
     SpawnTables,
     as_seed,
+    check_room_options,
     dense_reward,
     layout_arguments,
     sample_episodes,
@@ -137,15 +139,8 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         if coverage_device not in ("auto", None) and resolve_device(coverage_device) != self.device:
             raise ValueError(f"{name}: coverage_device={coverage_device!r}; the torch simulator keeps coverage on its "
                              f"device ({self.device}); pass 'auto'")
-        for what, v in (("cell_size", cell_size), ("max_range", max_range), ("success_radius", success_radius),
-                        ("depth_far", depth_far)):
-            if not v > 0:
-                raise ValueError(f"{what} must be > 0, got {v}")
-        if not 0 < fov_deg <= 360 or not 0 < scan_fov_deg <= 360:
-            raise ValueError(f"fov_deg and scan_fov_deg must lie in (0, 360]; got {fov_deg}, {scan_fov_deg}")
-        if int(scan_rays) < 1 or int(success_hold_steps) < 1 or int(image_size) < 8:
-            raise ValueError(f"need scan_rays >= 1, success_hold_steps >= 1, image_size >= 8; got "
-                             f"{scan_rays}, {success_hold_steps}, {image_size}")
+        check_room_options(cell_size, fov_deg, max_range, scan_rays, scan_fov_deg, image_size, depth_far,
+                           success_radius, success_hold_steps)  # as the ManiSkill env checks them
         self.num_envs = int(num_envs)
         self.obs_mode = obs_mode or "state"
         self.reward_mode = reward_mode or "sparse"
@@ -269,6 +264,7 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         schedule with run seed ``seed``); ``episode`` ((N,) episode indices to start the schedule's
         counters at, for a resumed run).
         """
+        check_reset_args(type(self).__name__, self.num_envs, seed, options)
         options = dict(options or {})
         n, dev = self.num_envs, self.device
         env_idx = options.get("env_idx")
@@ -528,6 +524,18 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
 
     def set_state_dict(self, state: dict) -> None:
         """Restore a :meth:`get_state_dict` of an env with the same task, N and options."""
+        name = type(self).__name__
+        if not isinstance(state, dict):
+            raise ValueError(f"{name}.set_state_dict: state must be a dict from get_state_dict(), got {type(state).__name__}")
+        want = ("plans", *self._STATE_KEYS, "rover", "fog", "fog_floor", "revealed_cells", "last", "scalars",
+                "plan_history", *(("goal_obs",) if self._egocentric else ()))
+        missing = [k for k in want if k not in state]
+        if missing:
+            raise ValueError(f"{name}.set_state_dict: state lacks {missing} (not a get_state_dict() of this env)")
+        for k in self._STATE_KEYS:  # per-env tensors: this env's shapes (the trajectory buffer's length may differ)
+            have, got = tuple(getattr(self, k).shape), tuple(torch.as_tensor(state[k]).shape)
+            if (got[:1] + got[2:] != have[:1] + have[2:]) if k == "_traj" else got != have:
+                raise ValueError(f"{name}.set_state_dict: state[{k!r}] has shape {got}, expected {have}")
         plans = [FloorPlan.from_dict(d) for d in state["plans"]]
         if len(plans) != self.num_envs:
             raise ValueError(f"state holds {len(plans)} envs; this env has num_envs={self.num_envs}")

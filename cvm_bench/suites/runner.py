@@ -290,6 +290,26 @@ class _LocalPool:
             signal.signal(signal.SIGTERM, self.old_term)
 
 
+RAY_CONNECT_TIMEOUT_S = 10.0
+
+
+def _check_reachable(address: str, timeout: float = RAY_CONNECT_TIMEOUT_S) -> None:
+    """ValueError naming ``address`` unless a TCP connection to its host:port opens within ``timeout`` seconds
+    (``HOST:PORT`` or ``ray://HOST:PORT``; the cluster's head node)."""
+    import socket
+
+    hostport = address.split("://", 1)[-1].rstrip("/")
+    host, sep, port = hostport.rpartition(":")
+    if not sep or not host or not port.isdigit():
+        raise ValueError(f"--ray {address!r}: expected HOST:PORT (a running cluster's head, e.g. 127.0.0.1:6379), "
+                         f"ray://HOST:PORT, 'auto' or 'local'")
+    try:
+        socket.create_connection((host.strip("[]"), int(port)), timeout=timeout).close()
+    except OSError as e:
+        raise ValueError(f"--ray {address!r}: no Ray cluster reachable there within {timeout:g} s "
+                         f"({e.strerror or e}); start one with `ray start --head`, or pass --ray local") from None
+
+
 class _RayPool:
     """Runs on a Ray cluster: ``execute_run`` as a remote task with ``threads`` CPUs and ``gpus_per_run`` GPUs
     (default: a whole GPU when the cluster has GPUs; Ray sets CUDA_VISIBLE_DEVICES)."""
@@ -309,6 +329,7 @@ class _RayPool:
                 except ConnectionError:  # no running cluster: a local Ray on this machine
                     ray.init(log_to_driver=False)
             else:
+                _check_reachable(address)  # Ray itself retries an unreachable address for minutes, silently
                 ray.init(address=address, log_to_driver=False)
         if gpus_per_run is None:
             gpus_per_run = 1.0 if ray.cluster_resources().get("GPU", 0) > 0 else 0.0

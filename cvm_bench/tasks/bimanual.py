@@ -58,6 +58,7 @@ from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
 from cvm_bench.metrics import SUCCESS_METRICS
 from cvm_bench.tasks.common import ARM_BASE_Y, arm_base_poses, check_action, check_robot_uids
+from cvm_bench.tasks.env_api import check_reset_args, check_state_dict
 from cvm_bench.tasks.objects import ObjectAsset, distractor_asset, pepper_asset
 
 _BASE_ENV_KWARGS = frozenset(inspect.signature(BaseEnv.__init__).parameters) - {"self"}
@@ -178,6 +179,16 @@ class BimanualPepperEnv(BaseEnv):
 
     def _load_agent(self, options: dict):
         super()._load_agent(options, list(arm_base_poses()))
+
+    def reset(self, seed=None, options=None):
+        check_reset_args(type(self).__name__, self.num_envs, seed, options)
+        return super().reset(seed=seed, options=options)
+
+    def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
+        """ManiSkill's, after checking that ``state`` has ``get_state_dict()``'s keys and shapes (a named error)."""
+        check_state_dict(type(self).__name__, self.get_state_dict(), state,
+                         None if env_idx is None else len(torch.as_tensor(env_idx).reshape(-1)))
+        super().set_state_dict(state, env_idx)
 
     @property
     def left_agent(self) -> PandaWristCam:

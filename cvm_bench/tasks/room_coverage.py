@@ -38,6 +38,7 @@ from cvm_bench.coverage.backend import Coverage, make_coverage
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.tasks import restore_lazy_specs
 from cvm_bench.tasks.common import check_action, check_robot_uids
+from cvm_bench.tasks.env_api import check_reset_args, check_state_dict
 from cvm_bench.tasks.room_records import EpisodeRecords
 from cvm_bench.tasks.room_scene import (
     build_goal_marker,
@@ -50,6 +51,7 @@ from cvm_bench.tasks.room_task import (
     MediumTier,
     RoomTier,
     SpawnTables,
+    check_room_options,
     dense_reward,
     layout_arguments,
     sample_episodes,
@@ -150,13 +152,8 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
             # as ManiSkill's object-set tasks (e.g. PickSingleYCB): one env redraws its layout at every
             # reset, a batch keeps its per-sub-scene draw; a fixed layout never rebuilds
             kwargs["reconfiguration_freq"] = 1 if varied and num_envs == 1 else 0
-        for name, v in (("cell_size", cell_size), ("max_range", max_range), ("success_radius", success_radius),
-                        ("depth_far", depth_far)):
-            if not v > 0:
-                raise ValueError(f"{name} must be > 0, got {v}")
-        if int(scan_rays) < 1 or int(success_hold_steps) < 1 or int(image_size) < 8:
-            raise ValueError(f"need scan_rays >= 1, success_hold_steps >= 1, image_size >= 8; got "
-                             f"{scan_rays}, {success_hold_steps}, {image_size}")
+        check_room_options(cell_size, fov_deg, max_range, scan_rays, scan_fov_deg, image_size, depth_far,
+                           success_radius, success_hold_steps)
         self.layout_seed = layout_seed
         if coverage_device not in ("auto", None) and not isinstance(coverage_device, str):
             raise ValueError(f"coverage_device must be 'auto', None or a torch device string, got {coverage_device!r}")
@@ -203,6 +200,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
 
     # ------------------------------------------------------------------ layouts
     def reset(self, seed=None, options=None):
+        check_reset_args(type(self).__name__, self.num_envs, seed, options)
         if self._coverage is not None:  # keep the finished episodes' records (auto-reset vector envs too)
             self._save_records((options or {}).get("env_idx"))
         # a seeded reset plays the episodes of ManiSkill's per-env episode seeds; an unseeded one draws fresh
@@ -379,6 +377,11 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
         """Set the sim state (and the goal, when ``state`` has ``task``); rows of ``state`` are the envs
         ``env_idx`` (default all). The fog-of-war map is not part of the state: it keeps what it has seen."""
+        expected = self.get_state_dict()
+        if not isinstance(state, dict) or "task" not in state:  # the goal is optional
+            expected.pop("task")
+        check_state_dict(type(self).__name__, expected, state, None if env_idx is None else len(torch.as_tensor(
+            env_idx).reshape(-1)))
         sim = {k: v for k, v in state.items() if k != "task"}
         super().set_state_dict(sim, env_idx)
         rows = torch.arange(self.num_envs, device=self.device) if env_idx is None else torch.as_tensor(

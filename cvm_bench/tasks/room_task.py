@@ -122,6 +122,36 @@ def as_pool(pool: Any) -> list[int | FloorPlan]:
 
 
 
+IMAGE_SIZE_RANGE = (8, 1024)  # the rover camera's image side in pixels (the manipulation cameras: 16-1024)
+
+
+def check_room_options(cell_size: Any, fov_deg: Any, max_range: Any, scan_rays: Any, scan_fov_deg: Any,
+                       image_size: Any, depth_far: Any, success_radius: Any, success_hold_steps: Any) -> None:
+    """The numeric options of a room task, checked the same way on both backends: ValueError naming the option,
+    its value and what it must be (a float where an int is needed, e.g. ``image_size=64.7``, is refused, not cut)."""
+
+    def real(name: str, v: Any, low: float, high: float = math.inf, low_open: bool = True) -> None:
+        ok = not isinstance(v, bool) and isinstance(v, (int, float, np.integer, np.floating)) and math.isfinite(v)
+        ok = ok and (v > low if low_open else v >= low) and v <= high
+        if not ok:
+            bound = f"{'(' if low_open else '['}{low:g}, {high:g}]" if math.isfinite(high) else f"> {low:g}"
+            raise ValueError(f"{name} must be a finite number {'in ' if math.isfinite(high) else ''}{bound}, got {v!r}")
+
+    def integer(name: str, v: Any, low: int, high: int | None = None) -> None:
+        if isinstance(v, bool) or not isinstance(v, (int, np.integer)) or v < low or (high is not None and v > high):
+            rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
+            raise ValueError(f"{name} must be an int {rng}, got {v!r}")
+
+    for name, v in (("cell_size", cell_size), ("max_range", max_range), ("success_radius", success_radius),
+                    ("depth_far", depth_far)):
+        real(name, v, 0.0)
+    real("fov_deg", fov_deg, 0.0, 360.0)
+    real("scan_fov_deg", scan_fov_deg, 0.0, 360.0)
+    integer("scan_rays", scan_rays, 1, 4096)
+    integer("success_hold_steps", success_hold_steps, 1)
+    integer("image_size", image_size, *IMAGE_SIZE_RANGE)
+
+
 def layout_arguments(tier: str, num_envs: int, layout_seed=None, floor_plan=None, layout_pool=None):
     """The checked ``floor_plan`` / ``layout_seed`` / ``layout_pool`` arguments of a room task (at most one)
     -> (fixed plans: one or one per env, or None; the pool: layout seeds or plans, or None; varied: whether

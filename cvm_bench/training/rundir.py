@@ -38,6 +38,7 @@ from cvm_bench.agents.envs import resolve_sim_backend
 from cvm_bench.agents.evaluation import Evaluator, describe_eval_schedule, eval_schedule
 from cvm_bench.io import atomic_write_text
 from cvm_bench.metrics import Metric
+from cvm_bench.process import check_interrupted
 from cvm_bench.training.checkpoints import (
     check_config,
     checkpoint_paths,
@@ -192,6 +193,7 @@ def _run_loop(trainer: Trainer, evaluator: Evaluator, out: Path, progress: bool)
     try:
         with open(metrics_path, "a") as metrics_file:
             while trainer.iteration < cfg.num_iterations:
+                check_interrupted()  # a Ctrl-C swallowed in a destructor (SAPIEN's teardown) still stops the run
                 row = trainer.iterate()
                 it = trainer.iteration
                 _stop_if_diverged(trainer, out, it)  # before anything of the iteration is written

@@ -213,3 +213,17 @@ def test_throughput_refuses_bad_input_before_running(argv, named, capsys):
     assert main(["throughput", "--methods", "rnd", "--steps", "64", *argv]) == 2
     captured = capsys.readouterr()
     assert named in captured.err and "[1/" not in captured.err  # nothing was started
+
+
+@pytest.mark.parametrize("address, match", [
+    ("127.0.0.1:1", r"--ray '127.0.0.1:1': no Ray cluster reachable there within"),
+    ("ray://127.0.0.1:1", r"--ray 'ray://127.0.0.1:1': no Ray cluster reachable there"),
+    ("nonsense", r"--ray 'nonsense': expected HOST:PORT"),
+])
+def test_an_unreachable_ray_address_fails_at_once_naming_it(tmp_path, capsys, address, match):
+    """Ray retries an unreachable address for minutes; the runner probes it first (one line, exit 2)."""
+    pytest.importorskip("ray")
+    assert main(["run", "quick", "--ray", address, "--out", str(tmp_path / "r"), "--no-progress"]) == 2
+    err = capsys.readouterr().err.strip().splitlines()
+    assert len(err) == 1 and re.search(match, err[0]), err
+    assert not any((tmp_path / "r").glob("*/final.json"))
