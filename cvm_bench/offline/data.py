@@ -196,8 +196,12 @@ def _read_trajectories(d: Path, card: dict, meta: dict) -> tuple[dict[str, list]
                         raise CorruptFileError(h5_path, f"{name}/obs/{k} rows have shape {tuple(arr.shape[1:])}, "
                                                         f"the first trajectory's {shapes[k]}")
                     frames.setdefault(k, []).append(arr[:])
+                    if np.issubdtype(frames[k][-1].dtype, np.floating) and not np.isfinite(frames[k][-1]).all():
+                        raise CorruptFileError(h5_path, f"{name}/obs/{k} holds non-finite values")
                 for k in _ARRAYS:
                     cols[k].append(g[k][:])
+                if not np.isfinite(cols["rewards"][-1].astype(np.float64)).all():
+                    raise CorruptFileError(h5_path, f"{name}/rewards hold non-finite values")
                 _check_actions(h5_path, name, cols["actions"][-1], space)
                 if ep.get("elapsed_steps", T) != T:
                     raise CorruptFileError(d / JSON_NAME, f"{name}: elapsed_steps is {ep['elapsed_steps']} but "

@@ -43,6 +43,12 @@ def _bad_actions(f):
     f["traj_0/actions"] = a[:, :3]
 
 
+def _nan_obs(f):
+    obs = f["traj_2/obs/state"][:]
+    obs[3, 0] = np.nan
+    f["traj_2/obs/state"][...] = obs
+
+
 def _truncate(d):
     p = d / "trajectories.h5"
     p.write_bytes(p.read_bytes()[: p.stat().st_size // 3])
@@ -57,6 +63,7 @@ DEFECTS = {
     "fewer observation rows than actions + 1": (lambda d: _h5(d, _short_obs), "trajectories.h5",
                                                 "traj_1/obs/state has .* rows, expected"),
     "actions of another shape": (lambda d: _h5(d, _bad_actions), "trajectories.h5", r"actions have shape \(\d+, 3\), expected \(T, \d+\)"),
+    "a NaN observation": (lambda d: _h5(d, _nan_obs), "trajectories.h5", "traj_2/obs/state holds non-finite"),
     "truncated h5": (_truncate, "trajectories.h5", "not a readable HDF5 file"),
     "garbage h5": (lambda d: (d / "trajectories.h5").write_bytes(b"\x00garbage" * 100), "trajectories.h5",
                    "not a readable HDF5 file"),
