@@ -29,6 +29,7 @@ from cvm_bench.commands import (
     doctor,
     export,
     leaderboard,
+    normalize,
     report,
     run,
     solve,
@@ -36,7 +37,7 @@ from cvm_bench.commands import (
     train,
 )
 
-COMMANDS = (doctor, solve, collect, train, run, leaderboard, export, report, coverage_map, throughput)
+COMMANDS = (doctor, solve, collect, train, run, leaderboard, export, normalize, report, coverage_map, throughput)
 
 
 def build_parser() -> argparse.ArgumentParser:

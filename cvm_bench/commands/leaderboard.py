@@ -16,6 +16,12 @@ def add_parser(sub) -> None:
                         "refused when a run's config differs from the reference's in anything but the method")
     p.add_argument("--format", default="md", choices=["md", "csv", "html"])
     p.add_argument("--out", default=None, help="write the tables to this file as well")
+    p.add_argument("--normalized", action="store_true",
+                   help="per-task success and coverage as normalised scores (random policy = 0, scripted solver / "
+                        "explorer = 100); aggregates over tasks use them in any case, where reference points exist")
+    p.add_argument("--points", action="append", default=[], metavar="FILE",
+                   help="normalisation reference points of your own settings (`cvm-bench normalize SUITE --out FILE`), "
+                        "besides the shipped ones")
     p.add_argument("--strict", action="store_true", help="refuse corrupt run records and seeds trained under different software versions")
     p.set_defaults(func=run)
 
@@ -62,7 +68,10 @@ def run(args: argparse.Namespace) -> int:
     groups, tp, _ = load_groups(args.dir, args.strict, args.reference)
     if not groups and not tp:
         raise ValueError(f"no finished runs under {', '.join(args.dir)}")
-    text = leaderboard.render(leaderboard.build_tables(groups, tp), args.format)
+    from cvm_bench.suites import normalize
+
+    points = normalize.load_points(args.points)
+    text = leaderboard.render(leaderboard.build_tables(groups, tp, points, args.normalized), args.format)
     print(text)
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)

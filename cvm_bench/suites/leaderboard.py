@@ -12,6 +12,7 @@ best mean of each column is bold.
 from __future__ import annotations
 
 import csv
+import dataclasses
 import html
 import io
 import json
@@ -23,7 +24,7 @@ from typing import Any
 import numpy as np
 
 from cvm_bench.metrics import SUCCESS_METRICS, Metric
-from cvm_bench.suites import stats
+from cvm_bench.suites import normalize, stats
 from cvm_bench.suites.results import ADHOC_SUITE, LEGACY_METRICS, Group, Stat, stat, union_metrics
 from cvm_bench.suites.stats import Interval
 from cvm_bench.tasks import cvm_task_ids, task_fact
@@ -422,17 +423,51 @@ def load_throughput_files(root: str | Path) -> list[tuple[Path, dict]]:
     return out
 
 
-def build_tables(groups: list[Group], throughput: list[tuple[Path, dict]] = ()) -> list[Table]:
+def _normalized_groups(groups: list[Group], points: list[dict]) -> list[Group]:
+    """The groups with their runs' success and coverage as normalised scores (``suites/normalize.py``)."""
+    return [dataclasses.replace(g, runs=normalize.normalize_records(g.runs, points)[0]) for g in groups]
+
+
+NORM_NOTE = {"success_once": "random policy = 0, scripted solver = 100",
+             "coverage": "random policy = 0, scripted explorer = 100"}
+
+
+def build_tables(groups: list[Group], throughput: list[tuple[Path, dict]] = (), points: list[dict] | None = None,
+                 normalized: bool = False) -> list[Table]:
     """Per (suite, regime), one table per declared metric with ``table=True`` (the runs' declarations,
-    in order: success, then coverage for room coverage, then any other), then throughput tables."""
+    in order: success, then coverage for room coverage, then any other), then throughput tables.
+
+    ``points``: normalised-score reference points (default the shipped ones, ``normalize.load_points()``).
+    Aggregates over tasks of success and coverage use normalised scores wherever every task of the table has
+    points of its setting (raw scores otherwise, said in the caption); ``normalized`` shows the per-task tables
+    normalised too."""
     tables: list[Table] = []
+    points = normalize.load_points() if points is None else points
     keys = sorted({(g.suite, g.reward_free) for g in groups})
     for suite, rf in keys:
         gs = [g for g in groups if g.suite == suite and g.reward_free == rf]
+        norm = _normalized_groups(gs, points)
         for metric in union_metrics(r for g in gs for r in g.runs):
             if not metric.table:
                 continue
-            for t in (metric_table(gs, suite, rf, metric), aggregate_table(gs, suite, rf, metric)):
+            normable = metric.name in normalize.NORMALIZED_METRICS
+            lacking = normalize.missing_settings([r for g in gs for r in g.runs], points, metric.name) if normable else []
+            use_norm = normable and not lacking
+            note = ""
+            if normable:
+                note = (f" Scores normalised per task ({NORM_NOTE[metric.name]}; reference points: "
+                        f"`cvm-bench normalize`)." if use_norm else
+                        f" Raw scores: no normalisation reference points for {'; '.join(lacking)} "
+                        f"(measure them with `cvm-bench normalize SUITE`, pass them with --points).")
+            per_task = metric_table(norm if normalized and use_norm else gs, suite, rf, metric)
+            if per_task is not None and normalized and normable:
+                if use_norm:
+                    per_task.title += f" (normalised: {NORM_NOTE[metric.name]})"
+                per_task.caption += note
+            agg = aggregate_table(norm if use_norm else gs, suite, rf, metric)
+            if agg is not None and normable:
+                agg.caption += note
+            for t in (per_task, agg):
                 if t is not None:
                     tables.append(t)
     for path, data in throughput:

@@ -209,6 +209,20 @@ def _steer(x: float, y: float, yaw: float, tx: float, ty: float) -> int:
     return FORWARD
 
 
+def episode_limit(env, default: int = 3000) -> int:
+    """The env's time limit in control steps: ManiSkill's ``TimeLimitWrapper`` (``_max_episode_steps``) or the torch
+    simulator's own ``max_episode_steps``, else the registration's, else ``default`` (the tiers' 3000)."""
+    e = env
+    while e is not None:
+        limit = getattr(e, "_max_episode_steps", None)
+        if limit:
+            return int(limit)
+        e = getattr(e, "env", None)
+    limit = getattr(env.unwrapped, "max_episode_steps", None) or getattr(getattr(env, "spec", None),
+                                                                        "max_episode_steps", None)
+    return int(limit or default)
+
+
 class Explorer:
     """Frontier explorer for one env (``num_envs=1``); see the module docstring."""
 
@@ -218,8 +232,7 @@ class Explorer:
         self.cov = self.u.coverage_map
         self.plan = self.u.plans[0]
         self.p = _Planner(self.plan, self.cov)
-        spec = getattr(env, "spec", None)
-        self.horizon = int(getattr(spec, "max_episode_steps", None) or 3000)
+        self.horizon = episode_limit(env)
         gx, gy, gf = (float(v) for v in self.u.goal[0].tolist())
         gf = int(gf)
         self.goal = (gx, gy, gf)
