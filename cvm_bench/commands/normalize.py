@@ -30,7 +30,7 @@ def run(args: argparse.Namespace) -> int:
     suite = load_suite(args.suite)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     torch.set_num_threads(1)
-    entries = normalize.measure_suite(suite, args.episodes, tasks, progress=True)
+    entries = normalize.measure_suite(suite, args.episodes, tasks, progress=True, source=args.suite)
     normalize.merge_into(args.out, entries)
     print(f"wrote {len(entries)} setting(s) to {args.out}", file=sys.stderr)
     if args.json:

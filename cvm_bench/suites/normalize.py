@@ -189,9 +189,10 @@ def measure(config: dict[str, Any], episodes: int = 20, progress: bool = False) 
     return entry
 
 
-def measure_suite(suite, episodes: int = 20, tasks: Sequence[str] | None = None,
-                  progress: bool = False) -> list[dict[str, Any]]:
-    """One entry per distinct setting of ``suite``'s runs (optionally only ``tasks``)."""
+def measure_suite(suite, episodes: int = 20, tasks: Sequence[str] | None = None, progress: bool = False,
+                  source: str | None = None) -> list[dict[str, Any]]:
+    """One entry per distinct setting of ``suite``'s runs (optionally only ``tasks``); ``source``: how the suite was
+    named on the command line (its entries' ``command``; default its name)."""
     from cvm_bench import __version__
 
     seen: dict[str, dict[str, Any]] = {}
@@ -208,7 +209,7 @@ def measure_suite(suite, episodes: int = 20, tasks: Sequence[str] | None = None,
     out = []
     for config in seen.values():
         entry = measure(config, episodes, progress)
-        entry["command"] = (f"cvm-bench normalize {suite.name} --episodes {episodes}"
+        entry["command"] = (f"cvm-bench normalize {source or suite.name} --episodes {episodes}"
                             + (f" --tasks {','.join(tasks)}" if tasks else ""))
         entry["versions"] = {"cvm_bench": __version__, "python": platform.python_version()}
         entry["machine"] = f"{platform.machine()}, {__import__('os').cpu_count()} CPUs"
