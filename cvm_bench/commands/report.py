@@ -20,4 +20,6 @@ def run(args: argparse.Namespace) -> int:
     for note in info.errors:
         print(f"warning: {note}", file=sys.stderr)
     print(f"wrote {info.index} ({info.tables} tables, {len(info.plots)} plots, {len(info.maps)} coverage maps)")
+    if info.viewer is not None:
+        print(f"wrote {info.viewer} (coverage-map viewer, self-contained, {info.viewer_bytes / 2**20:.1f} MB)")
     return 0

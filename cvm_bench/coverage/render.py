@@ -20,7 +20,7 @@ import numpy as np
 from cvm_bench.coverage.floorplan import CellClass
 from cvm_bench.io import atomic_write_bytes
 
-__all__ = ["COLORS", "Display", "compose", "display_classes", "draw_overlay", "gif_bytes", "map_image", "map_picture",
+__all__ = ["COLORS", "Display", "compose", "compose_values", "display_classes", "draw_overlay", "gif_bytes", "map_image", "map_picture",
            "png_bytes", "save_png"]
 
 
@@ -129,6 +129,19 @@ def compose(disp: np.ndarray, scale: int | None = None) -> np.ndarray:
     if scale > 1:
         img = np.repeat(np.repeat(img, scale, axis=0), scale, axis=1)
     return np.ascontiguousarray(img)
+
+
+def compose_values(values: np.ndarray, fill: float = 0.0) -> np.ndarray:
+    """(F, H, W) per-cell values -> (H, F*W + (F-1)*gap) laid out as :func:`compose` lays out a map at scale 1
+    (+y up, floors left to right, ``fill`` in the separators): pixel (r, c) of a scale-1 image is cell value (r, c)."""
+    f, h, w = values.shape
+    gap = np.full((h, _GAP_CELLS), fill, dtype=values.dtype)
+    parts = []
+    for k in range(f):
+        if k:
+            parts.append(gap)
+        parts.append(values[k][::-1])
+    return np.concatenate(parts, axis=1)
 
 
 def map_image(classes: np.ndarray, revealed: np.ndarray, origin, cell_size: float, trajectory=None, start=None,

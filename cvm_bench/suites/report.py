@@ -36,6 +36,8 @@ class ReportInfo:
     tables: int
     plots: list[Path] = field(default_factory=list)
     maps: list[Path] = field(default_factory=list)
+    viewer: Path | None = None
+    viewer_bytes: int = 0
     errors: list[str] = field(default_factory=list)
 
 
@@ -85,6 +87,13 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
     plot_infos = plots.make_plots(groups, out_dir / "plots")
     profile_infos = plots.make_profiles(groups, out_dir / "plots")
     map_files, notes = _maps(groups, out_dir / "maps")
+    from cvm_bench.suites.viewer import write_viewer
+
+    viewer = write_viewer(groups, out_dir / "viewer.html", title=f"cvm-bench coverage maps: {root.name}")
+    if viewer is None:
+        (out_dir / "viewer.html").unlink(missing_ok=True)
+    else:
+        notes += viewer.notes
     e = html.escape
 
     commits = sorted({str(r.config.get("git_commit")) for r in loaded.finished if r.config.get("git_commit")})
@@ -117,6 +126,11 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
             parts.append(f"<figure class='{css}'><img src='{e(rel)}' alt='{e(p.title)}' width='600' height='400'>"
                          f"<figcaption>{e(p.title)}</figcaption></figure>")
         parts.append("</div>")
+    if viewer is not None:
+        parts.append(f"<h2>Coverage-map viewer</h2><p class='caption'><a href='viewer.html'>viewer.html</a> "
+                     f"({viewer.size_bytes / 2**20:.1f} MB, self-contained): a step slider over one final-evaluation "
+                     f"episode per method, methods side by side on the same layout and seed, the coverage-vs-step "
+                     f"curves and visitation heat maps, for {viewer.sections} task(s).</p>")
     if map_files:
         parts.append("<h2>Coverage maps</h2><p class='caption'>Fog-of-war map of a final-evaluation episode: "
                      "revealed floor, trajectory, start and goal, every floor side by side.</p><div class='grid'>")
@@ -130,4 +144,6 @@ def write_report(root: str | Path, out_dir: str | Path | None = None) -> ReportI
     index = out_dir / "index.html"
     io.atomic_write_text(index, "\n".join(parts))
     return ReportInfo(index=index, tables=len(tables), plots=[p.path for p in profile_infos + plot_infos],
-                      maps=[m for m, _ in map_files], errors=[str(x) for x in loaded.errors] + notes)
+                      maps=[m for m, _ in map_files], errors=[str(x) for x in loaded.errors] + notes,
+                      viewer=None if viewer is None else viewer.path,
+                      viewer_bytes=0 if viewer is None else viewer.size_bytes)
