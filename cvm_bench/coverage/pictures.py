@@ -15,8 +15,8 @@ from pathlib import Path
 import numpy as np
 
 from cvm_bench.coverage import render
-from cvm_bench.coverage.floorplan import CellClass
 from cvm_bench.coverage.coverage_map import CoverageMap, record_trajectory
+from cvm_bench.coverage.floorplan import CellClass
 from cvm_bench.io import atomic_write_bytes
 
 __all__ = ["coverage_image", "episode_frames", "episode_gif", "episode_image", "episode_picture", "episode_replay",
