@@ -21,6 +21,7 @@ import torch
 from torch import nn
 from torch.distributions import Categorical, Normal
 
+from cvm_bench.agents import sampling
 from cvm_bench.agents.types import EnvSpec, Obs
 
 IMAGE_KEYS = ("rgb", "depth")
@@ -290,7 +291,7 @@ class ActorCritic(nn.Module):
             if deterministic:
                 action = dist.logits.argmax(-1)
             else:
-                action = torch.multinomial(dist.probs, 1, generator=generator).squeeze(-1)
+                action = sampling.categorical(dist.probs, generator)  # no host read on an accelerator
             logprob = dist.log_prob(action)
         else:
             if deterministic:

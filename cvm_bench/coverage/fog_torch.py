@@ -40,6 +40,7 @@ from cvm_bench.coverage.grid import polar_table, rasterise, wall_table
 from cvm_bench.coverage.kernels import slab_distances, visible_counts
 from cvm_bench.coverage.native import load as load_native
 from cvm_bench.coverage.parts import CellClass
+from cvm_bench.devices import host_reads_free
 
 __all__ = ["TorchCoverage"]
 
@@ -61,9 +62,9 @@ class TorchCoverage:
                  sensor_height: float = 0.5, device="cpu", dense: bool | None = None, compile: bool = False,
                  native: bool = True):
         self.device = torch.device(device)
-        self.dense = self.device.type != "cpu" if dense is None else bool(dense)
+        self.dense = not host_reads_free(self.device) if dense is None else bool(dense)
         # the C kernels work on host memory: on the CPU they replace the cast and the exact enumeration
-        self._native = load_native() if native and self.device.type == "cpu" else None
+        self._native = load_native() if native and host_reads_free(self.device) else None
         self._slab = slab_distances
         self._counts = visible_counts
         if compile:
@@ -195,7 +196,7 @@ class TorchCoverage:
         if not (xs.shape == ys.shape == yaws.shape == fl.shape == (n,)):
             raise ValueError(f"x, y, yaw, floor must have shape ({n},); got {tuple(xs.shape)}, {tuple(ys.shape)}, "
                              f"{tuple(yaws.shape)}, {tuple(fl.shape)}")
-        if dev.type == "cpu":  # free on the CPU; on an accelerator these checks would sync every step
+        if host_reads_free(dev):  # free on the CPU; on an accelerator these checks would sync every step
             if not bool(torch.isfinite(xs + ys + yaws).all()):
                 raise ValueError("reveal got a non-finite x, y or yaw")
             bad = (fl < 0) | (fl >= self._nf)

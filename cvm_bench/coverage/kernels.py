@@ -10,6 +10,8 @@ import math
 
 import torch
 
+from cvm_bench.devices import host_reads_free
+
 __all__ = ["slab_distances", "visible_counts"]
 
 
@@ -27,7 +29,7 @@ def slab_distances(px: torch.Tensor, py: torch.Tensor, cos: torch.Tensor, sin: t
     is_ = 1.0 / torch.where(sin.abs() < tiny, torch.full_like(sin, tiny), sin)
     rel = boxes - torch.stack([px, py, px, py], -1)[:, None]  # (N, M, 4) box corners relative to the origin
     if per_box is None:  # the CPU: one pass per box once an (N, R, M) pass would leave the cache
-        per_box = px.device.type == "cpu" and cos.numel() * boxes.shape[1] > 1 << 17
+        per_box = host_reads_free(px.device) and cos.numel() * boxes.shape[1] > 1 << 17
     if not per_box:
         rel, ic, is_ = rel[:, None], ic[..., None], is_[..., None]  # (N, 1, M, 4), (N, R, 1)
         return _slab(rel[..., 0] * ic, rel[..., 2] * ic, rel[..., 1] * is_, rel[..., 3] * is_).amin(-1)

@@ -35,6 +35,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from cvm_bench.agents import sampling
 from cvm_bench.agents.networks import ObsEncoder
 from cvm_bench.agents.types import EnvSpec, Obs
 
@@ -220,7 +221,7 @@ class SACBC(nn.Module):
             probs, _ = self._policy(feat)
             if deterministic:
                 return probs.argmax(-1)
-            return torch.multinomial(probs, 1, generator=generator).squeeze(-1)
+            return sampling.categorical(probs, generator)  # no host read on an accelerator
         a, _, mean, _ = self._policy(feat, generator, deterministic)
         return self.act_center + self.act_half * (torch.tanh(mean) if deterministic else a)
 

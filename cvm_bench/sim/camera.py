@@ -31,6 +31,7 @@ from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.grid import wall_table
 from cvm_bench.coverage.kernels import slab_distances
 from cvm_bench.coverage.native import load as load_native
+from cvm_bench.devices import host_reads_free
 from cvm_bench.tasks.rover_spec import (
     CAMERA_FOV_DEG,
     CORRIDOR_COLOUR,
@@ -201,8 +202,8 @@ class TorchCamera:
         self._pair = torch.tensor([0, 1], device=dev).view(2, 1, 1)  # rows r - 1, r in _v_ext
         self._rows1 = torch.arange(1, s + 1, dtype=torch.int16, device=dev).view(1, s, 1)
         self._half = s // 2  # rows 0..H-1 look up, rows S-H..S-1 look down
-        self._native = load_native() if native and dev.type == "cpu" else None
-        self._chunk = int(chunk_pixels or (1 << 18 if dev.type == "cpu" else 1 << 24))
+        self._native = load_native() if native and host_reads_free(dev) else None
+        self._chunk = int(chunk_pixels or (1 << 18 if host_reads_free(dev) else 1 << 24))
         self._host: dict[int, tuple[FloorPlan, dict]] = {}
         self.plans: list[FloorPlan] = []
         self.set_plans(plans)
@@ -361,7 +362,7 @@ class TorchCamera:
             t_in = torch.maximum(t_in, (t_in - t_max).mul_(_BIG))
         s_in, order = t_in.sort(-1)
         s_out = t_out.gather(3, order)  # (n, S, C, Mc) sorted by entry
-        cpu = x.device.type == "cpu"  # there a count is free to read: cast only the envs and slots that matter
+        cpu = host_reads_free(x.device)  # there a count is free to read: cast only the envs and slots that matter
         slots = (s_in < _NONE).sum(-1).amax((0, 1)).tolist() if cpu else [mc] * c
         for k in range(c):
             for sel, r0 in ((above[:, k], 0), (below[:, k], s - half)):

@@ -34,6 +34,7 @@ import torch
 
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.fog_torch import TorchCoverage
+from cvm_bench.devices import host_reads_free
 from cvm_bench.seeding import episode_seed, hash31
 from cvm_bench.sim.spaces import batch_action_space, flatten_obs, space_of
 from cvm_bench.tasks.actions import check_array_action
@@ -173,7 +174,7 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         self._coverage: TorchCoverage | None = None
         self._dyn = self._camera = None
         self._spawn_cache: dict = {}
-        self._sync_free = dev.type == "cpu"  # a host read of a CPU tensor costs no device sync
+        self._sync_free = host_reads_free(dev)  # a host read of a CPU tensor costs no device sync
         n = self.num_envs
         self._arange = torch.arange(n, device=dev)
         self._elapsed = torch.zeros(n, dtype=torch.long, device=dev)

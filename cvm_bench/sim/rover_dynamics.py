@@ -35,6 +35,7 @@ import numpy as np
 import torch
 
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.devices import host_reads_free
 from cvm_bench.sim.rover_native import native_step
 from cvm_bench.tasks.rover_spec import CONTROL_FREQ, ROVER_HEIGHT, ROVER_RADIUS, SIM_FREQ
 
@@ -161,7 +162,7 @@ class RoverDynamics:
                  control_freq: int = CONTROL_FREQ, params: DriveParams | None = None, native: bool = True):
         self.device = torch.device(device)
         # on the CPU, the same model as one C loop per env (cvm_bench.sim.rover_native; float32 rounding apart)
-        self._native = bool(native) and self.device.type == "cpu"
+        self._native = bool(native) and host_reads_free(self.device)
         self.params = p = params or DriveParams()
         self.substeps = int(sim_freq) // int(control_freq)
         self.dt = 1.0 / float(sim_freq)

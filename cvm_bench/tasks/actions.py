@@ -12,6 +12,8 @@ import numpy as np
 import torch
 from gymnasium import spaces
 
+from cvm_bench.devices import host_reads_free
+
 __all__ = ["check_array_action"]
 
 
@@ -43,7 +45,7 @@ def check_array_action(name: str, value: Any, space: spaces.Space, num_envs: int
         )
     # Values are checked on the host only: on a CUDA tensor the check would cost a device sync per step
     # (ManiSkill's own NaN check is CPU-sim only for the same reason).
-    if a.device.type != "cpu" or a.numel() == 0:
+    if not host_reads_free(a.device) or a.numel() == 0:
         return
     if isinstance(space, spaces.Discrete):
         lo, hi = int(space.start), int(space.start + space.n)

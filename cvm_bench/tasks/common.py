@@ -16,6 +16,7 @@ import torch
 from gymnasium import spaces
 from transforms3d.euler import euler2quat
 
+from cvm_bench.devices import host_reads_free
 from cvm_bench.tasks.actions import _as_tensor, _describe, check_array_action
 
 __all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_array_action", "check_robot_uids"]
@@ -113,5 +114,5 @@ def _check_finite(name: str, value: Any) -> None:
     leaves = value.values() if isinstance(value, dict) else [value]
     for leaf in leaves:
         a = _as_tensor(leaf)
-        if a.device.type == "cpu" and a.is_floating_point() and not bool(torch.isfinite(a).all()):
+        if host_reads_free(a.device) and a.is_floating_point() and not bool(torch.isfinite(a).all()):
             raise ValueError(f"{name} contains NaN or inf: {value!r}")

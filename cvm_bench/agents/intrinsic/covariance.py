@@ -12,6 +12,8 @@ import math
 import torch
 from torch import nn
 
+from cvm_bench.devices import host_reads_free
+
 _MODES = ("ema", "exact")
 _SHARES = ("per_env", "shared")
 # Numerical floor on the ridge, in units of dim * eps(dtype) * max_j Sigma_raw[j, j]: a diagonal
@@ -42,8 +44,11 @@ class CVMBonus(nn.Module):
     where ``dones[t, i]`` is true, so the next episode starts from ``ridge * I``.
 
     Numerics: ``u^T Sigma^{-1} u = ||L^{-1} u||^2`` with ``L = cholesky_ex(Sigma)`` and one
-    triangular solve (no inverse, no host sync in the maths; ``validate=True`` adds ONE
-    host sync per ``bonus``/``scan`` call to reject non-finite input). ``dtype`` is the accumulation and solve
+    triangular solve (no inverse, no host sync in the maths). Non-finite input: ``validate=True`` on the CPU
+    rejects it (ONE host sync per ``bonus``/``scan`` call, a ValueError naming the envs, Sigma untouched); on any
+    other device (and with ``validate="report"`` anywhere) it never reads the host: each env step with a
+    non-finite u gets bonus 0 and leaves that env's Sigma unchanged, and is counted in the ``nonfinite_inputs``
+    buffer (CVM's ``metrics()``, copied once per iteration). ``dtype`` is the accumulation and solve
     dtype (``torch.float64`` for extra accuracy); inputs are cast to it. The ridge used is
     ``max(ridge, 2 * dim * eps(dtype) * max_j Sigma_raw[j, j])``: equal to ``ridge``
     unless Sigma_raw is so large that ``ridge`` is below float rounding of it (float32,
@@ -67,7 +72,7 @@ class CVMBonus(nn.Module):
         episodic: bool = False,
         device: torch.device | str | None = None,
         dtype: torch.dtype = torch.float32,
-        validate: bool = True,
+        validate: bool | str = True,
     ):
         super().__init__()
         if mode not in _MODES:
@@ -96,13 +101,18 @@ class CVMBonus(nn.Module):
         self.num_envs = int(num_envs)
         self.episodic = bool(episodic)
         self.dtype = dtype
-        self.validate = bool(validate)
+        if validate not in (True, False, "report"):
+            raise ValueError(f"CVMBonus: validate must be True (raise on the CPU, report elsewhere), False or "
+                             f"'report', got {validate!r}")
+        self.validate = validate
         self._floor = _FLOOR * self.dim * torch.finfo(dtype).eps
         streams = self.num_envs if share == "per_env" else 1
         self.register_buffer(
             "sigma_raw", torch.zeros(streams, self.dim, self.dim, dtype=dtype, device=device)
         )
         self.register_buffer("steps", torch.zeros(streams, dtype=torch.long, device=device))
+        # inputs (env steps) left out for a non-finite u on a non-CPU device (reported, never raised: no host sync)
+        self.register_buffer("nonfinite_inputs", torch.zeros((), dtype=torch.long, device=device), persistent=False)
         self.register_buffer("_eye", torch.eye(self.dim, dtype=dtype, device=device), persistent=False)
 
     # ------------------------------------------------------------------ helpers
@@ -157,9 +167,17 @@ class CVMBonus(nn.Module):
                 f"CVMBonus.{what}: expected (..., num_envs={self.num_envs}, dim={self.dim}), got {tuple(u.shape)}"
             )
         u = u.to(device=self.sigma_raw.device, dtype=self.dtype)
+        self._keep = None
+        if self.validate == "report" or (self.validate and not host_reads_free(u.device)):
+            # on an accelerator a raise would read the host every call: a step with a non-finite u is left out
+            # instead (bonus 0, Sigma of that env unchanged) and counted in ``nonfinite_inputs`` (metrics)
+            finite = torch.isfinite(u).all(-1)  # (..., N)
+            self.nonfinite_inputs.add_((~finite).sum())
+            self._keep = finite
+            return torch.where(finite.unsqueeze(-1), u, torch.zeros((), dtype=u.dtype, device=u.device))
         if self.validate:
             finite = torch.isfinite(u).all(-1)  # (..., N)
-            if not bool(finite.all()):  # one host sync per call, not per env
+            if not bool(finite.all()):  # one host sync per call, not per env (the CPU)
                 bad = (~finite).nonzero()
                 envs = sorted(set(bad[:, -1].tolist()))
                 where = "" if u.dim() == 2 else f" at steps {sorted(set(bad[:, 0].tolist()))}"
@@ -169,8 +187,16 @@ class CVMBonus(nn.Module):
                 )
         return u
 
-    def _step(self, u: torch.Tensor) -> torch.Tensor:
-        """Bonus against Sigma_{t-1}, then the update. u: (N, dim) in dtype -> (N,) in dtype."""
+    def _step(self, u: torch.Tensor, keep: torch.Tensor | None = None) -> torch.Tensor:
+        """Bonus against Sigma_{t-1}, then the update. u: (N, dim) in dtype -> (N,) in dtype. ``keep``: (N,) bool,
+        the envs whose u was finite (an accelerator's validation): the others get bonus 0 and no update."""
+        if keep is not None:
+            before, steps_before = self.sigma_raw.clone(), self.steps.clone()
+            b = self._step(u)
+            k = keep if self.share == "per_env" else keep.all().reshape(1)
+            self.sigma_raw.copy_(torch.where(k[:, None, None], self.sigma_raw, before))
+            self.steps.copy_(torch.where(k, self.steps, steps_before))
+            return torch.where(keep, b, torch.zeros((), dtype=b.dtype, device=b.device))
         chol = self._cholesky()  # (S, d, d)
         if self.share == "per_env":
             y = torch.linalg.solve_triangular(chol, u.unsqueeze(-1), upper=False).squeeze(-1)  # (N, d)
@@ -198,7 +224,8 @@ class CVMBonus(nn.Module):
         """
         if u.dim() != 2:
             raise ValueError(f"CVMBonus.bonus: u must be (N, dim), got shape {tuple(u.shape)}")
-        return self._step(self._check(u, "bonus"))
+        u = self._check(u, "bonus")
+        return self._step(u, self._keep)
 
     @torch.no_grad()
     def scan(self, U: torch.Tensor, dones: torch.Tensor | None = None) -> torch.Tensor:
@@ -211,6 +238,7 @@ class CVMBonus(nn.Module):
         if U.dim() != 3:
             raise ValueError(f"CVMBonus.scan: U must be (T, N, dim), got shape {tuple(U.shape)}")
         U = self._check(U, "scan")
+        keep = self._keep
         reset_masks = None
         if self.episodic and dones is not None:
             if tuple(dones.shape) != tuple(U.shape[:2]):
@@ -220,7 +248,7 @@ class CVMBonus(nn.Module):
             reset_masks = (~dones.to(device=self.sigma_raw.device, dtype=torch.bool)).to(self.dtype)
         out = torch.empty(U.shape[:2], dtype=self.dtype, device=self.sigma_raw.device)
         for t in range(U.shape[0]):
-            out[t] = self._step(U[t])
+            out[t] = self._step(U[t], None if keep is None else keep[t])
             if reset_masks is not None:
                 self.sigma_raw.mul_(reset_masks[t][:, None, None])
                 self.steps.mul_(reset_masks[t].long())

@@ -243,4 +243,6 @@ class CVM(TrainedReward):
     def metrics(self) -> dict[str, torch.Tensor]:
         logdet = self.cov.logdet().mean().float()
         return {**super().metrics(), "logdet": logdet, "logdet_growth": logdet - self.cov.logdet0(),
-                "drift": self.last_drift.clone()}
+                "drift": self.last_drift.clone(),
+                # env steps whose displacement was non-finite, left out (accelerators; the CPU raises instead)
+                "nonfinite_inputs": self.cov.nonfinite_inputs.float()}

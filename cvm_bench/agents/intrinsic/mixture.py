@@ -14,6 +14,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
+from cvm_bench.agents import sampling
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 # Table 8: representation-buffer capacity per domain.
@@ -174,7 +175,7 @@ class PolicyMixtureBuffer(nn.Module):
         fill = torch.tensor(self._slot_fill, device=self.device)
         age = (self._newest - ver).clamp(0, self.K - 1)  # 0 = the newest snapshot
         w = self.mixture_weights()[age] * (fill > 0).float()
-        slot = torch.multinomial(w, n, replacement=True, generator=generator)
+        slot = sampling.with_replacement(w, n, generator)  # no host read on an accelerator
         u = torch.rand(n, generator=generator, device=self.device)
         row = slot * self.slot_size + (u * fill[slot]).long().clamp_max(fill[slot] - 1)
         out: dict = {"obs": {}, "next_obs": {}, "version": ver[slot]}

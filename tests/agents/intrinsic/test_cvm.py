@@ -519,3 +519,31 @@ def test_score_trajectories_telescopes_per_trajectory_in_exact_mode():
     torch.testing.assert_close(mod.cov.sigma_raw, cov_before, rtol=0, atol=0)  # rollout Sigma untouched
     # The rollout's compute instead continues from the carried-over covariance: a different number.
     assert not torch.allclose(mod.compute(walk_batch(t=12, seed=3)).sum(0).double(), b[:, :3].double().sum(0))
+
+
+def test_non_finite_input_is_left_out_and_counted_without_a_host_read():
+    """validate="report" (what every non-CPU device does): no raise, no host read; the non-finite env steps get
+    bonus 0 and leave their env's Sigma as it was; the others are exactly what a clean call gives."""
+    torch.manual_seed(0)
+    n, d = 3, 4
+    U = torch.randn(5, n, d)
+    bad = U.clone()
+    bad[2, 1, 0] = float("nan")
+    bad[4, 2, 3] = float("inf")
+    rep = CVMBonus(d, num_envs=n, validate="report")
+    out = rep.scan(bad)
+    assert int(rep.nonfinite_inputs) == 2 and torch.isfinite(out).all()
+    assert out[2, 1] == 0 and out[4, 2] == 0
+    # env 0 never saw a bad step: bit-identical to a clean scan
+    clean = CVMBonus(d, num_envs=n, validate=True)
+    ref = clean.scan(U)
+    assert torch.equal(out[:, 0], ref[:, 0]) and torch.equal(rep.sigma_raw[0], clean.sigma_raw[0])
+    # env 1: its Sigma skipped step 2 exactly
+    skip = CVMBonus(d, num_envs=1, validate=True)
+    keep_steps = [0, 1, 3, 4]
+    skip.scan(U[keep_steps][:, 1:2])
+    assert torch.allclose(rep.sigma_raw[1], skip.sigma_raw[0]) and int(rep.steps[1]) == 4
+    with pytest.raises(ValueError, match="non-finite displacement u for env indices"):
+        CVMBonus(d, num_envs=n, validate=True).scan(bad)  # the CPU default still names them
+    with pytest.raises(ValueError, match="validate must be"):
+        CVMBonus(d, num_envs=n, validate="sometimes")

@@ -1,0 +1,122 @@
+"""The accelerator path reads nothing on the host per step, checked on the CPU: ``emulate_accelerator`` makes the
+CPU take the GPU code paths (``cvm_bench/devices.py``) and the host-read probe (``tests/host_reads.py``) fails on
+any ``item``/``tolist``/``bool``/``nonzero``/``cpu``/``numpy``/``multinomial``/distribution validation made by
+cvm-bench's code: over one training iteration of every method (the metrics row's one designed copy aside), the
+torch simulator's step in every observation mode, the evaluation loop and the coverage update."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from host_reads import no_host_reads
+
+from cvm_bench.agents.config import TrainConfig
+from cvm_bench.agents.intrinsic import registry
+from cvm_bench.devices import emulate_accelerator, host_reads_free
+
+EASY = "CVM-RoomCoverage-Easy-v1"
+BASE = dict(task=EASY, sim_backend="torch", device="cpu", num_envs=4, num_steps=8, total_steps=4 * 8 * 4,
+            obs_mode="egocentric", env_kwargs={"max_episode_steps": 12, "layout_seed": 0}, tensorboard=False)
+
+
+def _planted(x):
+    return x.sum().item(), bool(x.any()), x.tolist(), torch.multinomial(torch.ones(3), 1)
+
+
+def test_the_probe_catches_every_kind_of_read_and_honours_allow():
+    x = torch.ones(3)
+    with pytest.raises(AssertionError) as e:
+        with no_host_reads(scope=("test_host_reads",)):
+            _planted(x)
+            torch.distributions.Categorical(logits=torch.zeros(3), validate_args=True)
+    msg = str(e.value)
+    for what in ("Tensor.item", "Tensor.__bool__", "Tensor.tolist", "torch.multinomial",
+                 "torch.distributions argument validation"):
+        assert what in msg, msg
+    with no_host_reads(scope=("test_host_reads",), allow=("_planted",)):
+        _planted(x)  # an allowed function's reads pass
+    assert host_reads_free("cpu")
+    with emulate_accelerator():
+        assert not host_reads_free("cpu")
+    assert host_reads_free("cpu")
+
+
+@pytest.mark.parametrize("method", registry.names())
+def test_a_training_iteration_reads_no_host(method):
+    from cvm_bench.agents.ppo import PPOTrainer
+
+    with emulate_accelerator():
+        trainer = PPOTrainer(TrainConfig(method=method, **BASE))
+        try:
+            trainer.iterate()  # the first iteration captures probes and buffers
+            trainer._metrics_row = lambda *a, **k: {}  # the iteration's one designed device-to-host copy
+            # PPO's target-KL early stop reads approx_kl once per epoch (as CleanRL and ManiSkill do): allowed
+            with no_host_reads(allow=("update",) if trainer.cfg.target_kl is not None else ()):
+                trainer.iterate()
+        finally:
+            trainer.close()
+
+
+def test_without_target_kl_the_update_reads_nothing_either():
+    from cvm_bench.agents.ppo import PPOTrainer
+
+    with emulate_accelerator():
+        trainer = PPOTrainer(TrainConfig(method="cvm", target_kl=None, **BASE))
+        try:
+            trainer.iterate()
+            trainer._metrics_row = lambda *a, **k: {}
+            with no_host_reads():
+                trainer.iterate()
+        finally:
+            trainer.close()
+
+
+@pytest.mark.parametrize("obs_mode", ["state", "egocentric", "depth", "rgb"])
+def test_the_simulator_step_and_its_auto_resets_read_no_host(obs_mode):
+    import gymnasium as gym
+
+    import cvm_bench  # noqa: F401
+
+    with emulate_accelerator():
+        env = gym.make(EASY, num_envs=5, sim_backend="torch", device="cpu", obs_mode=obs_mode, image_size=16,
+                       max_episode_steps=6, layout_seed=0, reward_mode="dense").unwrapped
+        env.reset(seed=0)
+        gen = torch.Generator().manual_seed(0)
+        with no_host_reads():
+            for _ in range(14):  # two auto-resets of every env
+                env.step(torch.randint(0, 7, (5,), generator=gen))
+        env.close()
+
+
+def test_the_evaluation_loop_reads_only_its_chunked_check():
+    from cvm_bench.agents.evaluation import Evaluator
+
+    cfg = TrainConfig(method="ppo", **BASE)
+    with emulate_accelerator():
+        ev = Evaluator(cfg)
+        try:
+            ev.play(None, 4, uniform_random=True)  # builds the envs
+            # allowed, none per step: _play's check per chunk of steps; the envs' reset, once per evaluation; the
+            # room-coverage episode records, copied when episodes end (once per round here: a fixed horizon);
+            # the results' one copy at the end (a dict comprehension)
+            with no_host_reads(allow=("_play", "reset", "last_episode_records", "<dictcomp>")):
+                ev.play(None, 4, uniform_random=True)
+        finally:
+            ev.close()
+
+
+def test_the_coverage_update_reads_no_host():
+    from cvm_bench.coverage.floorplan import FloorPlan
+    from cvm_bench.coverage.fog_torch import TorchCoverage
+
+    plans = [FloorPlan.generate("1F6R-easy", s) for s in range(3)]
+    with emulate_accelerator():
+        cov = TorchCoverage(plans)
+        assert cov.dense and cov._native is None  # the accelerator path
+        gen = torch.Generator().manual_seed(1)
+        x, y = 3 + 4 * torch.rand(3, generator=gen), 3 + 4 * torch.rand(3, generator=gen)
+        with no_host_reads():
+            for k in range(5):
+                cov.reveal(x + 0.1 * k, y, torch.full((3,), 0.3 * k))
+                cov.fraction
+    assert 0 < float(cov.fraction.min()) and float(cov.fraction.max()) < 1
