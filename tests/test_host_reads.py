@@ -118,5 +118,5 @@ def test_the_coverage_update_reads_no_host():
         with no_host_reads():
             for k in range(5):
                 cov.reveal(x + 0.1 * k, y, torch.full((3,), 0.3 * k))
-                cov.fraction
+                _ = cov.fraction  # the metric, computed on the device
     assert 0 < float(cov.fraction.min()) and float(cov.fraction.max()) < 1
