@@ -11,10 +11,20 @@ checks, on a machine without a GPU, that the GPU path never reads the host.
 from __future__ import annotations
 
 import contextlib
+import os
 
 import torch
 
+AUTO_ENV = "CVM_BENCH_AUTO_DEVICE"
+"""``CVM_BENCH_AUTO_DEVICE=cpu``: ``"auto"`` (sim_backend, device) means the CPU even where CUDA is present (the
+test suite pins its unmarked tests so: their assertions hold on the CPU sim)."""
+
 _emulating = 0
+
+
+def auto_uses_cuda() -> bool:
+    """What ``"auto"`` resolves to: CUDA when torch sees a device, unless ``CVM_BENCH_AUTO_DEVICE=cpu``."""
+    return torch.cuda.is_available() and os.environ.get(AUTO_ENV, "").strip().lower() != "cpu"
 
 
 def host_reads_free(device) -> bool:

@@ -49,6 +49,20 @@ def pytest_collection_modifyitems(config, items):
             item.add_marker(skip_gpu)
 
 
+# --- unmarked tests on the CPU -------------------------------------------------------------------------
+# sim_backend="auto" / device="auto" mean CUDA wherever it exists; the determinism, runner and CLI tests assert
+# what holds on the CPU sim. So every test not marked gpu runs with CVM_BENCH_AUTO_DEVICE=cpu (inherited by the
+# subprocesses it starts); a gpu test sees "auto" as a user does.
+@pytest.fixture(autouse=True)
+def _auto_means_cpu(request, monkeypatch):
+    from cvm_bench.devices import AUTO_ENV
+
+    if request.node.get_closest_marker("gpu") is None:
+        monkeypatch.setenv(AUTO_ENV, "cpu")
+    else:
+        monkeypatch.delenv(AUTO_ENV, raising=False)
+
+
 # --- one SAPIEN render engine per test process --------------------------------------------------------
 # SAPIEN tears its render engine down when the last render system dies, and the next env that renders
 # sets it up again: ~8 s of lavapipe set-up on the CPU, paid by every test that builds a camera and lets

@@ -120,3 +120,19 @@ def test_the_coverage_update_reads_no_host():
                 cov.reveal(x + 0.1 * k, y, torch.full((3,), 0.3 * k))
                 _ = cov.fraction  # the metric, computed on the device
     assert 0 < float(cov.fraction.min()) and float(cov.fraction.max()) < 1
+
+
+def test_auto_means_the_cpu_in_unmarked_tests(monkeypatch):
+    """tests/conftest.py pins "auto" to the CPU for every test not marked gpu (on a CUDA machine too)."""
+    import os
+
+    from cvm_bench.agents.envs import resolve_sim_backend
+    from cvm_bench.devices import AUTO_ENV, auto_uses_cuda
+    from cvm_bench.sim.room_env import resolve_device
+
+    assert os.environ.get(AUTO_ENV) == "cpu" and not auto_uses_cuda()
+    assert resolve_sim_backend("auto") == "cpu" and resolve_device("auto").type == "cpu"
+    monkeypatch.setattr(torch.cuda, "is_available", lambda: True)  # as on a GPU machine
+    assert resolve_sim_backend("auto") == "cpu"
+    monkeypatch.delenv(AUTO_ENV)
+    assert resolve_sim_backend("auto") == "physx_cuda"  # what a user on that machine gets

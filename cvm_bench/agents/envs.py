@@ -45,6 +45,7 @@ import torch
 from cvm_bench.agents.env_worker import PURPOSES, SeededEpisodes, make_cpu_env, wrap_maniskill
 from cvm_bench.agents.types import Obs
 from cvm_bench.agents.vec_base import StepResult, VecEnv, check_vec_args
+from cvm_bench.devices import auto_uses_cuda
 from cvm_bench.metrics import Metric, declared_metrics
 from cvm_bench.seeding import batch_seed
 from cvm_bench.seeding import host_episode_seed as episode_seed
@@ -62,7 +63,7 @@ SIM_BACKENDS = {"cpu": "cpu", "physx_cpu": "cpu", "gpu": "physx_cuda", "cuda": "
 def resolve_sim_backend(sim_backend: str) -> str:
     """``auto`` -> ``physx_cuda`` when CUDA is available, else ``cpu``; aliases normalised; ``torch`` as is."""
     if sim_backend == "auto":
-        return "physx_cuda" if torch.cuda.is_available() else "cpu"
+        return "physx_cuda" if auto_uses_cuda() else "cpu"
     if sim_backend not in SIM_BACKENDS:
         raise ValueError(f"unknown sim_backend {sim_backend!r}; valid values: auto, {', '.join(SIM_BACKENDS)}")
     return SIM_BACKENDS[sim_backend]

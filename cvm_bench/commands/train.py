@@ -63,10 +63,9 @@ def _parse_sets(items: list[str]) -> dict:
 
 
 def build_config(args: argparse.Namespace):
-    import torch
-
     from cvm_bench.agents.config import TrainConfig
     from cvm_bench.agents.envs import check_task
+    from cvm_bench.devices import auto_uses_cuda
     from cvm_bench.training import check_method
 
     sets = _parse_sets(args.set)
@@ -98,7 +97,7 @@ def build_config(args: argparse.Namespace):
     d.update(sets)
     if "num_envs" not in d:
         gpu = d.get("sim_backend", "auto") in ("gpu", "cuda", "physx_cuda") or (
-            d.get("sim_backend", "auto") == "auto" and torch.cuda.is_available())
+            d.get("sim_backend", "auto") == "auto" and auto_uses_cuda())
         d["num_envs"] = 512 if gpu else 1
     return TrainConfig.from_dict(d)
 

@@ -34,7 +34,7 @@ import torch
 
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.coverage.fog_torch import TorchCoverage
-from cvm_bench.devices import host_reads_free
+from cvm_bench.devices import auto_uses_cuda, host_reads_free
 from cvm_bench.seeding import episode_seed, hash31
 from cvm_bench.sim.spaces import batch_action_space, flatten_obs, space_of
 from cvm_bench.tasks.actions import check_array_action
@@ -72,7 +72,7 @@ _OPTIONS = ("layout_seed", "floor_plan", "layout_pool", "cell_size", "fov_deg", 
 def resolve_device(device) -> torch.device:
     """``"auto"``/None -> cuda if available, else cpu; a device that does not exist -> ValueError naming the valid ones."""
     if device in (None, "auto"):
-        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+        return torch.device("cuda" if auto_uses_cuda() else "cpu")
     try:
         dev = torch.device(device)
     except (RuntimeError, TypeError) as e:
