@@ -55,6 +55,7 @@ from cvm_bench.tasks.room_task import (
     dense_reward,
     layout_arguments,
     sample_episodes,
+    subscene_spacing,
 )
 from cvm_bench.tasks.rover import CAMERA_HEIGHT, Rover
 from cvm_bench.tasks.rover_sensing import CAMERA_FORWARD, ColumnDepth
@@ -177,12 +178,16 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         self._coverage: Coverage | None = None
         self._plan_history: dict[int, list[FloorPlan]] = {}
         self._plan_version = -1
+        # the GPU sim's sub-scenes sit `spacing` apart in one PhysX scene (ManiSkill's default 5 m would put
+        # other envs' walls inside a plan): the largest extent of this env's plans plus a margin
+        given = [p for p in (self._fixed_plans or []) + [q for q in (self._layout_pool or []) if isinstance(q, FloorPlan)]]
+        self._subscene_spacing = subscene_spacing(self.MAX_PLAN_EXTENT_M, given)
         super().__init__(*args, robot_uids=robot_uids, **kwargs)
 
     # ------------------------------------------------------------------ config
     @property
     def _default_sim_config(self):
-        return SimConfig(sim_freq=50, control_freq=10)
+        return SimConfig(sim_freq=50, control_freq=10, spacing=self._subscene_spacing)
 
     @property
     def _default_sensor_configs(self):

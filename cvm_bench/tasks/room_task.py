@@ -66,6 +66,9 @@ class RoomTier:
     PRESET = "habitat"
     """The ``TrainConfig`` preset of ``preset="auto"``: the paper's Table 5 (embodied navigation)."""
     # each tier sets DATASET_EPISODES (teleoperated trajectories, the paper's Table 6) and LEADERBOARD_COLUMN
+    MAX_PLAN_EXTENT_M = 16.0
+    """An upper bound of a generated plan's longest side with its walls (metres; tests/tasks check it over many
+    seeds): what the GPU sim's sub-scene spacing is built from (:func:`subscene_spacing`)."""
     SOLVER = "cvm_bench.tasks.solutions.explorer:solve_episode"
     """The scripted solver (frontier exploration, then the goal)."""
     SOLVER_KWARGS = {"control_mode": "se2_discrete"}
@@ -79,11 +82,13 @@ class EasyTier(RoomTier):
 
 class MediumTier(RoomTier):
     UID, TIER = "CVM-RoomCoverage-Medium-v1", "1F9R-medium"
+    MAX_PLAN_EXTENT_M = 19.5
     DATASET_EPISODES, LEADERBOARD_COLUMN = 170, "Nav-medium"
 
 
 class HardTier(RoomTier):
     UID, TIER = "CVM-RoomCoverage-Hard-v1", "2F18R-hard"
+    MAX_PLAN_EXTENT_M = 22.5
     GOAL_MIN_HOP_FRAC = 0.5
     DATASET_EPISODES, LEADERBOARD_COLUMN = 200, "Nav-hard"
 
@@ -120,6 +125,22 @@ def as_pool(pool: Any) -> list[int | FloorPlan]:
             for k, p in enumerate(pool)]
 
 
+
+
+SUBSCENE_MARGIN_M = 2.0  # free floor between two GPU sub-scenes' walls (more than the rover's diameter)
+
+
+def plan_extent(plan: FloorPlan) -> float:
+    """The longest side (metres) of ``plan``'s bounds, walls included."""
+    x0, y0, x1, y1 = plan.bounds()
+    return max(x1 - x0, y1 - y0)
+
+
+def subscene_spacing(tier_max_extent: float, plans: Sequence[FloorPlan] | None = None) -> float:
+    """ManiSkill's GPU sim puts sub-scene k at (col, row) x ``spacing`` (default 5 m): the spacing that keeps every
+    env's walls apart, the largest plan extent (the tier's bound, or given plans larger than it) plus a margin."""
+    extent = max([tier_max_extent, *(plan_extent(p) for p in plans or ())])
+    return float(math.ceil(extent + SUBSCENE_MARGIN_M))
 
 
 IMAGE_SIZE_RANGE = (8, 1024)  # the rover camera's image side in pixels (the manipulation cameras: 16-1024)

@@ -552,3 +552,37 @@ def test_torch_coverage_path_matches_the_reference_in_the_env():
     assert torch.equal(p0, p1)  # coverage never feeds back into the dynamics
     assert np.abs(c0 - c1).max() <= 0.005 and c0[-1] > c0[0]
     assert torch.equal(s0, s1)
+
+
+@pytest.mark.parametrize("task", ["CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"])
+def test_gpu_subscenes_are_spaced_apart(task):
+    """ManiSkill's GPU sim puts sub-scene k at ((k % g) - g // 2, (k // g) - g // 2) x spacing, g = ceil(sqrt(N)),
+    in one PhysX scene: the env's spacing exceeds every plan of its tier (checked over 100 seeds; 200 more were checked when the bounds were set), and in a 64-env
+    layout of 64 different plans no wall box of one sub-scene meets another sub-scene's."""
+    import math
+
+    from cvm_bench.coverage.floorplan import FloorPlan
+    from cvm_bench.tasks.room_task import SUBSCENE_MARGIN_M, plan_extent
+
+    env = gym.make(task, obs_mode="state").unwrapped
+    spacing, tier, bound = env.sim_config.spacing, env.TIER, env.MAX_PLAN_EXTENT_M
+    env.close()
+    extents = [plan_extent(FloorPlan.generate(tier, s)) for s in range(100)]
+    assert max(extents) < bound and spacing >= bound + SUBSCENE_MARGIN_M > 5.0  # ManiSkill's default: 5 m
+    n, g = 64, math.ceil(math.sqrt(64))
+    boxes = []  # (env, x0, y0, x1, y1) of every wall box, in the shared PhysX scene
+    for k in range(n):
+        ox, oy = (k % g - g // 2) * spacing, (k // g - g // 2) * spacing
+        for x0, y0, _, x1, y1, _ in FloorPlan.generate(tier, 1000 + k).wall_boxes():
+            boxes.append((k, x0 + ox, y0 + oy, x1 + ox, y1 + oy))
+    b = np.array(boxes)
+    env_of, lo, hi = b[:, 0], b[:, 1:3], b[:, 3:5]
+    # a box of env i overlaps one of env j != i (with the rover's margin): none
+    for i in range(n):
+        mine, other = env_of == i, env_of != i
+        sep = (lo[other][None] > hi[mine][:, None] + 0.5) | (hi[other][None] < lo[mine][:, None] - 0.5)
+        assert sep.any(-1).all(), f"env {i}'s walls meet another sub-scene's"
+    # a config a user passes is kept
+    env = gym.make(task, obs_mode="state", sim_config={"spacing": 40}).unwrapped
+    assert env.sim_config.spacing == 40
+    env.close()
