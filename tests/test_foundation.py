@@ -149,3 +149,27 @@ print(json.dumps([str(a), str(b), a._max_episode_steps, b._max_episode_steps, c.
     a, b, na, nb, nc = json.loads(out.stdout.strip().splitlines()[-1])
     assert a == b == "<TimeLimitWrapper<OrderEnforcing<GraspEnv<CVM-Grasp-v1>>>>"
     assert na == nb == 100 and nc == 7
+
+
+def test_doctor_names_a_missing_physx_gpu_library_without_trying_the_gpu(tmp_path, monkeypatch):
+    """With CUDA but without SAPIEN's PhysX GPU library, doctor says where it goes and how to stage it offline,
+    and never creates a physx_cuda env (which would try a download and fail deep inside SAPIEN)."""
+    from cvm_bench.commands import doctor
+
+    monkeypatch.setenv("HOME", str(tmp_path))
+    lib = doctor.physx_gpu_library()
+    assert lib["path"].startswith(str(tmp_path / ".sapien" / "physx")) and lib["path"].endswith("libPhysXGpu_64.so")
+    assert not lib["present"] and lib["url"].startswith("https://github.com/sapien-sim/physx-precompiled/releases/")
+
+    def probe():
+        raise AssertionError("the GPU probe ran without the library")
+
+    v = doctor.physx_gpu_verdict(True, probe)
+    assert v["ok"] is False and lib["path"] in v["error"] and "unzip it into" in v["error"] and lib["url"] in v["error"]
+    assert doctor.physx_gpu_verdict(False, probe)["error"] == "no CUDA device visible to torch"
+    # staged: the probe decides
+    p = tmp_path / lib["path"].split(str(tmp_path) + "/", 1)[1]
+    p.parent.mkdir(parents=True)
+    p.write_bytes(b"")
+    assert doctor.physx_gpu_verdict(True, lambda: (True, "")) == {"ok": True, "error": None,
+                                                                 "library": {**lib, "present": True}}

@@ -14,6 +14,7 @@ import shutil
 import subprocess
 import sys
 import textwrap
+from pathlib import Path
 
 # SAPIEN 3.0 accepts a Vulkan device only with these features and extensions.
 SAPIEN_VK_FEATURES = ("independentBlend", "descriptorBindingPartiallyBound", "timelineSemaphore")
@@ -161,6 +162,43 @@ print(json.dumps({"ok": True}))
 """
 
 
+def physx_gpu_library() -> dict:
+    """Where SAPIEN keeps its PhysX GPU library (``~/.sapien/physx/<physx version>/libPhysXGpu_64.so``, downloaded
+    from SAPIEN's release page on the first ``physx_cuda`` env), whether it is there, and the zip it comes from."""
+    import platform
+
+    try:
+        import sapien.physx as physx
+
+        version = physx.version()
+    except Exception as e:  # noqa: BLE001  (no SAPIEN: nothing to find)
+        return {"path": None, "present": False, "url": None, "error": f"SAPIEN's physx unavailable ({e})"}
+    parent = Path.home() / ".sapien" / "physx" / version
+    arch = "linux-aarch64-so" if platform.machine() in ("aarch64", "arm64") else "linux-so"
+    lib = parent / "libPhysXGpu_64.so"
+    return {"path": str(lib), "present": lib.is_file(), "error": None,
+            "url": f"https://github.com/sapien-sim/physx-precompiled/releases/download/{version}/{arch}.zip"}
+
+
+def physx_gpu_verdict(cuda: bool, run_probe) -> dict:
+    """``physx_gpu``'s report: a real GPU env (``run_probe()`` -> (ok, output)) only when CUDA is visible AND SAPIEN's
+    PhysX GPU library is on disk; missing, it is named with where it goes and how to stage it offline (creating the
+    env would try to download it, and fail deep inside SAPIEN on a machine with no network)."""
+    lib = physx_gpu_library()
+    if not cuda:
+        return {"ok": False, "error": "no CUDA device visible to torch", "library": lib}
+    if not lib["present"]:
+        where = lib["path"] or "~/.sapien/physx/<version>/libPhysXGpu_64.so"
+        return {"ok": False, "library": lib,
+                "error": (f"SAPIEN's PhysX GPU library is missing: {where}. SAPIEN downloads it on the first "
+                          f"physx_cuda env from {lib['url'] or 'its release page'}; on a machine with no network, "
+                          f"download that zip elsewhere and unzip it into {str(Path(where).parent)} (or copy the folder "
+                          f"~/.sapien/physx/ from a machine that has it). The torch room-coverage simulator "
+                          f"(sim_backend=\"torch\") needs none of it.")}
+    ok, out = run_probe()
+    return {"ok": ok, "error": None if ok else out, "library": lib}
+
+
 def collect(timeout: float = 180.0) -> dict:
     """Run every probe; returns the report dict (``ok`` False when the CPU sim + render path fails)."""
     report: dict = {"python": sys.version.split()[0], "torch": _torch_info()}
@@ -209,11 +247,7 @@ def collect(timeout: float = 180.0) -> dict:
     if not report["cpu_render"]["ok"]:
         problems.append(f"rendering a camera on the CPU sim failed ({r_out}): {FIX_LAVAPIPE}")
 
-    if report["torch"]["cuda"]:
-        g_ok, g_out = _child(GPU_SIM_PROBE, timeout)
-        report["physx_gpu"] = {"ok": g_ok, "error": None if g_ok else g_out}
-    else:
-        report["physx_gpu"] = {"ok": False, "error": "no CUDA device visible to torch"}
+    report["physx_gpu"] = physx_gpu_verdict(report["torch"]["cuda"], lambda: _child(GPU_SIM_PROBE, timeout))
 
     report["coverage_kernels"] = _coverage_kernels()
     report["torch_sim"] = _torch_sim(report["torch"]["cuda"])
@@ -278,6 +312,9 @@ def _print_human(r: dict) -> None:
     print(f"physx cpu    {yes(r['physx_cpu']['ok'])}" + (f"  ({r['physx_cpu']['error']})" if r["physx_cpu"]["error"] else ""))
     print(f"cpu render   {yes(r['cpu_render']['ok'])}")
     print(f"physx gpu    {yes(r['physx_gpu']['ok'])}" + (f"  ({r['physx_gpu']['error']})" if r["physx_gpu"]["error"] else ""))
+    lib = r["physx_gpu"].get("library") or {}
+    if lib.get("path"):
+        print(f"  GPU library {'present' if lib['present'] else 'absent'}: {lib['path']}")
     print(f"open3d       {r['open3d'] or 'not installed (room coverage needs it: pip install open3d-cpu)'}")
     ts = r["torch_sim"]
     print("torch sim    " + (f"works on {', '.join(ts['devices'])} (sim_backend=\"torch\")" if ts["ok"]
