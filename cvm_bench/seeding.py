@@ -215,12 +215,17 @@ def isolated_rngs(cuda: bool = True) -> Iterator[None]:
 
 @contextlib.contextmanager
 def seeded(seed: int) -> Iterator[None]:
-    """Run the block with torch's global RNG seeded from ``seed``, its CPU state restored on exit: network
-    initialisations drawn from ``seed`` without advancing the caller's torch RNG. (``torch.manual_seed``
-    seeds the CUDA generators too, and they are not restored, as with ``torch.random.fork_rng(devices=[])``.)"""
+    """Run the block with torch's global RNG seeded from ``seed``, its state restored on exit: network
+    initialisations drawn from ``seed`` without advancing the caller's torch RNG. ``torch.manual_seed`` seeds the
+    CUDA generators too: their states are saved and restored as well (where CUDA is initialised), so the block
+    leaves every generator as it found it."""
     saved = torch.get_rng_state()
+    cuda = torch.cuda.is_available() and torch.cuda.is_initialized()
+    saved_cuda = torch.cuda.get_rng_state_all() if cuda else None
     try:
         torch.manual_seed(int(seed))
         yield
     finally:
         torch.set_rng_state(saved)
+        if saved_cuda is not None:
+            torch.cuda.set_rng_state_all(saved_cuda)

@@ -305,10 +305,10 @@ class ManiSkillBatchVecEnv(VecEnv):
             info={k: _metric_tensor(info[k], self.num_envs, self.device) for k in self._info_keys if k in info},
         )
 
-    def episode_records(self) -> list[dict | None] | None:
+    def episode_records(self, env_ids=None) -> list[dict | None] | None:
         if not self.has_episode_records:
             return None
-        return list(self.env.unwrapped.last_episode_records())
+        return list(self.env.unwrapped.last_episode_records(env_ids))
 
     def close(self) -> None:
         self.env.close()
@@ -397,13 +397,13 @@ class GymVecEnv(VecEnv):
             info=metrics,
         )
 
-    def episode_records(self) -> list[dict | None] | None:
+    def episode_records(self, env_ids=None) -> list[dict | None] | None:
         if not self.has_episode_records:
             return None
         out: list[dict | None] = []
-        for recs in self.env.call("last_episode_records"):
+        for recs in self.env.call("last_episode_records"):  # one env per worker
             out.extend(recs)
-        return out
+        return out if env_ids is None else [r if i in set(env_ids) else None for i, r in enumerate(out)]
 
     def worker_pids(self) -> list[int]:
         return [p.pid for p in getattr(self.env, "processes", [])] if self.kind == "async" else []

@@ -139,9 +139,10 @@ class Evaluator:
                 slot = finished.clamp(max=rounds - 1)
                 for k, v in stats.step(res.reward, res.info, done).items():
                     _put(results[k], slot, ar, newly, v)
-                if env.has_episode_records and bool(newly.any()):  # room coverage only (CPU, small N)
-                    recs = env.episode_records()
-                    for i in torch.nonzero(newly).flatten().tolist():
+                if env.has_episode_records and bool(newly.any()):  # room coverage: when episodes end
+                    ids = torch.nonzero(newly).flatten().tolist()
+                    recs = env.episode_records(ids)  # the finishing envs' records alone
+                    for i in ids:
                         records[(int(finished[i]), i)] = recs[i]
                 finished += newly.long()
                 obs = res.obs

@@ -228,8 +228,9 @@ class VecEnv(abc.ABC):
         """Step all envs with ``action`` (N, *A) on ``self.device`` (see ``env_action``)."""
         return self.step_env(self.env_action(action))
 
-    def episode_records(self) -> list[dict | None] | None:
-        """Per env, the record of its last finished episode (room coverage), or None if the task has none."""
+    def episode_records(self, env_ids=None) -> list[dict | None] | None:
+        """Per env, the record of its last finished episode (room coverage), or None if the task has none;
+        ``env_ids``: only those envs' records are built (the others are None)."""
         return None
 
     def worker_pids(self) -> list[int]:

@@ -118,8 +118,8 @@ class TorchVecEnv(VecEnv):
                   for k in self._keys if k in final},
         )
 
-    def episode_records(self) -> list[dict | None]:
-        return self.env.last_episode_records()
+    def episode_records(self, env_ids=None) -> list[dict | None]:
+        return self.env.last_episode_records(env_ids)
 
     def close(self) -> None:
         self.env.close()

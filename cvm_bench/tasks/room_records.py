@@ -97,31 +97,34 @@ class EpisodeRecords:
         """The task id written into the records: the id ManiSkill's registry holds for this class."""
         return task_id_of(type(self))
 
-    def last_episode_records(self) -> list[dict | None]:
-        """Per env (len N): the JSON-serialisable record of its last finished episode, or None.
+    def last_episode_records(self, env_ids=None) -> list[dict | None]:
+        """Per env (len N): the JSON-serialisable record of its last finished episode, or None. ``env_ids``: build
+        only these envs' records (the others are None): a batch copies only their rows to the host.
 
         Keys: task, plan (FloorPlan.to_dict), trajectory ([[x, y, yaw, floor], ...], one row per
         control step, the start pose first), start / goal ([x, y, floor]), coverage,
         revealed_area_m2, success (reached the goal at some step), fov_deg, max_range, cell_size.
         A running episode is recorded when the env is next reset.
         """
-        last = {k: v.cpu() for k, v in self._last.items()}  # converting for logging, not a hot path
+        ids = list(range(self.num_envs)) if env_ids is None else [int(i) for i in env_ids]
+        rows = torch.as_tensor(ids, dtype=torch.long)
+        # the chosen envs' rows only, converted for logging (not a hot path)
+        last = {k: v[rows.to(v.device)].cpu() for k, v in self._last.items()}
         task = self._record_task_id()
-        out: list[dict | None] = []
-        for i in range(self.num_envs):
-            if not bool(last["valid"][i]):
-                out.append(None)
+        out: list[dict | None] = [None] * self.num_envs
+        for j, i in enumerate(ids):
+            if not bool(last["valid"][j]):
                 continue
-            n = min(int(last["len"][i]), last["traj"].shape[1])
-            plan = self._plan_history[int(last["version"][i])][i]
-            traj = last["traj"][i, :n].tolist()
-            out.append({
+            n = min(int(last["len"][j]), last["traj"].shape[1])
+            plan = self._plan_history[int(last["version"][j])][i]
+            traj = last["traj"][j, :n].tolist()
+            out[i] = {
                 "task": task, "plan": plan.to_dict(),
                 "trajectory": [[r[0], r[1], r[2], int(r[3])] for r in traj],
-                "start": [*last["start"][i, :2].tolist(), int(last["start"][i, 2])],
-                "goal": [*last["goal"][i, :2].tolist(), int(last["goal"][i, 2])],
-                "coverage": float(last["coverage"][i]), "revealed_area_m2": float(last["area"][i]),
-                "success": bool(last["success"][i]), "fov_deg": self.fov_deg, "max_range": self.max_range,
+                "start": [*last["start"][j, :2].tolist(), int(last["start"][j, 2])],
+                "goal": [*last["goal"][j, :2].tolist(), int(last["goal"][j, 2])],
+                "coverage": float(last["coverage"][j]), "revealed_area_m2": float(last["area"][j]),
+                "success": bool(last["success"][j]), "fov_deg": self.fov_deg, "max_range": self.max_range,
                 "cell_size": self.cell_size,
-            })
+            }
         return out

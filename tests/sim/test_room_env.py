@@ -113,6 +113,8 @@ def test_auto_reset_is_masked_and_each_episode_follows_its_seed():
     assert not torch.equal(starts[0], starts[1])  # new episodes, new starts
     recs = u.last_episode_records()
     assert all(r is not None and len(r["trajectory"]) == 8 for r in recs)  # start row + 7 steps
+    some = u.last_episode_records([n - 1, 0])  # only the envs asked for are built (the evaluator's finishing ids)
+    assert some[0] == recs[0] and some[n - 1] == recs[n - 1] and all(r is None for r in some[1:n - 1])
 
 
 def test_cpu_index_resets_equal_the_device_masked_writes():
