@@ -34,16 +34,25 @@ from cvm_bench.agents.intrinsic.normalize import RunningMeanStd
 from cvm_bench.agents.intrinsic.registry import register
 from cvm_bench.agents.networks import encode_chunked, make_phi
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
+from cvm_bench.devices import host_reads_free
+
+CHUNK_ELEMENTS = 1 << 26  # distance-matrix entries per chunk off the CPU (256 MB of float32)
 
 
 def knn_mean_distance(y: torch.Tensor, k: int, max_particles: int, generator: torch.Generator,
-                      chunk: int = 1024) -> torch.Tensor:
+                      chunk: int | None = None) -> torch.Tensor:
     """Mean distance of each row of y (M, d) to its k nearest other rows: (M,) float32.
 
     The reference set is all rows, or ``max_particles`` random rows when M is larger; a row is
     excluded from its own neighbours. No host sync (masking by scatter, not boolean indexing).
+    ``chunk``: rows per distance block; default 1024 on the CPU (cache-sized), and on an accelerator as many
+    as fit ``CHUNK_ELEMENTS`` entries (a few large launches, not thousands of small ones). The chunking does not
+    change the values.
     """
     m = y.shape[0]
+    if chunk is None:
+        r_max = min(m, max_particles)
+        chunk = 1024 if host_reads_free(y.device) else max(1024, CHUNK_ELEMENTS // max(1, r_max))
     if m < 2:
         return torch.zeros(m, device=y.device)
     if m > max_particles:

@@ -461,6 +461,15 @@ def test_knn_excludes_self_and_subsamples_particles():
     big = torch.randn(500, 3, generator=gen)
     d = knn_mean_distance(big, 12, 64, gen)
     assert d.shape == (500,) and torch.all(d > 0)
+    # the chunk size (1024 rows on the CPU, larger on an accelerator) does not change the values
+    for chunk in (7, 100, 5000):
+        g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+        torch.testing.assert_close(knn_mean_distance(big, 12, 64, g1, chunk=chunk), knn_mean_distance(big, 12, 64, g2))
+    from cvm_bench.devices import emulate_accelerator
+
+    with emulate_accelerator():
+        g1, g2 = torch.Generator().manual_seed(3), torch.Generator().manual_seed(3)
+        torch.testing.assert_close(knn_mean_distance(big, 12, 64, g1), knn_mean_distance(big, 12, 64, g2, chunk=1024))
 
 
 @pytest.mark.parametrize("name", ["e3b-pm", "apt-pm"])
