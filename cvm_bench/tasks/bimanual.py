@@ -57,7 +57,13 @@ from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
 from cvm_bench.metrics import SUCCESS_METRICS
-from cvm_bench.tasks.common import ARM_BASE_Y, arm_base_poses, check_action, check_robot_uids
+from cvm_bench.tasks.common import (
+    ARM_BASE_Y,
+    arm_base_poses,
+    check_action,
+    check_reconfiguration,
+    check_robot_uids,
+)
 from cvm_bench.tasks.env_api import check_reset_args, check_state_dict
 from cvm_bench.tasks.objects import ObjectAsset, distractor_asset, pepper_asset
 
@@ -126,6 +132,7 @@ class BimanualPepperEnv(BaseEnv):
                 f"robot_init_qpos_noise must be a number in [0, 0.5], got {robot_init_qpos_noise!r}"
             )
         robot_uids = check_robot_uids(type(self).__name__, robot_uids, self.SUPPORTED_ROBOTS)
+        check_reconfiguration(type(self).__name__, kwargs.get("num_envs", 1), kwargs.get("reconfiguration_freq"))
         self.robot_init_qpos_noise = float(robot_init_qpos_noise)
         self.num_distractors_range = self._parse_num_distractors(num_distractors)
         if isinstance(camera_size, bool) or not isinstance(camera_size, int) or not 16 <= camera_size <= 1024:

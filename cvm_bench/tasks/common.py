@@ -19,7 +19,8 @@ from transforms3d.euler import euler2quat
 from cvm_bench.devices import host_reads_free
 from cvm_bench.tasks.actions import _as_tensor, _describe, check_array_action
 
-__all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_array_action", "check_robot_uids"]
+__all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_array_action", "check_reconfiguration",
+           "check_robot_uids"]
 
 # ----------------------------------------------------------------- arm base poses
 ARM_BASE_Y = 0.75
@@ -61,6 +62,21 @@ def check_robot_uids(task: str, robot_uids: Any, supported: list) -> Any:
             f"{task}: unsupported robot_uids {robot_uids!r}; supported: {', '.join(repr(s) for s in supported)}"
         )
     return uids
+
+
+# ------------------------------------------------------- reconfiguration of batched envs
+def check_reconfiguration(task: str, num_envs: Any, reconfiguration_freq: Any) -> None:
+    """ValueError for ``reconfiguration_freq > 0`` with ``num_envs > 1`` (ManiSkill's GPU sim): a reconfiguration
+    rebuilds every sub-scene of the one PhysX GPU scene on the host, and this project's tasks redraw layouts and
+    objects per sub-scene at build time; a batch keeps its per-sub-scene draw instead (``reconfiguration_freq=0``,
+    the default there), or uses the torch room-coverage simulator, which redraws layouts per env."""
+    if reconfiguration_freq is None or isinstance(num_envs, bool) or not isinstance(num_envs, int):
+        return
+    if num_envs > 1 and reconfiguration_freq > 0:
+        raise ValueError(f"{task}: reconfiguration_freq={reconfiguration_freq!r} with num_envs={num_envs} (the GPU "
+                         f"sim) is not supported: a batch draws its layouts and objects once per sub-scene; pass "
+                         f"reconfiguration_freq=0 (the default for a batch), or sim_backend='torch' for room "
+                         f"coverage with new layouts per episode")
 
 
 # --------------------------------------------------------------- action hook

@@ -37,7 +37,7 @@ from mani_skill.utils.structs.types import SimConfig
 from cvm_bench.coverage.backend import Coverage, make_coverage
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.tasks import restore_lazy_specs
-from cvm_bench.tasks.common import check_action, check_robot_uids
+from cvm_bench.tasks.common import check_action, check_reconfiguration, check_robot_uids
 from cvm_bench.tasks.env_api import check_reset_args, check_state_dict
 from cvm_bench.tasks.room_records import EpisodeRecords
 from cvm_bench.tasks.room_scene import (
@@ -149,6 +149,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         self._fixed_plans, self._layout_pool, varied = layout_arguments(
             self.TIER, kwargs.get("num_envs", 1), layout_seed, floor_plan, layout_pool)
         num_envs = kwargs.get("num_envs", 1)
+        check_reconfiguration(type(self).__name__, num_envs, kwargs.get("reconfiguration_freq"))
         if kwargs.get("reconfiguration_freq") is None:
             # as ManiSkill's object-set tasks (e.g. PickSingleYCB): one env redraws its layout at every
             # reset, a batch keeps its per-sub-scene draw; a fixed layout never rebuilds

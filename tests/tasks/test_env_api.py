@@ -89,3 +89,10 @@ def test_room_options_are_checked_alike(backend):
                       (dict(scan_rays=2.0), r"scan_rays must be an int in \[1, 4096\], got 2.0")):
         with pytest.raises(ValueError, match=match):
             gym.make("CVM-RoomCoverage-Easy-v1", sim_backend=backend, **kw)
+
+
+@pytest.mark.parametrize("task", ["CVM-Grasp-v1", "CVM-RoomCoverage-Easy-v1"])
+def test_reconfiguration_of_a_gpu_batch_is_refused_by_name(task):
+    """num_envs > 1 is ManiSkill's GPU sim: refused at once, before any scene (or GPU) is touched."""
+    with pytest.raises(ValueError, match=r"reconfiguration_freq=1 with num_envs=4 \(the GPU sim\) is not supported"):
+        gym.make(task, num_envs=4, reconfiguration_freq=1, sim_backend="physx_cuda")
