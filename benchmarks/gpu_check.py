@@ -20,9 +20,21 @@ Parts (each one's failure is recorded and the next one runs):
    N = 4096. Imports neither SAPIEN nor ManiSkill: ``--parts tests,torchsim`` runs on a GPU machine
    with torch and gymnasium alone (the ``tests`` part then collects ``tests/sim`` only).
 
+A sound first contact with a GPU machine that may have torch and nothing else:
+
+- ``tests`` collects the GPU tests' ids, then runs each one in its own pytest process with its own timeout
+  (``--test-timeout``, default 120 s), never stopping at a failure (no ``-x``);
+- every row (a test, a measurement) is in its own try and is written as it completes, to ``gpu_check.json``
+  and ``gpu_check.junit.xml`` (a kill keeps what finished);
+- every speed is timed over at least 3 iterations (``--repeats``), the first discarded, the median kept;
+- ``torchsim`` needs torch alone (bonus, coverage, the torch simulator and PPO / PPO+CVM on it) and fits in
+  under 5 minutes; ``sim`` and ``train`` (ManiSkill's GPU sim) run only where ``physx_cuda`` can start
+  (SAPIEN and its PhysX GPU library present: ``cvm-bench doctor`` says how to stage it), and are skipped by name
+  otherwise.
+
 The summary goes to stdout and, as JSON, to ``DIR/gpu_check.json`` (default: ``$OUT`` when set, else
-the current directory). ``--cpu`` runs parts 2-4 on the CPU sim with one env and a few steps, and
-part 1 as ``--collect-only`` (the GPU tests skip on a CPU machine).
+the current directory). ``--cpu`` runs the same script on the CPU with tiny sizes (parts 2-4 on the CPU sim with
+one env, the GPU tests collected, not run: they skip without a GPU); CI runs it so.
 """
 
 from __future__ import annotations
@@ -45,19 +57,56 @@ def _has_sapien() -> bool:
     return importlib.util.find_spec("sapien") is not None and importlib.util.find_spec("mani_skill") is not None
 
 
-def run_tests(cpu: bool, timeout: float) -> dict:
-    cmd = [sys.executable, "-m", "pytest", "-m", "gpu", "-q", "-p", "no:cacheprovider"]
+def _collect_gpu_tests() -> list[str]:
+    cmd = [sys.executable, "-m", "pytest", "-m", "gpu", "--collect-only", "-q", "-p", "no:cacheprovider"]
     if not _has_sapien():  # a torch-only GPU machine: the torch simulator's GPU tests
         cmd.append("tests/sim")
-    cmd += ["--collect-only"] if cpu else ["-x", "--tb=short"]
-    t0 = time.perf_counter()
-    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=timeout)
-    tail = (res.stdout + res.stderr).strip().splitlines()[-25:]
-    return {"returncode": res.returncode, "seconds": time.perf_counter() - t0, "tail": tail, "ok": res.returncode == 0}
+    res = subprocess.run(cmd, cwd=ROOT, capture_output=True, text=True, timeout=300)
+    return [line.strip() for line in res.stdout.splitlines() if "::" in line and not line.startswith(" ")]
 
 
-def sim_speed(task: str, num_envs: int, steps: int, backend: str) -> dict:
-    """Env steps/s of ``task`` (state obs, random actions) over ``steps`` steps after 5 warm-up steps."""
+def run_tests(cpu: bool, timeout: float, rec: Recorder) -> dict:
+    """Each GPU test in its own pytest process, with its own timeout (explicit ids; a failure stops nothing)."""
+    ids = _collect_gpu_tests()
+    counts = {"passed": 0, "failed": 0, "skipped": 0, "timeout": 0, "collected": len(ids)}
+    for tid in ids:
+        if cpu:  # the GPU tests skip without a GPU: collecting them is the check
+            rec.row("tests", tid, {"status": "collected"})
+            continue
+        t0 = time.perf_counter()
+        try:
+            res = subprocess.run([sys.executable, "-m", "pytest", tid, "-q", "--tb=short", "-p", "no:cacheprovider"],
+                                 cwd=ROOT, capture_output=True, text=True, timeout=timeout)
+            out = (res.stdout + res.stderr).strip().splitlines()
+            status = "passed" if res.returncode == 0 and any(" passed" in x for x in out[-3:]) else (
+                "skipped" if res.returncode == 0 else "failed")
+            row = {"status": status, "tail": out[-15:] if status == "failed" else out[-1:]}
+        except subprocess.TimeoutExpired:
+            status, row = "timeout", {"status": "timeout", "error": f"timed out after {timeout:g} s"}
+        if status in ("failed", "timeout"):
+            row.setdefault("error", status)
+        counts[status] += 1
+        row["seconds"] = time.perf_counter() - t0
+        rec.row("tests", tid, row)
+        print(f"test  {status:8s} {tid}", flush=True)
+    return {**counts, "ok": counts["failed"] == 0 and counts["timeout"] == 0}
+
+
+def _timed(run_once, repeats: int) -> tuple[float, list[float]]:
+    """(median of the timed seconds, all of them) over ``repeats`` >= 3 calls, the first one discarded."""
+    import statistics
+
+    times = []
+    for _ in range(max(3, repeats)):
+        t0 = time.perf_counter()
+        run_once()
+        times.append(time.perf_counter() - t0)
+    return statistics.median(times[1:]), times
+
+
+def sim_speed(task: str, num_envs: int, steps: int, backend: str, repeats: int = 3) -> dict:
+    """Env steps/s of ``task`` (state obs, random actions) over ``steps`` steps, median of ``repeats`` timed runs
+    (the first discarded)."""
     import gymnasium as gym
     import mani_skill.envs  # noqa: F401  (PickCube-v1, TwoRobotPickCube-v1)
     import torch
@@ -69,26 +118,40 @@ def sim_speed(task: str, num_envs: int, steps: int, backend: str) -> dict:
     try:
         env.action_space.seed(0)
         env.reset(seed=0)
-        for _ in range(5):
-            env.step(env.action_space.sample())
         actions = [env.action_space.sample() for _ in range(steps)]
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        t0 = time.perf_counter()
-        for a in actions:  # GPU sim: no env is reset (a finished one steps on at the same cost); the CPU
-            # sim's single env is reset where its episode ends
-            _, _, term, trunc, _ = env.step(a)
-            if backend == "cpu" and bool((term | trunc).any()):
-                env.reset()
-        if torch.cuda.is_available():
-            torch.cuda.synchronize()
-        dt = time.perf_counter() - t0
+
+        def once():
+            for a in actions:  # GPU sim: no env is reset (a finished one steps on at the same cost); the CPU
+                # sim's single env is reset where its episode ends
+                _, _, term, trunc, _ = env.step(a)
+                if backend == "cpu" and bool((term | trunc).any()):
+                    env.reset()
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+
+        dt, times = _timed(once, repeats)
     finally:
         env.close()
-    return {"task": task, "num_envs": num_envs, "steps": steps, "env_steps_per_s": num_envs * steps / dt}
+    return {"task": task, "num_envs": num_envs, "steps": steps, "env_steps_per_s": num_envs * steps / dt,
+            "seconds": times}
 
 
-def sim_part(cpu: bool) -> list[dict]:
+def maniskill_gpu_ready(cpu: bool) -> str | None:
+    """None when ManiSkill's sim can run here (``--cpu``: the CPU sim); else why not (the part is skipped)."""
+    if not _has_sapien():
+        return "SAPIEN / ManiSkill are not installed (a torch-only machine: run --parts tests,torchsim)"
+    if cpu:
+        return None
+    sys.path.insert(0, str(ROOT))
+    from cvm_bench.commands.doctor import physx_gpu_library
+
+    lib = physx_gpu_library()
+    if not lib["present"]:
+        return f"SAPIEN's PhysX GPU library is missing ({lib['path']}): `cvm-bench doctor` says how to stage it"
+    return None
+
+
+def sim_part(cpu: bool, rec: Recorder, repeats: int) -> list[dict]:
     backend = "cpu" if cpu else "physx_cuda"
     big, huge, steps = (1, 1, 3) if cpu else (1024, 4096, 100)
     groups = [("TwoRobotPickCube-v1", ["CVM-Grasp-v1", "CVM-Handover-v1"], [big]),
@@ -96,42 +159,78 @@ def sim_part(cpu: bool) -> list[dict]:
     rows = []
     for ref, tasks, sizes in groups:
         for n in sizes:
-            ref_row = sim_speed(ref, n, steps, backend)
-            rows.append(dict(ref_row, reference=ref, vs_reference=1.0))
-            for t in tasks:
+            ref_sps = None
+            for t in [ref, *tasks]:
                 try:
-                    r = sim_speed(t, n, steps, backend)
-                    rows.append(dict(r, reference=ref, vs_reference=r["env_steps_per_s"] / ref_row["env_steps_per_s"]))
-                except Exception as e:  # noqa: BLE001  (recorded; the next task still runs)
-                    rows.append({"task": t, "num_envs": n, "error": f"{type(e).__name__}: {e}"})
-            for r in rows[-len(tasks) - 1:]:
-                print(f"sim  {r['task']:28s} N={n:5d}  " + (f"{r['env_steps_per_s']:11.0f} env-steps/s  "
-                      f"x{r['vs_reference']:.2f} {ref}" if "error" not in r else f"FAILED: {r['error']}"), flush=True)
+                    r = sim_speed(t, n, steps, backend, repeats)
+                    if t == ref:
+                        ref_sps = r["env_steps_per_s"]
+                    r = dict(r, reference=ref, vs_reference=r["env_steps_per_s"] / ref_sps if ref_sps else None)
+                except Exception as e:  # noqa: BLE001  (recorded; the next row still runs)
+                    r = {"task": t, "num_envs": n, "error": f"{type(e).__name__}: {e}"}
+                rows.append(r)
+                rec.row("sim", f"{t} N={n}", r)
+                vs = f"x{r['vs_reference']:.2f} {ref}" if r.get("vs_reference") else ""
+                print(f"sim  {t:28s} N={n:5d}  " + (f"{r['env_steps_per_s']:11.0f} env-steps/s  {vs}"
+                      if "error" not in r else f"FAILED: {r['error']}"), flush=True)
     return rows
 
 
-def coverage_part(cpu: bool) -> list[dict]:
+def coverage_part(cpu: bool, rec: Recorder, repeats: int) -> list[dict]:
     sys.path.insert(0, str(Path(__file__).resolve().parent))
-    from coverage_speed import coverage_alone  # benchmarks/coverage_speed.py's measurement
+    from coverage_speed import coverage_alone  # benchmarks/coverage_speed.py's measurement (>= 3 calls timed)
 
     only = {("torch+C", "cpu")} | (set() if cpu else {("torch", "cuda")})
-    return coverage_alone([4] if cpu else [512, 4096], 2 if cpu else 10, "1F6R-easy", 0, only=only)
+    rows = []
+    for n in ([4] if cpu else [512, 4096]):
+        try:
+            got = coverage_alone([n], max(3, 2 if cpu else 10), "1F6R-easy", 0, only=only)
+        except Exception as e:  # noqa: BLE001
+            got = [{"num_envs": n, "error": f"{type(e).__name__}: {e}"}]
+        for r in got:
+            rows.append(r)
+            rec.row("coverage", f"{r.get('impl', '?')} {r.get('device', '')} N={n}", r)
+    return rows
 
 
-def train_part(cpu: bool) -> dict:
+def train_part(cpu: bool, rec: Recorder, repeats: int) -> dict:
     from cvm_bench.suites.throughput import measure
 
     n, steps = (1, 64) if cpu else (512, 512 * 64)
-    res = measure("CVM-RoomCoverage-Easy-v1", ["ppo", "cvm"], steps, num_envs=n, progress=False,
-                  overrides={"sim_backend": "cpu"} if cpu else None)
-    for m, r in res["methods"].items():
+    try:
+        res = measure("CVM-RoomCoverage-Easy-v1", ["ppo", "cvm"], steps, num_envs=n, progress=False, repeats=repeats,
+                      overrides={"sim_backend": "cpu"} if cpu else None)
+    except Exception as e:  # noqa: BLE001
+        res = {"error": f"{type(e).__name__}: {e}"}
+    rec.row("train", f"ppo, cvm N={n}", res)
+    for m, r in res.get("methods", {}).items():
         print(f"train  {m:4s} N={n}  {r['steps_per_s']:10.0f} env-steps/s  overhead vs ppo {r['overhead_pct']:.1f}%",
               flush=True)
     return res
 
 
-def torchsim_part(cpu: bool) -> dict:
-    """The torch simulator on CUDA (the CPU with --cpu, tiny sizes): env alone, then training."""
+def _bonus_row(device: str, n: int, repeats: int) -> dict:
+    """CVM's covariance bonus alone: a T=64 scan over N envs, d=32 (the per-iteration bonus of a rollout)."""
+    import torch
+
+    from cvm_bench.agents.intrinsic.covariance import CVMBonus
+
+    gen = torch.Generator(device=device).manual_seed(0)
+    u = torch.randn(64, n, 32, device=device, generator=gen)
+    cov = CVMBonus(32, num_envs=n, device=device)
+
+    def once():
+        cov.scan(u)
+        if device == "cuda":
+            torch.cuda.synchronize()
+
+    dt, times = _timed(once, repeats)
+    return {"num_envs": n, "env_steps_per_s": 64 * n / dt, "seconds": times}
+
+
+def torchsim_part(cpu: bool, rec: Recorder, repeats: int) -> dict:
+    """torch alone (no SAPIEN): the CVM bonus, the torch simulator's env steps (coverage included) on CUDA (the CPU
+    with --cpu, tiny sizes), then PPO / PPO+CVM training on it. Under 5 minutes on one GPU."""
     import gymnasium as gym
     import torch
 
@@ -140,41 +239,88 @@ def torchsim_part(cpu: bool) -> dict:
 
     device = "cpu" if cpu else "cuda"
     task = "CVM-RoomCoverage-Easy-v1"
+    out: dict = {"bonus": [], "env": []}
+    for n in ([8] if cpu else [4096]):
+        try:
+            r = _bonus_row(device, n, repeats)
+        except Exception as e:  # noqa: BLE001
+            r = {"num_envs": n, "error": f"{type(e).__name__}: {e}"}
+        out["bonus"].append(r)
+        rec.row("torchsim", f"cvm bonus N={n}", r)
     sizes = [("egocentric", 8), ("egocentric", 16), ("depth", 8)] if cpu else [
         ("egocentric", 4096), ("egocentric", 65536), ("depth", 4096)]
     steps = 3 if cpu else 50
-    rows = []
     for mode, n in sizes:
         try:
             env = gym.make(task, num_envs=n, sim_backend="torch", device=device, obs_mode=mode, image_size=64,
                            layout_seed=0, max_episode_steps=500)
             env.reset(seed=0)
-            acts = torch.randint(0, 7, (steps + 5, n), device=device)
-            for a in acts[:5]:
-                env.step(a)
-            if device == "cuda":
-                torch.cuda.synchronize()
-            t0 = time.perf_counter()
-            for a in acts[5:]:
-                env.step(a)
-            if device == "cuda":
-                torch.cuda.synchronize()
-            sps = n * steps / (time.perf_counter() - t0)
+            acts = torch.randint(0, 7, (steps, n), device=device)
+
+            def once(env=env, acts=acts):
+                for a in acts:
+                    env.step(a)
+                if device == "cuda":
+                    torch.cuda.synchronize()
+
+            dt, times = _timed(once, repeats)
             mem = torch.cuda.max_memory_allocated() / 2**30 if device == "cuda" else 0.0
-            rows.append({"obs_mode": mode, "num_envs": n, "env_steps_per_s": sps, "max_gpu_mem_gib": mem})
-            print(f"torchsim  {mode:10s} N={n:6d}  {sps:12.0f} env-steps/s  peak {mem:.1f} GiB", flush=True)
+            r = {"obs_mode": mode, "num_envs": n, "env_steps_per_s": n * steps / dt, "max_gpu_mem_gib": mem,
+                 "seconds": times}
+            print(f"torchsim  {mode:10s} N={n:6d}  {r['env_steps_per_s']:12.0f} env-steps/s  peak {mem:.1f} GiB",
+                  flush=True)
             del env
         except Exception as e:  # noqa: BLE001  (recorded; the next size still runs)
-            rows.append({"obs_mode": mode, "num_envs": n, "error": f"{type(e).__name__}: {e}"})
+            r = {"obs_mode": mode, "num_envs": n, "error": f"{type(e).__name__}: {e}"}
             print(f"torchsim  {mode} N={n} FAILED: {type(e).__name__}: {e}", flush=True)
+        out["env"].append(r)
+        rec.row("torchsim", f"env {mode} N={n}", r)
     n, train_steps = (8, 8 * 64) if cpu else (4096, 4096 * 64 * 3)
-    train = measure(task, ["ppo", "cvm"], train_steps, num_envs=n, progress=False,
-                    overrides={"sim_backend": "torch", "device": device, "obs_mode": "egocentric",
-                               "env_kwargs": {"layout_seed": 0, "max_episode_steps": 500}})
-    for m, r in train["methods"].items():
+    try:
+        train = measure(task, ["ppo", "cvm"], train_steps, num_envs=n, progress=False,
+                        overrides={"sim_backend": "torch", "device": device, "obs_mode": "egocentric",
+                                   "env_kwargs": {"layout_seed": 0, "max_episode_steps": 500}})
+    except Exception as e:  # noqa: BLE001
+        train = {"error": f"{type(e).__name__}: {e}"}
+    rec.row("torchsim", f"train ppo, cvm N={n}", train)
+    for m, r in train.get("methods", {}).items():
         print(f"torchsim train {m:4s} N={n}  {r['steps_per_s']:10.0f} env-steps/s  overhead vs ppo "
               f"{r['overhead_pct']:.1f}%", flush=True)
-    return {"env": rows, "train": train}
+    out["train"] = train
+    return out
+
+
+class Recorder:
+    """Rows as they complete: ``gpu_check.json`` (the summary, every row) and ``gpu_check.junit.xml`` (one test
+    case per row), both rewritten after every row."""
+
+    def __init__(self, out: Path, summary: dict):
+        self.out, self.summary, self.rows = out, summary, []
+
+    def row(self, part: str, name: str, result) -> None:
+        err = result.get("error") if isinstance(result, dict) else None
+        status = result.get("status") if isinstance(result, dict) else None
+        self.rows.append({"part": part, "name": name, "ok": err is None, "skipped": status == "skipped",
+                          "error": err, "result": result})
+        self.flush()
+
+    def flush(self) -> None:
+        from xml.sax.saxutils import escape, quoteattr
+
+        self.summary["rows"] = self.rows
+        (self.out / "gpu_check.json").write_text(json.dumps(self.summary, indent=1, default=str))
+        cases = []
+        for r in self.rows:
+            secs = r["result"].get("seconds", 0.0) if isinstance(r["result"], dict) else 0.0
+            secs = secs if isinstance(secs, (int, float)) else sum(secs)
+            body = (f"<failure message={quoteattr(str(r['error']))}>{escape(json.dumps(r['result'], default=str)[:4000])}"
+                    f"</failure>" if not r["ok"] else "<skipped/>" if r["skipped"] else "")
+            cases.append(f"  <testcase classname={quoteattr('gpu_check.' + r['part'])} name={quoteattr(r['name'])} "
+                         f"time=\"{secs:.3f}\">{body}</testcase>")
+        fails = sum(not r["ok"] for r in self.rows)
+        (self.out / "gpu_check.junit.xml").write_text(
+            f'<?xml version="1.0" encoding="utf-8"?>\n<testsuite name="gpu_check" tests="{len(self.rows)}" '
+            f'failures="{fails}">\n' + "\n".join(cases) + "\n</testsuite>\n")
 
 
 def _failed(result) -> bool:
@@ -182,7 +328,9 @@ def _failed(result) -> bool:
     if isinstance(result, list):
         rows = result
     elif isinstance(result, dict):
-        rows = [result, *result.get("env", [])]
+        rows = [result, *result.get("env", []), *result.get("bonus", [])]
+        if isinstance(result.get("train"), dict):
+            rows.append(result["train"])
     else:
         rows = [result]
     return any(isinstance(r, dict) and "error" in r for r in rows)
@@ -194,35 +342,48 @@ def main() -> int:
                    help="comma-separated: tests, sim, coverage, train, torchsim")
     p.add_argument("--out", default=os.environ.get("OUT", "."), help="folder of gpu_check.json")
     p.add_argument("--cpu", action="store_true", help="CPU sim, tiny sizes: a check of this script")
-    p.add_argument("--test-timeout", type=float, default=240.0, help="seconds for the GPU tests")
+    p.add_argument("--test-timeout", type=float, default=120.0, help="seconds for each GPU test")
+    p.add_argument("--repeats", type=int, default=3, help="timed iterations per speed (>= 3; the first discarded)")
     args = p.parse_args()
     parts = [s.strip() for s in args.parts.split(",") if s.strip()]
     valid = ("tests", "sim", "coverage", "train", "torchsim")
     bad = [s for s in parts if s not in valid]
     if bad or not parts:
         p.error(f"unknown part(s) {bad or parts}; valid parts: {', '.join(valid)}")
+    if args.repeats < 3:
+        p.error(f"--repeats must be >= 3 (the first timed iteration is discarded), got {args.repeats}")
     import torch
 
     if not args.cpu and not torch.cuda.is_available():
         p.error("no CUDA device is visible to torch; run on a GPU machine, or pass --cpu to check the script")
     summary: dict = {"cpu": args.cpu, "device": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "cpu"}
-    funcs = {"tests": lambda: run_tests(args.cpu, args.test_timeout), "sim": lambda: sim_part(args.cpu),
-             "coverage": lambda: coverage_part(args.cpu), "train": lambda: train_part(args.cpu),
-             "torchsim": lambda: torchsim_part(args.cpu)}
     out = Path(args.out)
     out.mkdir(parents=True, exist_ok=True)
+    rec = Recorder(out, summary)
+    funcs = {"tests": lambda: run_tests(args.cpu, args.test_timeout, rec),
+             "sim": lambda: sim_part(args.cpu, rec, args.repeats),
+             "coverage": lambda: coverage_part(args.cpu, rec, args.repeats),
+             "train": lambda: train_part(args.cpu, rec, args.repeats),
+             "torchsim": lambda: torchsim_part(args.cpu, rec, args.repeats)}
     for part in parts:
         t0 = time.perf_counter()
+        why_not = maniskill_gpu_ready(args.cpu) if part in ("sim", "train") else None
+        if why_not is not None:
+            summary[part] = {"skipped": why_not}
+            rec.row(part, part, {"status": "skipped", "reason": why_not})
+            print(f"{part} skipped: {why_not}", flush=True)
+            continue
         try:
             summary[part] = funcs[part]()
         except Exception as e:  # noqa: BLE001  (recorded; the next part still runs)
             summary[part] = {"error": f"{type(e).__name__}: {e}", "traceback": traceback.format_exc()[-2000:]}
+            rec.row(part, part, summary[part])
             print(f"{part} FAILED: {type(e).__name__}: {e}", flush=True)
         summary[f"{part}_seconds"] = time.perf_counter() - t0
-        (out / "gpu_check.json").write_text(json.dumps(summary, indent=1))  # after every part: a kill keeps the rest
-    if "tests" in summary:
+        rec.flush()
+    if "tests" in summary and isinstance(summary["tests"], dict):
         t = summary["tests"]
-        print("tests  " + ("passed" if t.get("ok") else "FAILED") + "\n  " + "\n  ".join(t.get("tail", [])[-5:]))
+        print("tests  " + ("passed" if t.get("ok") else "FAILED") + f"  {json.dumps({k: t.get(k) for k in ('collected', 'passed', 'failed', 'skipped', 'timeout')})}")
     failed = [k for k in parts if _failed(summary[k])]
     ok = not failed and summary.get("tests", {"ok": True}).get("ok", False)
     return 0 if ok else 1
