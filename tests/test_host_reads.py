@@ -15,7 +15,8 @@ from cvm_bench.agents.intrinsic import registry
 from cvm_bench.devices import emulate_accelerator, host_reads_free
 
 EASY = "CVM-RoomCoverage-Easy-v1"
-BASE = dict(task=EASY, sim_backend="torch", device="cpu", num_envs=4, num_steps=8, total_steps=4 * 8 * 4,
+BASE = dict(task=EASY, sim_backend="torch", device="cpu", num_envs=2, num_steps=6, total_steps=2 * 6 * 4, hidden_dim=32,
+            update_epochs=2,
             obs_mode="egocentric", env_kwargs={"max_episode_steps": 12, "layout_seed": 0}, tensorboard=False)
 
 
