@@ -1,7 +1,7 @@
 """``cvm-bench collect``: roll out a task's scripted solver into an offline demonstration dataset.
 
     cvm-bench collect TASK [--episodes N] [--out DIR] [--seed S] [--action-noise X]
-                      [--obs-mode state|rgb|depth|rgbd] [--env-kwargs JSON] [--json]
+                      [--obs-mode state|rgb|depth|rgbd] [--env-kwargs JSON] [--only-successes] [--json]
 
 Defaults: the paper's dataset sizes (navigation 150/170/200 per tier, manipulation
 100/150/200 per task) and ``$CVM_BENCH_CACHE/datasets/<task>__<obs>__noise<X>__seed<S>``.
@@ -31,6 +31,9 @@ def add_parser(sub) -> None:
     p.add_argument("--env-kwargs", default="{}", help='extra gym.make kwargs as JSON, e.g. \'{"max_episode_steps": 300}\'')
     p.add_argument("--sim-backend", choices=("cpu", "torch"), default=None,
                    help="cpu: ManiSkill's CPU sim (default); torch: the batched torch simulator (room coverage)")
+    p.add_argument("--only-successes", action="store_true",
+                   help="keep only the demos the solver succeeded in: tries seeds seed, seed + 1, ... until --episodes "
+                        "are kept; the card reports tried / kept and the failed seeds")
     p.add_argument("--json", action="store_true", help="print the dataset card as one JSON object alone on stdout (the report goes to stderr)")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.set_defaults(func=run)
@@ -49,9 +52,11 @@ def run(args: argparse.Namespace) -> int:
         env_kwargs["sim_backend"] = args.sim_backend
     card = collect(args.task, episodes=args.episodes, out_dir=args.out, seed=args.seed,
                    action_noise=args.action_noise, obs_mode=args.obs_mode, env_kwargs=env_kwargs,
-                   progress=not (args.no_progress or args.json))
-    out = args.out or default_dataset_dir(args.task, args.obs_mode, args.action_noise, args.seed, env_kwargs)
-    print(f"{card['task']}: {card['episodes']} episodes, {card['transitions']} transitions, "
+                   progress=not (args.no_progress or args.json), only_successes=args.only_successes)
+    out = args.out or default_dataset_dir(args.task, args.obs_mode, args.action_noise, args.seed, env_kwargs,
+                                          args.only_successes)
+    kept = f" (kept {card['kept']} of {card['tried']} tries)" if card.get("only_successes") else ""
+    print(f"{card['task']}: {card['episodes']} episodes{kept}, {card['transitions']} transitions, "
           f"solver success {card['success_rate']:.2f}, {card['size_mb']:.2f} MB")
     print(f"dataset: {out}")
     if args.json:

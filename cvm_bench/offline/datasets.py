@@ -62,9 +62,9 @@ def datasets_root() -> Path:
 
 
 def default_dataset_dir(task: str, obs_mode: str = "state", action_noise: float = 0.0, seed: int = 0,
-                        env_kwargs: dict | None = None) -> Path:
-    """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs)."""
-    name = f"{task}__{obs_mode}__noise{action_noise:g}__seed{seed}"
+                        env_kwargs: dict | None = None, only_successes: bool = False) -> Path:
+    """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs, successes only)."""
+    name = f"{task}__{obs_mode}__noise{action_noise:g}__seed{seed}" + ("__successes" if only_successes else "")
     if env_kwargs:
         import hashlib
 
@@ -146,6 +146,12 @@ class _Recorder:
         self.actions, self.rewards, self.term, self.trunc = [], [], [], []
         self.info: dict[str, list] = {}
         self.stats = None
+        # ManiSkill's RecordEpisode layout: the env state at the reset and after every step (T + 1 rows), so
+        # ManiSkill's replay tool can replay a demo by states (--use-env-states); ManiSkill envs only (the torch
+        # simulator's state is not ManiSkill's scene state)
+        self.record_states = hasattr(env.unwrapped, "get_state_dict") and getattr(env.unwrapped, "sim_backend",
+                                                                                  None) != "torch"
+        self.states: list[dict[str, np.ndarray]] = []
 
     def __getattr__(self, name):  # everything else (unwrapped, action_space, ...) is the env's
         return getattr(self.env, name)
@@ -153,12 +159,15 @@ class _Recorder:
     def _record_obs(self, obs) -> None:
         obs = obs if isinstance(obs, dict) else {"state": obs}
         self.obs.append({k: _np(v) for k, v in obs.items()})
+        if self.record_states:
+            self.states.append(_flat_state(self.env.unwrapped.get_state_dict()))
 
     def reset(self, *args, **kwargs):
         from cvm_bench.metrics import EpisodeStats
 
         obs, info = self.env.reset(*args, **kwargs)
         self.obs.clear()
+        self.states.clear()
         for lst in (self.actions, self.rewards, self.term, self.trunc):
             lst.clear()
         self.info = {}
@@ -206,6 +215,9 @@ class _Recorder:
         import torch
 
         out = {f"obs/{k}": np.stack([o[k] for o in self.obs]) for k in self.obs[0]}
+        if self.states:
+            out.update({f"env_states/{k}": np.stack([st[k] for st in self.states]).astype(np.float32)
+                        for k in self.states[0]})
         out["actions"] = np.stack(self.actions)
         out["rewards"] = np.asarray(self.rewards, dtype=np.float32)
         out["terminated"] = np.asarray(self.term, dtype=bool)
@@ -218,6 +230,18 @@ class _Recorder:
         ended = self.stats.end(torch.ones(1, dtype=torch.bool))
         values = {m.name: _finite(float(ended[m.name][0])) if m.name in ended else None for m in self.metrics}
         return out, values
+
+
+def _flat_state(state: dict, prefix: str = "") -> dict[str, np.ndarray]:
+    """A nested ``get_state_dict()`` of one env -> {"actors/name": (D,), ...} (env 0's row of each tensor)."""
+    out: dict[str, np.ndarray] = {}
+    for k, v in state.items():
+        key = f"{prefix}{k}"
+        if isinstance(v, dict):
+            out.update(_flat_state(v, key + "/"))
+        else:
+            out[key] = _np(v)
+    return out
 
 
 def _finite(x: float) -> float | None:
@@ -284,6 +308,7 @@ def collect(
     env_kwargs: dict | None = None,
     progress: bool = True,
     episode_seeds: list[int] | None = None,
+    only_successes: bool = False,
 ) -> dict:
     """Roll out the solver of ``task`` for ``episodes`` episodes into ``out_dir``; returns the card.
 
@@ -291,7 +316,10 @@ def collect(
     :func:`default_dataset_dir`. Episode i uses seed ``seed + i``. ``env_kwargs`` are added to
     the solver's own ``gym.make`` kwargs (e.g. ``max_episode_steps``, ``camera_size``).
     ``episode_seeds``: explicit reset seeds, one per episode, instead of ``seed + i`` (e.g. demos of
-    exactly the episodes an evaluation plays).
+    exactly the episodes an evaluation plays). ``only_successes``: keep only the demos in which the solver
+    succeeded, trying seeds ``seed``, ``seed + 1``, ... until ``episodes`` are kept (at most
+    ``MAX_TRIES_PER_DEMO`` x ``episodes`` tries: ValueError naming the count when too few succeed); the card
+    reports ``tried`` and ``kept`` (and the failed seeds).
     Re-running with the same arguments continues after the episodes already written (and
     returns at once when the dataset is complete); other arguments over an existing dataset
     raise ValueError. Bad input raises ValueError naming the bad value: unknown task, a task
@@ -304,13 +332,18 @@ def collect(
             raise ValueError(f"episodes={episodes} but {len(episode_seeds)} episode_seeds given")
     episodes = default_episodes(task) if episodes is None else episodes
     _check_inputs(task, episodes, obs_mode, action_noise, seed)
+    if not isinstance(only_successes, bool):
+        raise ValueError(f"only_successes must be true or false, got {only_successes!r}")
+    if only_successes and episode_seeds is not None:
+        raise ValueError("only_successes tries seeds seed, seed + 1, ... itself; it does not take episode_seeds")
     extra = dict(env_kwargs or {})
     from cvm_bench.agents.config import check_env_kwargs
 
     # as train checks them (the key, the valid ones), before anything is written
     check_env_kwargs(task, extra.get("sim_backend", "cpu"), {k: v for k, v in extra.items() if k != "sim_backend"},
                      "collect env_kwargs")
-    out = Path(out_dir) if out_dir is not None else default_dataset_dir(task, obs_mode, action_noise, seed, extra)
+    out = Path(out_dir) if out_dir is not None else default_dataset_dir(task, obs_mode, action_noise, seed, extra,
+                                                                        bool(only_successes))
     _check_writable(out)
     from cvm_bench.tasks.solutions import get_solver
 
@@ -321,6 +354,8 @@ def collect(
         make_kwargs = {"device": "cpu", **make_kwargs, "auto_reset": False}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
               "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
+    if only_successes:  # (absent otherwise: datasets collected before the option keep their manifests)
+        params["only_successes"] = True
     with _one_collector(out):
         return _collect_into(out, params, episodes, solve_episode, progress)
 
@@ -354,9 +389,13 @@ def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progres
     shards.mkdir(exist_ok=True)
     done = min(_finished_shards(shards), episodes)
     if done < episodes:
-        seeds = episode_seeds or [seed + i for i in range(episodes)]
-        _roll_out(task, solve_episode, make_kwargs, shards, range(done, episodes), seeds, seed, action_noise,
-                  obs_mode, progress)
+        if params.get("only_successes"):
+            _roll_out_successes(task, solve_episode, make_kwargs, out, done, episodes, seed, action_noise, obs_mode,
+                                progress)
+        else:
+            seeds = episode_seeds or [seed + i for i in range(episodes)]
+            _roll_out(task, solve_episode, make_kwargs, shards, range(done, episodes), seeds, seed, action_noise,
+                      obs_mode, progress)
     card_path = out / CARD_NAME
     if card_path.exists():
         try:
@@ -370,16 +409,9 @@ def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progres
 
 def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seeds: list[int], seed: int,
               noise: float, obs_mode: str, progress: bool) -> None:
-    os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
-    import gymnasium as gym
     from tqdm import tqdm
 
-    try:  # the trainers' wrapping, so observations have the keys and layout their VecEnv gives
-        from cvm_bench.agents.env_worker import wrap_maniskill
-    except ImportError:
-        from cvm_bench.agents.envs import _wrap_maniskill as wrap_maniskill
-
-    env = wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
+    env = _make_env(task, make_kwargs, obs_mode)
     try:
         bar = tqdm(ids, total=ids.stop, initial=ids.start, desc=f"collect {task}", unit="ep", file=sys.stderr,
                    disable=not progress, dynamic_ncols=True)
@@ -387,14 +419,77 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seeds:
 
         for i in bar:
             check_interrupted()  # a Ctrl-C swallowed while the last episode's scene was torn down
-            rng = np.random.default_rng([seed, i, 7919])
-            rec = _Recorder(env, noise, rng)
-            result = solve_episode(rec, seeds[i])
-            arrays, values = rec.episode()
-            meta = {"episode_id": i, "episode_seed": seeds[i], "action_space": _space_info(rec.space),
+            arrays, meta = _one_demo(env, solve_episode, seeds[i], np.random.default_rng([seed, i, 7919]), noise)
+            _write_npz(shards / f"ep_{i:06d}.npz", arrays, {"episode_id": i, **meta})
+    finally:
+        env.close()
+
+
+def _make_env(task, make_kwargs, obs_mode):
+    os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
+    import gymnasium as gym
+
+    try:  # the trainers' wrapping, so observations have the keys and layout their VecEnv gives
+        from cvm_bench.agents.env_worker import wrap_maniskill
+    except ImportError:
+        from cvm_bench.agents.envs import _wrap_maniskill as wrap_maniskill
+    return wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
+
+
+def _one_demo(env, solve_episode, episode_seed: int, rng: np.random.Generator, noise: float):
+    rec = _Recorder(env, noise, rng)
+    result = solve_episode(rec, episode_seed)
+    arrays, values = rec.episode()
+    return arrays, {"episode_seed": episode_seed, "action_space": _space_info(rec.space),
                     "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()},
                     "metrics": values}
-            _write_npz(shards / f"ep_{i:06d}.npz", arrays, meta)
+
+
+MAX_TRIES_PER_DEMO = 10
+TRIES_NAME = "tries.json"  # only_successes: how many seeds were tried, which failed (resumable)
+
+
+def _roll_out_successes(task, solve_episode, make_kwargs, out: Path, done: int, episodes: int, seed: int,
+                        noise: float, obs_mode: str, progress: bool) -> None:
+    """Try seeds seed + k, k = 0, 1, ..., keeping successful demos as shards 0..episodes-1; the tries so far are in
+    ``tries.json`` (written after every try) and in each kept shard's ``try_index``, so a resumed collection
+    continues with the next untried seed and writes the same bytes."""
+    from tqdm import tqdm
+
+    from cvm_bench.io import atomic_write_json
+    from cvm_bench.process import check_interrupted
+
+    shards = out / "shards"
+    tries_path = out / TRIES_NAME
+    state = {"tried": 0, "failed": []}
+    if tries_path.exists():
+        from cvm_bench.errors import read_json
+
+        state = read_json(tries_path, "the tried seeds of an only-successes collection (an object)")
+    if done:  # the last kept shard's try is the floor (a kill between the shard and tries.json)
+        _, meta = _read_npz(shards / f"ep_{done - 1:06d}.npz")
+        state["tried"] = max(int(state.get("tried", 0)), int(meta.get("try_index", -1)) + 1)
+    k, failed = int(state.get("tried", 0)), list(state.get("failed", []))
+    limit = MAX_TRIES_PER_DEMO * episodes
+    env = _make_env(task, make_kwargs, obs_mode)
+    try:
+        bar = tqdm(total=episodes, initial=done, desc=f"collect {task} (successes)", unit="ep", file=sys.stderr,
+                   disable=not progress, dynamic_ncols=True)
+        while done < episodes:
+            check_interrupted()
+            if k >= limit:
+                raise ValueError(f"only_successes: {done} successful demos of {task} in {k} tries ({len(failed)} "
+                                 f"failed); {episodes} were asked for (at most {MAX_TRIES_PER_DEMO} tries per demo): "
+                                 f"lower the action noise or the episode count")
+            arrays, meta = _one_demo(env, solve_episode, seed + k, np.random.default_rng([seed, k, 7919]), noise)
+            if bool(arrays["success"].any()):
+                _write_npz(shards / f"ep_{done:06d}.npz", arrays, {"episode_id": done, "try_index": k, **meta})
+                done += 1
+                bar.update(1)
+            else:
+                failed.append(seed + k)
+            k += 1
+            atomic_write_json(tries_path, {"tried": k, "failed": failed})
     finally:
         env.close()
 
@@ -455,6 +550,12 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
         "coverage": (sum(coverages) / len(coverages)) if coverages else None, "size_mb": round(size, 3),
         # per declared metric, the mean over the episodes that have a value (None: none has)
         "metrics": {name: _mean([v for v in vals if v is not None]) for name, vals in metric_values.items()},
+        "only_successes": bool(params.get("only_successes", False)), "kept": episodes, "tried": episodes,
     }
+    if params.get("only_successes"):
+        tries = json.loads((out / TRIES_NAME).read_text()) if (out / TRIES_NAME).exists() else {}
+        card["tried"] = int(tries.get("tried", episodes))
+        card["failed_seeds"] = list(tries.get("failed", []))
+        card["seeds"] = [e["episode_seed"] for e in entries]
     atomic_write_json(out / CARD_NAME, card)
     return card

@@ -100,7 +100,7 @@ class SACConfig:
         unknown = sorted(set(overrides) - set(annotations))
         if unknown:
             raise ValueError(f"unknown {where} key(s) {unknown}; valid keys: {', '.join(annotations)} "
-                             f"(and dataset_episodes, dataset_noise, bonus_updates)")
+                             f"(and dataset_episodes, dataset_noise, dataset_only_successes, bonus_updates)")
         for k, v in overrides.items():
             if k == "hidden":
                 if not isinstance(v, (list, tuple)) or not v or not all(

@@ -60,7 +60,8 @@ BONUS_UPDATES = 500  # module.update calls on the dataset over the run, spread e
 _ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
 
 
-DATASET_KEYS = ("dataset_episodes", "dataset_noise", "bonus_updates")  # offline_kwargs that are not SACConfig's
+DATASET_KEYS = ("dataset_episodes", "dataset_noise", "dataset_only_successes", "bonus_updates")
+"""offline_kwargs that are not SACConfig's."""
 
 
 def check_offline_kwargs(offline_kwargs: dict) -> None:
@@ -73,6 +74,9 @@ def check_offline_kwargs(offline_kwargs: dict) -> None:
         check_episodes(kwargs.pop("dataset_episodes"), "offline_kwargs['dataset_episodes']")
     if "dataset_noise" in kwargs:
         check_noise(kwargs.pop("dataset_noise"), "offline_kwargs['dataset_noise']")
+    if "dataset_only_successes" in kwargs and not isinstance(kwargs.pop("dataset_only_successes"), bool):
+        raise ValueError(f"offline_kwargs['dataset_only_successes'] must be true or false, got "
+                         f"{offline_kwargs['dataset_only_successes']!r}")
     if "bonus_updates" in kwargs:
         n = kwargs.pop("bonus_updates")
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
@@ -93,7 +97,8 @@ def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
     return {"task": card["task"], "obs_mode": card["obs_mode"], "env_kwargs": env_kwargs}
 
 
-def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float = 0.0) -> Path:
+def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float = 0.0,
+                    only_successes: bool = False) -> Path:
     """The dataset directory of ``cfg``: ``cfg.dataset``, or for ``dataset="auto"`` the cache entry of
     (task, obs_mode, action noise, env_kwargs), collected first (``episodes``: default the paper's count;
     ``noise``: the solver's action noise, see ``datasets.collect``) when absent.
@@ -111,11 +116,11 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float 
 
     _, solver_kwargs = get_solver(cfg.task)
     extra = {k: v for k, v in cfg.env_kwargs.items() if solver_kwargs.get(k) != v}
-    out = default_dataset_dir(cfg.task, cfg.obs_mode, noise, 0, extra)
+    out = default_dataset_dir(cfg.task, cfg.obs_mode, noise, 0, extra, only_successes)
     if episodes is not None:
         out = out.with_name(out.name + f"__{int(episodes)}ep")
     collect(cfg.task, episodes=episodes, out_dir=out, obs_mode=cfg.obs_mode, action_noise=noise, env_kwargs=extra,
-            progress=False)
+            progress=False, only_successes=only_successes)
     return out
 
 
@@ -155,7 +160,7 @@ class OfflineTrainer:
         kwargs = dict(cfg.offline_kwargs)
         check_offline_kwargs(kwargs)  # before an "auto" dataset is collected
         self.dataset_dir = resolve_dataset(cfg, kwargs.pop("dataset_episodes", None),
-                                           kwargs.pop("dataset_noise", 0.0))
+                                           kwargs.pop("dataset_noise", 0.0), kwargs.pop("dataset_only_successes", False))
         self.data = offline_data.load(self.dataset_dir, self.device)
         _check_matches(cfg, self.dataset_dir)
         self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))
