@@ -173,3 +173,23 @@ def test_doctor_names_a_missing_physx_gpu_library_without_trying_the_gpu(tmp_pat
     p.write_bytes(b"")
     assert doctor.physx_gpu_verdict(True, lambda: (True, "")) == {"ok": True, "error": None,
                                                                  "library": {**lib, "present": True}}
+
+
+def test_doctor_plan_estimates_a_runs_memory_and_warns_past_the_device(capsys):
+    from cvm_bench.commands import main
+
+    argv = ["doctor", "--plan", "CVM-RoomCoverage-Easy-v1", "--obs-mode", "egocentric", "--set", "sim_backend=torch",
+            "--json"]
+    assert main([*argv, "--num-envs", "64"]) == 0
+    est = json.loads(capsys.readouterr().out)
+    # egocentric: 39 float32 per observation, kept twice (obs, next obs), a discrete action, log-prob, one value,
+    # reward, three flags
+    assert est["obs_shapes"] == {"state": [39]} and est["per_transition"] == 2 * 39 * 4 + 8 + 4 + 4 + 4 + 3
+    assert est["parts"]["rollout"] == est["num_steps"] * 64 * est["per_transition"]
+    assert est["parts"]["mixture buffer"] > 0 and est["parts"]["model"] > 0 and est["warning"] is None
+    assert est["parts"]["per-env state"] >= 64 * 32 * 32 * 4  # CVM's covariance per env (d = 32)
+    assert main([*argv, "--num-envs", "100000000"]) == 0
+    captured = capsys.readouterr()
+    big = json.loads(captured.out)
+    assert big["warning"] and "exceeds 90%" in big["warning"] and "WARNING" in captured.err
+    assert main(["doctor", "--plan", "CVM-Nope-v1"]) == 2

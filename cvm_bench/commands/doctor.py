@@ -31,7 +31,57 @@ def add_parser(sub) -> None:
     p = sub.add_parser("doctor", help="report which sim/render backends work here, and why not")
     p.add_argument("--json", action="store_true", help="print one JSON object alone on stdout (the report goes to stderr)")
     p.add_argument("--timeout", type=float, default=180.0, help="seconds per probe (child process)")
+    p.add_argument("--plan", default=None, metavar="TASK",
+                   help="instead of the probes: the memory a training run of TASK will need (rollout, mixture "
+                        "buffer, model, per-env state), against the device's; with --num-envs, --obs-mode, --method, "
+                        "--set KEY=VALUE (as train)")
+    p.add_argument("--num-envs", type=int, default=None, help="--plan: parallel envs (default: the trainer's)")
+    p.add_argument("--obs-mode", default=None, help="--plan: observation mode (default: the trainer's)")
+    p.add_argument("--method", default="cvm", help="--plan: method (default cvm)")
+    p.add_argument("--set", action="append", default=[], metavar="KEY=VALUE", help="--plan: a TrainConfig field")
     p.set_defaults(func=run)
+
+
+def _plan(args: argparse.Namespace) -> int:
+    from cvm_bench.agents.config import TrainConfig, check_kwargs
+    from cvm_bench.commands.train import _parse_sets
+    from cvm_bench.training import check_method
+    from cvm_bench.training.memory import device_capacity, estimate
+
+    d = {"task": args.plan, "method": args.method, **_parse_sets(args.set)}
+    if args.num_envs is not None:
+        if args.num_envs < 1:
+            raise ValueError(f"--num-envs must be >= 1, got {args.num_envs}")
+        d["num_envs"] = args.num_envs
+    if args.obs_mode is not None:
+        d["obs_mode"] = args.obs_mode
+    cfg = TrainConfig.from_dict(d)
+    check_method(cfg.method, cfg.regime)
+    check_kwargs(cfg)
+    if cfg.sim_backend != "torch":
+        from cvm_bench.agents.envs import check_task
+
+        check_task(cfg.task)
+    est = estimate(cfg)
+    where, cap = device_capacity(cfg.device)
+    est["device"], est["device_bytes"] = where, cap
+    warn = cap is not None and est["total"] > 0.9 * cap
+    est["warning"] = (f"the estimate ({est['total'] / 2**30:.1f} GiB) exceeds 90% of {where}: lower --num-envs, "
+                      f"num_steps or the mixture buffer's capacity (method_kwargs buffer_capacity)") if warn else None
+    gib = 2**30
+    print(f"memory plan: {cfg.task}, {cfg.method}, obs {cfg.obs_mode} {est['obs_shapes']}, N = {cfg.num_envs} envs x "
+          f"T = {cfg.num_steps} steps ({est['per_transition']:,} bytes per stored transition)")
+    for k, v in est["parts"].items():
+        print(f"  {k:15s} {v / gib:9.3f} GiB")
+    print(f"  {'total':15s} {est['total'] / gib:9.3f} GiB   (device: {where})")
+    print("  an estimate: the simulator's own buffers and the framework's workspace come on top")
+    if warn:
+        print(f"WARNING: {est['warning']}")
+    if args.json:
+        from cvm_bench.commands import emit_json
+
+        emit_json(args, est)
+    return 0
 
 
 def _child(code: str, timeout: float, all_lines: bool = False) -> tuple[bool, str | list[str]]:
@@ -333,6 +383,8 @@ def _print_human(r: dict) -> None:
 
 
 def run(args: argparse.Namespace) -> int:
+    if args.plan is not None:
+        return _plan(args)
     report = collect(timeout=args.timeout)
     _print_human(report)
     if args.json:
