@@ -16,7 +16,7 @@ import pytest
 from cvm_bench import commands
 from cvm_bench.commands import main
 
-VERBS = ("doctor", "solve", "collect", "train", "run", "leaderboard", "export", "report", "coverage-map", "throughput")
+VERBS = ("doctor", "solve", "collect", "train", "run", "leaderboard", "export", "normalize", "report", "coverage-map", "throughput")
 
 
 def test_every_verb_is_one_explicit_module():
@@ -144,6 +144,7 @@ def test_out_that_is_a_file_is_one_line_in_every_command(tmp_path, results_dir, 
         "train": ["train", "--task", "PushCube-v1", "--steps", "64", "--out", str(blocker)],
         "throughput": ["throughput", "--task", "PushCube-v1", "--methods", "ppo", "--steps", "1",
                        "--out", str(blocker / "d")],
+        "normalize": ["normalize", "quick", "--episodes", "1", "--out", str(blocker / "n.json")],
     }
     for name, argv in cases.items():
         assert main(argv) in (1, 2), name

@@ -27,6 +27,9 @@ def run(args: argparse.Namespace) -> int:
 
     if args.episodes < 1:
         raise ValueError(f"--episodes must be an int >= 1, got {args.episodes}")
+    from pathlib import Path
+
+    Path(args.out).parent.mkdir(parents=True, exist_ok=True)  # a bad --out fails now, not after the measurement
     suite = load_suite(args.suite)
     tasks = [t.strip() for t in args.tasks.split(",") if t.strip()] if args.tasks else None
     torch.set_num_threads(1)

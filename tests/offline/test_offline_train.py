@@ -58,7 +58,7 @@ def test_offline_flags_are_checked(grasp_dataset, tmp_path, capsys):
         (["--task", "CVM-Handover-v1", "--regime", "offline", "--dataset", str(grasp_dataset)], "is of CVM-Grasp-v1"),
         (["--task", "CVM-Grasp-v1", "--regime", "offline", "--dataset", str(tmp_path)], "not a dataset directory"),
         (["--task", "CVM-Grasp-v1", "--regime", "offline", "--dataset", str(grasp_dataset),
-          "--set", 'offline_kwargs={"dataset_noise": 2}'], "dataset_noise must be a number in [0, 1], got 2"),
+          "--set", 'offline_kwargs={"dataset_noise": 2}'], "offline_kwargs['dataset_noise'] must be a number in [0, 1], got 2"),
     ]
     for args, match in cases:
         assert main(base + args) == 2, args

@@ -58,7 +58,7 @@ def test_config_is_checked_and_presets_follow_the_tables():
     assert SACConfig.preset("navigation").hidden == (256, 256)  # Table 6
     assert SACConfig.preset("manipulation").hidden == (256, 256, 256)  # Table 7
     assert SACConfig.preset("manipulation", hidden=[8, 8], bc_weight=2.0) == SACConfig(hidden=(8, 8), bc_weight=2.0)
-    with pytest.raises(ValueError, match=r"unknown offline setting\(s\) \['betta'\]; valid keys: algo, hidden"):
+    with pytest.raises(ValueError, match=r"unknown offline_kwargs key\(s\) \['betta'\]; valid keys: algo, hidden"):
         SACConfig.preset("navigation", betta=1.0)
     with pytest.raises(ValueError, match="unknown domain 'space'"):
         SACConfig.preset("space")
