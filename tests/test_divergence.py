@@ -86,11 +86,12 @@ def test_offline_learning_rate_that_diverges(tmp_path):
     from cvm_bench.offline.datasets import collect
 
     ds = tmp_path / "ds"
-    collect(EASY, episodes=2, out_dir=ds, env_kwargs={"max_episode_steps": 20, "layout_seed": 0}, progress=False)
+    collect(EASY, episodes=2, out_dir=ds, env_kwargs={"max_episode_steps": 20, "layout_seed": 0, "sim_backend": "torch"},
+            progress=False)
     from cvm_bench.offline.train import offline_defaults
 
     cfg = TrainConfig(**offline_defaults(ds), method="sac+bc", regime="offline", dataset=str(ds), total_steps=30,
-                      num_steps=10, eval_episodes=1,
+                      num_steps=10, eval_episodes=1, sim_backend="torch", device="cpu",
                       tensorboard=False, checkpoint_every=1,
                       offline_kwargs={"actor_lr": 1e30, "critic_lr": 1e30, "alpha_lr": 1e30})
     with pytest.raises(DivergenceError) as e:
@@ -103,7 +104,7 @@ def test_offline_learning_rate_that_diverges(tmp_path):
     env.pop("CVM_BENCH_DEBUG", None)
     r = subprocess.run([sys.executable, "-m", "cvm_bench", "train", "--task", EASY, "--method", "sac+bc",
                         "--regime", "offline", "--dataset", str(ds), "--steps", "30", "--no-progress",
-                        "--out", str(tmp_path / "cli"), "--eval-episodes", "1",
+                        "--out", str(tmp_path / "cli"), "--eval-episodes", "1", "--set", "sim_backend=torch",
                         "--set", 'offline_kwargs={"actor_lr": 1e30, "critic_lr": 1e30, "alpha_lr": 1e30}'],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == DIVERGED_EXIT, r.stderr

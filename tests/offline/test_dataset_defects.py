@@ -139,29 +139,34 @@ def test_cli_names_the_file_in_one_line_and_exits_1(tmp_path, grasp_dataset):
     assert len(lines) == 1 and "card.json: not valid JSON" in lines[0] and "Traceback" not in r.stderr
 
 
+NAV = "CVM-RoomCoverage-Easy-v1"
+TORCH_NAV = {"max_episode_steps": 30, "layout_seed": 0, "sim_backend": "torch"}  # seconds per dataset
+
+
 def test_a_damaged_shard_on_a_collect_rerun_is_named(tmp_path):
     out = tmp_path / "g"
-    collect("CVM-Grasp-v1", episodes=2, out_dir=out, progress=False)
+    collect(NAV, episodes=2, out_dir=out, progress=False, env_kwargs=TORCH_NAV)
     shard = out / "shards" / "ep_000001.npz"
     shard.write_bytes(shard.read_bytes()[:100])
     (out / "card.json").unlink()  # the rerun must assemble again, reading every shard
     with pytest.raises(CorruptFileError, match="ep_000001.npz: damaged episode shard"):
-        collect("CVM-Grasp-v1", episodes=2, out_dir=out, progress=False)
-    r = _cli("collect", "CVM-Grasp-v1", "--episodes", "2", "--out", str(out), cwd=tmp_path)
+        collect(NAV, episodes=2, out_dir=out, progress=False, env_kwargs=TORCH_NAV)
+    r = _cli("collect", NAV, "--episodes", "2", "--out", str(out), "--sim-backend", "torch", "--env-kwargs",
+             json.dumps({k: v for k, v in TORCH_NAV.items() if k != "sim_backend"}), cwd=tmp_path)
     assert r.returncode == 1 and "ep_000001.npz: damaged episode shard" in r.stderr, r.stderr
     assert "Traceback" not in r.stderr
     shard.unlink()  # what the message says to do: that episode is rolled out again, the same bytes
-    card = collect("CVM-Grasp-v1", episodes=2, out_dir=out, progress=False)
+    card = collect(NAV, episodes=2, out_dir=out, progress=False, env_kwargs=TORCH_NAV)
     assert card["episodes"] == 2
     ref = tmp_path / "ref"
-    collect("CVM-Grasp-v1", episodes=2, out_dir=ref, progress=False)
+    collect(NAV, episodes=2, out_dir=ref, progress=False, env_kwargs=TORCH_NAV)
     a, b = offline_data.load(out), offline_data.load(ref)
     assert np.array_equal(a.actions.numpy(), b.actions.numpy())
 
 
 def test_a_corrupt_collect_manifest_is_named(tmp_path):
     out = tmp_path / "g"
-    collect("CVM-Grasp-v1", episodes=1, out_dir=out, progress=False)
+    collect(NAV, episodes=1, out_dir=out, progress=False, env_kwargs=TORCH_NAV)
     (out / "collect.json").write_text("not json")
     with pytest.raises(CorruptFileError, match="collect.json: not valid JSON"):
-        collect("CVM-Grasp-v1", episodes=1, out_dir=out, progress=False)
+        collect(NAV, episodes=1, out_dir=out, progress=False, env_kwargs=TORCH_NAV)

@@ -103,10 +103,15 @@ def test_load_names_a_missing_dataset(tmp_path):
 
 
 REPLAY = """
-import sys, tyro, cvm_bench.tasks
+import glob, os, shutil, sys, tyro, cvm_bench.tasks
 cvm_bench.tasks.load_task_modules()
 from mani_skill.trajectory import replay_trajectory as r
-r.main(tyro.cli(r.Args, args=sys.argv[1:]))
+traj = sys.argv[1]
+for i, extra in enumerate(([], ["--use-env-states"])):  # both modes in one process (one ManiSkill import)
+    r.main(tyro.cli(r.Args, args=["--traj-path", traj, "-b", "physx_cpu", "-o", "state", "--save-traj",
+                                  "--allow-failure", "--count", "1", *extra]))
+    for p in glob.glob(os.path.join(os.path.dirname(traj), "trajectories.state.*")):
+        shutil.move(p, p.replace("trajectories.state.", f"mode{i}.trajectories.state."))
 """
 
 
@@ -132,42 +137,42 @@ def test_maniskills_replay_tool_replays_our_datasets_by_actions_and_by_env_state
         assert all(v.shape[0] == T + 1 for grp in g["env_states"].values() for v in grp.values())
         recorded = g["obs/state"][:]
     env = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}
-    for extra in ([], ["--use-env-states"]):
-        for old in d.glob("trajectories.state.*"):
-            old.unlink()
-        r = subprocess.run([sys.executable, "-c", REPLAY, "--traj-path", str(d / "trajectories.h5"), "-b", "physx_cpu",
-                            "-o", "state", "--save-traj", "--allow-failure", "--count", "1", *extra],
-                           capture_output=True, text=True, env=env, timeout=300)
-        assert r.returncode == 0, r.stderr[-3000:]
-        assert "1/1=100.00% demos saved" in r.stdout + r.stderr
-        with h5py.File(next(d.glob("trajectories.state.*.h5"))) as f:
+    r = subprocess.run([sys.executable, "-c", REPLAY, str(d / "trajectories.h5")], capture_output=True, text=True,
+                       env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    assert (r.stdout + r.stderr).count("1/1=100.00% demos saved") == 2
+    for mode in (0, 1):  # by actions, by env states
+        with h5py.File(next(d.glob(f"mode{mode}.trajectories.state.*.h5"))) as f:
             replayed = f["traj_0/obs"][:]
         assert replayed.shape == recorded.shape  # T + 1 rows, the same state layout
-        if extra:  # the first recorded state, set back: the reset observation exactly
+        if mode:  # the first recorded state, set back: the reset observation exactly
             np.testing.assert_allclose(replayed[0], recorded[0], atol=1e-5)
 
 
 def test_only_successes_keeps_the_solved_demos_resumably_and_says_how_many_were_tried(tmp_path):
-    """With 1% action noise the Handover solver fails some demos: only the successes are kept, the card says
-    tried / kept and which seeds failed, and a collection killed half way resumes to the same bytes."""
-    kw = dict(episodes=3, action_noise=0.01, only_successes=True, progress=False)
-    card = collect("CVM-Handover-v1", out_dir=tmp_path / "a", **kw)
+    """With heavy action noise and a short horizon the explorer fails some demos (the bimanual solvers do with 1%
+    noise: Handover kept 3 of 7): only the successes are kept, the card says tried / kept and which seeds failed,
+    and a collection stopped half way resumes to the same bytes. The torch simulator: seconds, not minutes."""
+    task = "CVM-RoomCoverage-Easy-v1"
+    kw = dict(episodes=3, action_noise=0.5, only_successes=True, progress=False,
+              env_kwargs={"max_episode_steps": 120, "layout_seed": 0, "sim_backend": "torch"})
+    card = collect(task, out_dir=tmp_path / "a", **kw)
     assert card["only_successes"] and card["kept"] == 3 and card["success_rate"] == 1.0
-    assert card["tried"] == 3 + len(card["failed_seeds"]) and card["failed_seeds"]  # some failed (seeds 2-5)
+    assert card["tried"] == 3 + len(card["failed_seeds"]) and card["failed_seeds"]  # some failed
     assert sorted(card["seeds"] + card["failed_seeds"]) == list(range(card["tried"]))
     data = offline_data.load(tmp_path / "a")
     assert bool(data.success.reshape(-1).any()) and data.num_trajectories == 3
     # a collection stopped after one kept demo continues with the next untried seed: the same dataset
-    part = collect("CVM-Handover-v1", out_dir=tmp_path / "b", **{**kw, "episodes": 1})
+    part = collect(task, out_dir=tmp_path / "b", **{**kw, "episodes": 1})
     assert part["kept"] == 1
     (tmp_path / "b" / "card.json").unlink()
-    again = collect("CVM-Handover-v1", out_dir=tmp_path / "b", **kw)
+    again = collect(task, out_dir=tmp_path / "b", **kw)
     assert {k: again[k] for k in ("seeds", "tried", "failed_seeds")} == {k: card[k] for k in ("seeds", "tried",
                                                                                                 "failed_seeds")}
     with h5py.File(tmp_path / "a" / "trajectories.h5") as fa, h5py.File(tmp_path / "b" / "trajectories.h5") as fb:
         assert np.array_equal(fa["traj_2/actions"][:], fb["traj_2/actions"][:])
     with pytest.raises(ValueError, match="does not take episode_seeds"):
-        collect("CVM-Handover-v1", out_dir=tmp_path / "c", episode_seeds=[1, 2], **{**kw, "episodes": 2})
+        collect(task, out_dir=tmp_path / "c", episode_seeds=[1, 2], **{**kw, "episodes": 2})
 
 
 def test_only_successes_with_no_success_is_named(tmp_path):
