@@ -191,6 +191,28 @@ class BimanualPepperEnv(BaseEnv):
         check_reset_args(type(self).__name__, self.num_envs, seed, options)
         return super().reset(seed=seed, options=options)
 
+    def _velocity_cleared(self) -> list:
+        """What a reset zeroes the velocities of: the merged (all-env) objects and the two arms, a count that does
+        not grow with N (ManiSkill's own loop goes over every per-env actor: 2 masked writes, i.e. host syncs on
+        the GPU sim, per object per env)."""
+        return [self.pepper, *self.distractors, *self.scene.articulations.values()]
+
+    def _clear_sim_state(self):
+        """ManiSkill's, through the merged actors and the articulations only (see ``_velocity_cleared``)."""
+        n = self.num_envs
+        zeros3 = torch.zeros((n, 3), device=self.device)
+        for obj in self._velocity_cleared():
+            if isinstance(obj, Actor):
+                obj.set_linear_velocity(zeros3)
+                obj.set_angular_velocity(zeros3)
+            else:
+                obj.set_qvel(torch.zeros((n, obj.max_dof), device=self.device))
+                obj.set_root_linear_velocity(zeros3)
+                obj.set_root_angular_velocity(zeros3)
+        if self.gpu_sim_enabled:
+            self.scene._gpu_apply_all()
+            self.scene._gpu_fetch_all()
+
     def set_state_dict(self, state: dict, env_idx: torch.Tensor = None):
         """ManiSkill's, after checking that ``state`` has ``get_state_dict()``'s keys and shapes (a named error)."""
         check_state_dict(type(self).__name__, self.get_state_dict(), state,

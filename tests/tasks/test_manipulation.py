@@ -269,3 +269,29 @@ def test_visual_obs_carry_no_object_pose(task):
         assert not torch.equal(before[top], after[top]), top
     for env in envs:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["CVM-Grasp-v1", "CVM-TargetedHandover-v1"])
+def test_a_reset_clears_velocities_through_the_merged_objects_alone(task):
+    """ManiSkill's _clear_sim_state writes every per-env actor (2 masked writes, host syncs on the GPU sim, per
+    object per env: 18 N for TargetedHandover); ours writes the merged objects and the two arms, whatever N, and
+    still leaves nothing moving after a reset."""
+    import re
+
+    env = gym.make(task, camera_size=CAM, obs_mode="state").unwrapped
+    try:
+        env.reset(seed=0)
+        touched = env._velocity_cleared()
+        names = [o.name for o in touched]
+        assert len(touched) == 1 + len(env.distractors) + 2 and not any(re.search(r"-\d+$", n) for n in names[:-2])
+        per_env = [k for k, a in env.scene.actors.items() if a.px_body_type == "dynamic"]
+        assert len(per_env) == 1 + len(env.distractors)  # what ManiSkill's loop writes, times N on the GPU sim
+        for _ in range(5):
+            env.step(env.action_space.sample())
+        env.reset(seed=1)
+        for obj in [env.pepper, *env.distractors]:
+            assert float(obj.linear_velocity.abs().max()) == 0.0 and float(obj.angular_velocity.abs().max()) == 0.0
+        for art in env.scene.articulations.values():
+            assert float(art.qvel.abs().max()) == 0.0
+    finally:
+        env.close()
