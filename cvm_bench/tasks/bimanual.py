@@ -63,6 +63,7 @@ from cvm_bench.tasks.common import (
     check_action,
     check_reconfiguration,
     check_robot_uids,
+    render_material,
 )
 from cvm_bench.tasks.env_api import check_reset_args, check_state_dict
 from cvm_bench.tasks.objects import ObjectAsset, distractor_asset, pepper_asset
@@ -233,7 +234,7 @@ class BimanualPepperEnv(BaseEnv):
         for f in asset.collision_files:
             builder.add_convex_collision_from_file(f, material=material, density=density)
         for f, rgba in asset.visual:
-            builder.add_visual_from_file(f, material=sapien.render.RenderMaterial(base_color=list(rgba)))
+            builder.add_visual_from_file(f, material=render_material(self._materials, rgba))
         builder.set_scene_idxs([scene_idx])
         builder.initial_pose = sapien.Pose(p=[0.0, 2.0 + scene_idx * 1e-3, 0.1 + asset.rest_z])
         actor = builder.build(name=f"{name}-{scene_idx}")
@@ -241,6 +242,7 @@ class BimanualPepperEnv(BaseEnv):
         return actor
 
     def _load_scene(self, options: dict):
+        self._materials: dict = {}  # one RenderMaterial per colour for this build (tasks.common.render_material)
         self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
         n = self.num_envs

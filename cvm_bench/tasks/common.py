@@ -20,7 +20,7 @@ from cvm_bench.devices import host_reads_free
 from cvm_bench.tasks.actions import _as_tensor, _describe, check_array_action
 
 __all__ = ["ARM_BASE_Y", "arm_base_poses", "check_action", "check_array_action", "check_reconfiguration",
-           "check_robot_uids"]
+           "check_robot_uids", "render_material"]
 
 # ----------------------------------------------------------------- arm base poses
 ARM_BASE_Y = 0.75
@@ -37,6 +37,18 @@ def arm_base_poses() -> tuple[sapien.Pose, sapien.Pose]:
         sapien.Pose([0.0, -ARM_BASE_Y, 0.0], q=euler2quat(0, 0, np.pi / 2)),
         sapien.Pose([0.0, ARM_BASE_Y, 0.0], q=euler2quat(0, 0, -np.pi / 2)),
     )
+
+
+# --------------------------------------------------------------- render materials
+def render_material(cache: dict, rgba) -> sapien.render.RenderMaterial:
+    """One ``RenderMaterial`` per colour in ``cache`` (a dict the caller keeps for one scene build): each one costs
+    ~30 ms without a renderer, and a scene's many objects share a few colours. Per build, never across builds
+    (a material belongs to the render engine it was made in)."""
+    key = tuple(round(float(c), 6) for c in rgba)
+    mat = cache.get(key)
+    if mat is None:
+        mat = cache[key] = sapien.render.RenderMaterial(base_color=list(key))
+    return mat
 
 
 # ------------------------------------------------------------------- robot uids

@@ -239,9 +239,10 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
             # forget layouts no record refers to any more (a host read, once per layout change)
             used = set(self._last["version"].cpu().tolist()) | {self._plan_version}
             self._plan_history = {v: p for v, p in self._plan_history.items() if v in used}
+        materials: dict = {}  # one RenderMaterial per colour for the whole build (tasks.common.render_material)
         for i, plan in enumerate(plans):  # scene building: once per reconfiguration
-            build_plan(self.scene, i, plan)
-        self._goal_marker = build_goal_marker(self.scene)
+            build_plan(self.scene, i, plan, materials)
+        self._goal_marker = build_goal_marker(self.scene, materials)
         if self._coverage is None:
             # "auto": the torch path on the env device with the GPU sim (no host sync per step), the
             # numpy/open3d reference with the CPU sim (fastest for one env there)

@@ -14,6 +14,7 @@ import numpy as np
 import sapien
 
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.tasks.common import render_material
 from cvm_bench.tasks.room_task import (  # re-exported: the layout arguments are SAPIEN-free
     as_plan,
     as_pool,
@@ -31,20 +32,22 @@ from cvm_bench.tasks.rover_spec import (
 __all__ = ["GOAL_POST", "ROOM_COLOURS", "as_plan", "as_pool", "as_seed", "build_goal_marker", "build_plan"]
 
 
-def build_goal_marker(scene):
+def build_goal_marker(scene, materials: dict | None = None):
     """One red post per sub-scene of ``scene`` (kinematic, no collision; the env moves it to the goal
     every episode) -> the merged Actor."""
     b = scene.create_actor_builder()
-    red = sapien.render.RenderMaterial(base_color=[*GOAL_COLOUR, 1.0])
+    red = render_material({} if materials is None else materials, [*GOAL_COLOUR, 1.0])
     b.add_box_visual(sapien.Pose([0, 0, GOAL_POST[2]]), list(GOAL_POST), material=red)
     b.initial_pose = sapien.Pose([0.0, 0.0, 0.0])
     return b.build_kinematic("goal_marker")
 
 
-def build_plan(scene, i: int, plan: FloorPlan) -> None:
+def build_plan(scene, i: int, plan: FloorPlan, materials: dict | None = None) -> None:
     """Static actors of sub-scene i: one for the walls, one for the floor slabs, one per ramp (every
-    builder with an initial pose: ManiSkill warns about builders without one)."""
-    grey = sapien.render.RenderMaterial(base_color=[*WALL_COLOUR, 1.0])
+    builder with an initial pose: ManiSkill warns about builders without one). ``materials``: the build's
+    colour -> RenderMaterial cache (``tasks.common.render_material``), shared by every sub-scene."""
+    materials = {} if materials is None else materials
+    grey = render_material(materials, [*WALL_COLOUR, 1.0])
     walls = scene.create_actor_builder()
     for x0, y0, z0, x1, y1, z1 in plan.wall_boxes():
         pose = sapien.Pose([(x0 + x1) / 2, (y0 + y1) / 2, (z0 + z1) / 2])
@@ -61,7 +64,7 @@ def build_plan(scene, i: int, plan: FloorPlan) -> None:
         if k in upper_wells:
             continue
         colour = ROOM_COLOURS[k % len(ROOM_COLOURS)] if room.kind == "room" else np.array(CORRIDOR_COLOUR)
-        mat = sapien.render.RenderMaterial(base_color=[*colour.tolist(), 1.0])
+        mat = render_material(materials, [*colour.tolist(), 1.0])
         z1 = room.floor * plan.floor_height
         for x0, y0, x1, y1 in room.rects:
             pose = sapien.Pose([(x0 + x1) / 2, (y0 + y1) / 2, z1 - plan.slab_thickness / 2])
@@ -74,9 +77,9 @@ def build_plan(scene, i: int, plan: FloorPlan) -> None:
     floors.build_static(f"floors_{i}")
 
     for k, rp in enumerate(plan.ramps):
-        build_ramp(scene, i, k, plan, rp)
+        build_ramp(scene, i, k, plan, rp, materials)
 
-def build_ramp(scene, i: int, k: int, plan: FloorPlan, rp) -> None:
+def build_ramp(scene, i: int, k: int, plan: FloorPlan, rp, materials: dict | None = None) -> None:
     """A tilted box whose top face runs from the low floor at the ramp's low edge to the high floor."""
     (lx, ly), (hx, hy) = rp.end_points()
     zl, zh = rp.floor_low * plan.floor_height, rp.floor_high * plan.floor_height
@@ -98,7 +101,8 @@ def build_ramp(scene, i: int, k: int, plan: FloorPlan, rp) -> None:
     b = scene.create_actor_builder()
     half = [length / 2, width / 2, th / 2]
     b.add_box_collision(sapien.Pose(), half)
-    b.add_box_visual(sapien.Pose(), half, material=sapien.render.RenderMaterial(base_color=[*RAMP_COLOUR, 1]))
+    b.add_box_visual(sapien.Pose(), half, material=render_material({} if materials is None else materials,
+                                                                    [*RAMP_COLOUR, 1]))
     b.initial_pose = sapien.Pose(centre.tolist(), q)
     b.set_scene_idxs([i])
     b.build_static(f"ramp_{i}_{k}")

@@ -295,3 +295,23 @@ def test_a_reset_clears_velocities_through_the_merged_objects_alone(task):
             assert float(art.qvel.abs().max()) == 0.0
     finally:
         env.close()
+
+
+@pytest.mark.parametrize("task", ["CVM-TargetedHandover-v1", "CVM-RoomCoverage-Hard-v1"])
+def test_a_scene_build_makes_one_render_material_per_colour(task, monkeypatch):
+    import sapien
+
+    made = []
+    real = sapien.render.RenderMaterial
+
+    def counting(*a, **k):
+        made.append(tuple(k.get("base_color", ())))
+        return real(*a, **k)
+
+    monkeypatch.setattr(sapien.render, "RenderMaterial", counting)
+    kw = {"camera_size": CAM} if "Handover" in task else {"image_size": 16, "layout_seed": 0}
+    env = gym.make(task, obs_mode="state", **kw)
+    env.reset(seed=0)
+    env.close()
+    ours = [c for c in made if c]  # (the robots' own materials come from their URDF loader, not from here)
+    assert ours and len(ours) == len(set(ours))  # never the same colour twice
