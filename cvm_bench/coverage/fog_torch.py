@@ -120,8 +120,10 @@ class TorchCoverage:
         self._recount()
         self._raycaster = None
 
-    def _unseen_state(self) -> torch.Tensor:
-        return self.floor_mask.to(torch.uint8) + self.seeable.to(torch.uint8)  # 2 floor, 1 stairwell, 0 else
+    def _unseen_state(self, idx: torch.Tensor | None = None) -> torch.Tensor:
+        """The fog of fresh maps (2 floor, 1 stairwell, 0 else): all N, or the rows ``idx`` alone."""
+        fm, se = (self.floor_mask, self.seeable) if idx is None else (self.floor_mask[idx], self.seeable[idx])
+        return fm.to(torch.uint8) + se.to(torch.uint8)
 
     def _recount(self) -> None:
         self.revealed_cells = (self.floor_mask & (self.fog == 0)).sum((2, 3))
@@ -137,7 +139,7 @@ class TorchCoverage:
             self.revealed_cells.zero_()
             return
         idx = torch.as_tensor(env_idx, device=self.device)
-        self.fog[idx] = self._unseen_state()[idx]
+        self.fog[idx] = self._unseen_state(idx)  # the idx rows only: no full-N temporaries
         self.revealed_cells[idx] = 0
 
     @property
