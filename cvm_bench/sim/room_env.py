@@ -350,7 +350,7 @@ class TorchRoomCoverageEnv(EpisodeRecords, RoomTier, gym.Env):
         if not self.auto_reset:
             self._max_traj_len += 1  # host-side bound of the trajectory rows
             if self._max_traj_len >= self._traj.shape[1]:
-                self._grow_trajectories()
+                self._bound_or_grow_trajectories()
         pose = self._pose = self._pose_floor()
         self._update_coverage(pose)
         self._record_masked(pose, None)

@@ -357,7 +357,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         """Per control step, after the physics (and, on GPU, after ManiSkill fetched the new state)."""
         self._max_traj_len += 1  # host-side bound on every env's trajectory length: no device sync
         if self._max_traj_len >= self._traj.shape[1]:
-            self._grow_trajectories()
+            self._bound_or_grow_trajectories()
         pose = self._pose = self._pose_floor()  # read once per step; evaluate() and the obs reuse it
         self._update_coverage(pose)
         self._record_pose(pose)

@@ -52,6 +52,15 @@ class EpisodeRecords:
         self._traj[env_idx, row] = pose[env_idx]
         self._traj_len[env_idx] = self._traj_len[env_idx] + 1
 
+    def _bound_or_grow_trajectories(self) -> None:
+        """The host-side bound ``_max_traj_len`` reached the buffer: after partial resets it overstates (it counts
+        steps since the last full reset), so read the true longest trajectory first, a host read once per buffer
+        length of steps, and grow only when an episode really is that long. An auto-reset batch's buffer then
+        never outgrows its episodes' time limit."""
+        self._max_traj_len = int(self._traj_len.max()) + 1
+        if self._max_traj_len >= self._traj.shape[1]:
+            self._grow_trajectories()
+
     def _grow_trajectories(self) -> None:
         """Double the trajectory buffers (an episode outgrew them; the env does not know its time limit)."""
 

@@ -277,3 +277,24 @@ def test_cuda_batch_steps_without_host_syncs():
         torch.cuda.set_sync_debug_mode("default")
     assert obs["sensor_data"]["rover_camera"]["depth"].device.type == "cuda"
     assert float(info["coverage"].mean()) > 0
+
+
+def test_partial_resets_do_not_grow_the_trajectory_buffers(monkeypatch):
+    """Envs reset one at a time (a GPU batch's partial resets): the host-side length bound overstates, but the
+    buffers grow only for an episode that is really that long."""
+    from cvm_bench.tasks.room_records import EpisodeRecords
+
+    monkeypatch.setattr(EpisodeRecords, "TRAJECTORY_CAPACITY", 8)
+    env = gym.make("CVM-RoomCoverage-Easy-v1", num_envs=2, sim_backend="torch", device="cpu", auto_reset=False,
+                   layout_seed=0, obs_mode="state").unwrapped
+    env.reset(seed=0)
+    for t in range(40):
+        env.step(torch.zeros(2, dtype=torch.long))
+        if t % 3 == 2:
+            env.reset(options={"env_idx": [t % 2]})  # one env at a time: never both
+    assert env._traj.shape[1] == 8 and int(env._traj_len.max()) < 8  # episodes of at most 6 steps
+    for _ in range(12):  # one really long episode: the buffer grows for it
+        env.step(torch.zeros(2, dtype=torch.long))
+    longest = int(env._traj_len.max())  # about 17 rows now
+    assert longest < env._traj.shape[1] <= 2 * longest and len(env.last_episode_records() or []) == 2
+    env.close()
