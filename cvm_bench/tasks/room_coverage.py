@@ -305,12 +305,20 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         q = torch.tensor([[1.0, 0.0, 0.0, 0.0]], device=p.device).expand(len(p), 4)
         self._goal_marker.set_pose(Pose.create_from_pq(p, q))
 
+    def _apply_poses(self) -> None:
+        """Poses set outside a reset (the goal marker) reach the GPU sim's buffers only when applied: push them
+        and fetch the state back (ManiSkill does this itself inside reset only). A no-op on the CPU sim."""
+        if self.gpu_sim_enabled:
+            self.scene._gpu_apply_all()
+            self.scene._gpu_fetch_all()
+
     def set_goal(self, goal: torch.Tensor) -> None:
         """Put every env's goal at ``goal`` ((N, 3) float32 x, y, floor on the env device): the success
         test, the marker post and the observations follow at once. For tests and scripted curricula."""
         goal = torch.as_tensor(goal, dtype=torch.float32, device=self.device).reshape(self.num_envs, 3)
         self._goal = goal.clone()
         self._place_marker(self._goal, self._floor_height)
+        self._apply_poses()
         self._at_goal_steps = torch.zeros_like(self._at_goal_steps)
         self._goal_obs = self._detect_goal(self._pose)
 
@@ -402,6 +410,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
             self._at_goal_steps[rows] = hold
             self._goal = goal
             self._place_marker(goal, self._floor_height)
+            self._apply_poses()
         self._scan = self._depth_scan(pose)
         if self._egocentric:
             self._goal_obs = self._detect_goal(pose)

@@ -586,3 +586,26 @@ def test_gpu_subscenes_are_spaced_apart(task):
     env = gym.make(task, obs_mode="state", sim_config={"spacing": 40}).unwrapped
     assert env.sim_config.spacing == 40
     env.close()
+
+
+def test_a_goal_set_outside_reset_is_pushed_to_the_gpu_buffers(monkeypatch):
+    """On the GPU sim a pose set outside reset reaches the simulation only when applied: set_goal and
+    set_state_dict push it (and fetch back); the CPU sim needs nothing."""
+    env = gym.make("CVM-RoomCoverage-Easy-v1", obs_mode="state", layout_seed=0).unwrapped
+    env.reset(seed=0)
+    calls = []
+    monkeypatch.setattr(env.scene, "_gpu_apply_all", lambda: calls.append("apply"))
+    monkeypatch.setattr(env.scene, "_gpu_fetch_all", lambda: calls.append("fetch"))
+    state = env.get_state_dict()
+    env.set_goal(env.goal.clone())
+    assert calls == []  # the CPU sim: nothing to push
+    monkeypatch.setattr(type(env), "gpu_sim_enabled", property(lambda self: True))
+    env.set_goal(env.goal.clone())
+    assert calls == ["apply", "fetch"]
+    calls.clear()
+    from mani_skill.envs.sapien_env import BaseEnv
+
+    monkeypatch.setattr(BaseEnv, "set_state_dict", lambda self, *a, **k: None)  # ManiSkill's own part (GPU only)
+    env.set_state_dict(state)
+    assert calls[-2:] == ["apply", "fetch"]
+    env.close()
