@@ -20,7 +20,8 @@ reward scale; the paper states lambda_BC but not the Q scale), else 1.
 ``algo="bc"`` trains the same actor on the BC term only: the behaviour-cloning baseline.
 
 Image observations go through ``networks.ObsEncoder`` (the online conv encoder); it is trained
-by the critic loss and the actor reads its detached features (DrQ's convention). State
+by the critic loss and the actor reads its detached features (DrQ's convention), and every minibatch's images
+are randomly shifted by up to ``shift_pad`` (4) pixels (DrQ's augmentation, :func:`random_shift`). State
 vectors are standardised with the dataset's mean and std (dims the dataset never varies are
 zeroed, see ``_input_scale``). All tensors live on one device;
 an update makes no host sync except the optional ``metrics`` read-out.
@@ -36,7 +37,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cvm_bench.agents import sampling
-from cvm_bench.agents.networks import ObsEncoder
+from cvm_bench.agents.networks import IMAGE_KEYS, ObsEncoder
 from cvm_bench.agents.types import EnvSpec, Obs
 
 ALGOS = ("sac_bc", "bc")
@@ -65,6 +66,9 @@ class SACConfig:
     """lambda_BC."""
     q_normalize: bool = True
     """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
+    shift_pad: int = 4
+    """Image observations: DrQ's random shift, each image of a minibatch moved by up to ``shift_pad`` pixels each
+    way (replicate padding), obs and next obs independently; 0 turns it off. State-only data: no effect (no draw)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -72,6 +76,8 @@ class SACConfig:
         for name in ("batch_size", "num_q"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r} must be >= 1")
+        if self.shift_pad < 0:
+            raise ValueError(f"SACConfig.shift_pad={self.shift_pad!r} must be >= 0")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0 or self.init_alpha <= 0:
             raise ValueError(f"SACConfig: tau in (0, 1], gamma in [0, 1], init_alpha > 0; got {self}")
 
@@ -116,6 +122,19 @@ class SACConfig:
 
 
 PRESETS = {"navigation": dict(hidden=(256, 256)), "manipulation": dict(hidden=(256, 256, 256))}
+
+
+def random_shift(x: torch.Tensor, pad: int, generator: torch.Generator | None) -> torch.Tensor:
+    """DrQ's augmentation of (B, H, W, C) images (any dtype, uint8 stays uint8): each image padded by ``pad`` pixels
+    on every side by replicating its border, then cropped back to H x W at a random offset in [0, 2 pad]^2 (one
+    draw per image). Gathers rows and columns: no float copy, no host sync."""
+    if pad <= 0:
+        return x
+    b, h, w = x.shape[:3]
+    shift = torch.randint(0, 2 * pad + 1, (b, 2), device=x.device, generator=generator) - pad
+    rows = (torch.arange(h, device=x.device)[None] + shift[:, :1]).clamp(0, h - 1)  # (B, H)
+    cols = (torch.arange(w, device=x.device)[None] + shift[:, 1:]).clamp(0, w - 1)  # (B, W)
+    return x[torch.arange(b, device=x.device)[:, None, None], rows[:, :, None], cols[:, None, :]]
 
 
 def _input_scale(std: torch.Tensor, floor: float = 1e-2) -> torch.Tensor:
@@ -231,6 +250,10 @@ class SACBC(nn.Module):
         terminated (B,) bool. Returns detached 0-d loss tensors (no host sync)."""
         cfg = self.cfg
         obs, next_obs, act = batch["obs"], batch["next_obs"], batch["actions"]
+        if cfg.shift_pad and any(k in IMAGE_KEYS for k in obs):  # DrQ: every image moved, obs and next obs apart
+            obs = {k: random_shift(v, cfg.shift_pad, generator) if k in IMAGE_KEYS else v for k, v in obs.items()}
+            next_obs = {k: random_shift(v, cfg.shift_pad, generator) if k in IMAGE_KEYS else v
+                        for k, v in next_obs.items()}
         alpha = self.log_alpha.exp().detach()
         out: dict[str, torch.Tensor] = {}
         feat = self.features(obs)

@@ -209,3 +209,50 @@ def test_optimiser_state_round_trip_continues_identically():
     assert rest_a == rest_c
     for pa, pc in zip(a.parameters(), c.parameters()):
         assert torch.equal(pa, pc)
+
+
+# --- images --------------------------------------------------------------------------------------------
+def test_random_shift_is_a_replicate_padded_crop_drawn_per_image():
+    from cvm_bench.offline.sac import random_shift
+
+    g = torch.Generator().manual_seed(0)
+    x = torch.arange(2 * 6 * 5 * 3, dtype=torch.int64).reshape(2, 6, 5, 3).to(torch.uint8)
+    out = random_shift(x, 2, g)
+    assert out.shape == x.shape and out.dtype == torch.uint8
+    padded = torch.nn.functional.pad(x.permute(0, 3, 1, 2).float(), (2, 2, 2, 2), mode="replicate").permute(0, 2, 3, 1)
+    for i in range(2):  # each image is the padded one cropped at some offset in [0, 4]^2
+        crops = [padded[i, dy:dy + 6, dx:dx + 5] for dy in range(5) for dx in range(5)]
+        assert any(torch.equal(c.to(torch.uint8), out[i]) for c in crops)
+    again = random_shift(x, 2, torch.Generator().manual_seed(0))
+    assert torch.equal(out, again) and torch.equal(random_shift(x, 0, g), x)
+    many = torch.stack([random_shift(x[:1], 2, g)[0] for _ in range(40)])
+    assert len({tuple(m.flatten().tolist()) for m in many}) > 5  # the offsets vary
+
+
+def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented():
+    from cvm_bench.agents.types import EnvSpec
+    from cvm_bench.offline.sac import SACBC, SACConfig
+
+    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
+    g = torch.Generator().manual_seed(1)
+    b = {"obs": {"state": torch.randn(8, 3, generator=g), "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g,
+                                                                              dtype=torch.uint8)},
+         "actions": torch.rand(8, 2, generator=g) * 2 - 1, "rewards": torch.randn(8, generator=g),
+         "terminated": torch.zeros(8, dtype=torch.bool)}
+    b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
+    torch.manual_seed(0)
+    model = SACBC(spec, SACConfig(hidden=(32,), batch_size=8), -torch.ones(2), torch.ones(2))
+    before = [p.clone() for p in model.encoder.parameters()]
+    out = fit(model, b, 3)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    assert any(not torch.equal(p0, p) for p0, p in zip(before, model.encoder.parameters()))  # the conv learns
+    # state-only data: shift_pad changes nothing (no draw from the generator)
+    sspec = EnvSpec({"state": (3,)}, (2,), None, 1, torch.device("cpu"), "manipulation")
+    sb = {**b, "obs": {"state": b["obs"]["state"]}, "next_obs": {"state": b["next_obs"]["state"]}}
+    results = []
+    for pad in (0, 4):
+        torch.manual_seed(0)
+        m = SACBC(sspec, SACConfig(hidden=(32,), batch_size=8, shift_pad=pad), -torch.ones(2), torch.ones(2))
+        fit(m, sb, 3)
+        results.append([p.clone() for p in m.parameters()])
+    assert all(torch.equal(a, c) for a, c in zip(*results))
