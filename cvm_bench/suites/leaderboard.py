@@ -89,6 +89,12 @@ class Row:
     rank: int | None = None
     extra: dict[str, Any] = field(default_factory=dict)
     sim: str | None = None  # the simulator(s) the row's runs trained on (the "Sim" column)
+    marks: tuple[str, ...] = ()  # "privileged", "mixed versions": shown after the method (CSV: the marks column)
+
+    @property
+    def shown(self) -> str:
+        """The method as the tables print it: with its marks in brackets."""
+        return self.method + "".join(f" [{m}]" for m in self.marks)
 
 
 @dataclass
@@ -203,7 +209,8 @@ def metric_table_spec(metric: Metric) -> MetricTable:
     return MetricTable(key=metric.name.replace("_", "-"), title=metric.doc or metric.name, caption=_GENERIC_CAPTION)
 
 
-MIXED_MARK = " [mixed versions]"  # a row whose seeds ran under different software versions (results.version_mix)
+# row marks: "privileged" (trained on state observations, results.RunRecord.privileged), "mixed versions" (seeds
+# under different software versions, results.version_mix)
 
 
 def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Metric) -> Table | None:
@@ -238,8 +245,9 @@ def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Met
         pooled = [float(v) for v in pooled if v is not None and math.isfinite(v)]
         rank_by = float(stats.iqm(np.asarray(pooled))) if pooled else None  # the IQM of every run of the row
         mixed = any(by[(t, label)].mixed_versions for t in tasks if (t, label) in by)
-        rows.append(Row(method=label + (MIXED_MARK if mixed else ""), cells=cells, sim=", ".join(sims),
-                        extra={"rank_by": rank_by}))
+        privileged = any(r.privileged for t in tasks if (t, label) in by for r in by[(t, label)].runs)
+        marks = (("privileged",) if privileged else ()) + (("mixed versions",) if mixed else ())
+        rows.append(Row(method=label, cells=cells, sim=", ".join(sims), extra={"rank_by": rank_by}, marks=marks))
     _rank(rows, len(tasks), metric.higher_is_better)
     _bold_best(rows, len(tasks) + 1, metric.higher_is_better)
     budget = sorted({g.runs[0].config.get("total_steps") for g in shown})
@@ -301,7 +309,9 @@ def aggregate_table(groups: list[Group], suite: str, reward_free: bool, metric: 
                 poi = Interval(1 - poi.value, 1 - poi.high, 1 - poi.low, poi.runs)
             cells.append(Cell(None, unit="p", interval=poi) if poi is not None else Cell(None))
         sims = sorted({r.simulator for g in reporting if g.label == lab for r in g.runs})
-        rows.append(Row(method=lab, cells=cells, sim=", ".join(sims), extra={"rank_by": agg[lab]["iqm"].value}))
+        marks = ("privileged",) if any(r.privileged for g in reporting if g.label == lab for r in g.runs) else ()
+        rows.append(Row(method=lab, cells=cells, sim=", ".join(sims), extra={"rank_by": agg[lab]["iqm"].value},
+                        marks=marks))
     _rank(rows, 1, metric.higher_is_better)
     # bold: every interval that overlaps the best one of its column (optimality gap: lower is better)
     for j, better in enumerate((sign, sign, -sign, 1.0, 1.0)):
@@ -500,17 +510,19 @@ def render_md(tables: list[Table]) -> str:
         out.append("|" + "|".join("---:" if h == "Rank" else "---" for h in head) + "|")
         for r in t.rows:
             cells = [f"**{c.text(n)}**" if c.bold else c.text(n) for c in r.cells]
-            lead = ([str(r.rank)] if t.ranked else []) + [r.method] + ([r.sim or "—"] if _has_sim(t) else [])
+            lead = ([str(r.rank)] if t.ranked else []) + [r.shown] + ([r.sim or "—"] if _has_sim(t) else [])
             out.append("| " + " | ".join(lead + cells) + " |")
         out.append("")
     return "\n".join(out)
 
 
 def render_csv(tables: list[Table]) -> str:
-    """One tidy row per cell: table, rank, method, sim, column, mean, std, sem, n, unit."""
+    """One tidy row per cell: table, rank, method, sim, column, mean, std, sem, n, unit, ci_low, ci_high, marks
+    (``;``-separated: privileged, mixed versions)."""
     buf = io.StringIO()
     w = csv.writer(buf, lineterminator="\n")
-    w.writerow(["table", "rank", "method", "sim", "column", "mean", "std", "sem", "n", "unit", "ci_low", "ci_high"])
+    w.writerow(["table", "rank", "method", "sim", "column", "mean", "std", "sem", "n", "unit", "ci_low", "ci_high",
+                "marks"])
     fmt = lambda x: "" if x is None else f"{x:.6g}"  # noqa: E731
     for t in tables:
         for r in t.rows:
@@ -519,11 +531,11 @@ def render_csv(tables: list[Table]) -> str:
                 if iv is not None:  # an aggregate: its value (x100 for percent, as the table prints it) and interval
                     k = 100.0 if c.unit == "%" else 1.0
                     w.writerow([t.key, r.rank if t.ranked else "", r.method, r.sim or "", col, fmt(k * iv.value),
-                                "", "", iv.runs, c.unit, fmt(k * iv.low), fmt(k * iv.high)])
+                                "", "", iv.runs, c.unit, fmt(k * iv.low), fmt(k * iv.high), ";".join(r.marks)])
                     continue
                 w.writerow([t.key, r.rank if t.ranked else "", r.method, r.sim or "", col,
                             fmt(s.mean if s else None), fmt(s.std if s else None), fmt(s.sem if s else None),
-                            s.n if s else 0, c.unit, "", ""])
+                            s.n if s else 0, c.unit, "", "", ";".join(r.marks)])
     return buf.getvalue()
 
 
@@ -538,7 +550,7 @@ def render_html_tables(tables: list[Table]) -> str:
                    + "".join(f"<th>{e(h)}</th>" for h in _header(t)) + "</tr></thead><tbody>")
         for r in t.rows:
             tds = [f"<td>{r.rank}</td>"] if t.ranked else []
-            tds.append(f'<td class="method">{e(r.method)}</td>')
+            tds.append(f'<td class="method">{e(r.shown)}</td>')
             if _has_sim(t):
                 tds.append(f'<td class="sim">{e(r.sim or "—")}</td>')
             for c in r.cells:

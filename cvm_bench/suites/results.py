@@ -44,6 +44,7 @@ BOOKKEEPING_FIELDS = frozenset({"seed", *NOT_HASHED, *RUN_METADATA})
 # Fields every method of one task column must share: the budget and the task configuration.
 TASK_FIELDS = ("total_steps", "env_kwargs", "eval_env_kwargs", "num_envs", "eval_episodes", "reward_free", "regime")
 ADHOC_SUITE = "(runs)"
+PRIVILEGED_OBS_MODES = ("state", "state_dict")
 LEGACY_METRICS: tuple[Metric, ...] = (
     *SUCCESS_METRICS, Metric("coverage", "final", True, "map revealed by the episode's end"))
 """The metrics of a final.json written before the records declared them (coverage: room coverage only)."""
@@ -162,6 +163,13 @@ class RunRecord:
     @property
     def finished(self) -> bool:
         return self.final is not None
+
+    @property
+    def privileged(self) -> bool:
+        """Trained on privileged observations: ``state`` / ``state_dict`` hold object poses, the target's one-hot,
+        the rover's pose and the goal, which the paper's agents never see (its protocol: egocentric sensing). Every
+        config.json the trainer writes names its obs mode; a record without one is not marked."""
+        return self.config.get("obs_mode") in PRIVILEGED_OBS_MODES
 
     @property
     def simulator(self) -> str:

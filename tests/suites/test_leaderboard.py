@@ -312,3 +312,15 @@ def test_the_plain_learners_names_are_the_registrys():
     assert {registry.canonical(m) for m in leaderboard.PLAIN_METHODS} == {registry.NO_BONUS}
     assert set(leaderboard.PLAIN_METHODS) == {n for n in registry.names(aliases=True)
                                               if registry.canonical(n) == registry.NO_BONUS}
+
+
+def test_runs_on_privileged_observations_are_marked(tmp_path, make_run, capsys):
+    make_run(tmp_path, EASY, "cvm", 0, 0.5, coverage=0.5, obs_mode="state")
+    make_run(tmp_path, EASY, "ppo", 0, 0.2, coverage=0.3, obs_mode="egocentric")
+    assert main(["leaderboard", str(tmp_path)]) == 0
+    out = capsys.readouterr().out
+    assert "| cvm [privileged] |" in out and "| ppo |" in out
+    assert main(["leaderboard", str(tmp_path), "--format", "csv"]) == 0
+    rows = list(csv.DictReader(io.StringIO(capsys.readouterr().out)))
+    assert {r["method"] for r in rows if r["marks"] == "privileged"} == {"cvm"}  # the method stays plain in CSV
+    assert all(r["marks"] == "" for r in rows if r["method"] == "ppo")
