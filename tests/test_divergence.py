@@ -99,13 +99,13 @@ def test_offline_learning_rate_that_diverges(tmp_path):
     assert "offline/" in str(e.value) or "learner parameters" in str(e.value), str(e.value)
     final = tmp_path / "run" / "final.json"
     assert not final.exists()  # never a final.json of NaNs that looks like a finished run
-    # the command line: one line, its own exit code
+    # the command line: one line, its own exit code (the fast online case: torch simulator, lr 1e30)
     env = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}
     env.pop("CVM_BENCH_DEBUG", None)
-    r = subprocess.run([sys.executable, "-m", "cvm_bench", "train", "--task", EASY, "--method", "sac+bc",
-                        "--regime", "offline", "--dataset", str(ds), "--steps", "30", "--no-progress",
-                        "--out", str(tmp_path / "cli"), "--eval-episodes", "1", "--set", "sim_backend=torch",
-                        "--set", 'offline_kwargs={"actor_lr": 1e30, "critic_lr": 1e30, "alpha_lr": 1e30}'],
+    r = subprocess.run([sys.executable, "-m", "cvm_bench", "train", "--task", EASY, "--steps", "96", "--num-envs", "2",
+                        "--no-progress", "--out", str(tmp_path / "cli"), "--eval-episodes", "1",
+                        "--set", "sim_backend=torch", "--set", "learning_rate=1e30", "--set", "num_steps=16",
+                        "--set", 'env_kwargs={"max_episode_steps": 12}'],
                        capture_output=True, text=True, env=env, timeout=300)
     assert r.returncode == DIVERGED_EXIT, r.stderr
     lines = r.stderr.strip().splitlines()

@@ -7,11 +7,13 @@ import subprocess
 import sys
 from pathlib import Path
 
+import pytest
 import torch
 
 ROOT = Path(__file__).resolve().parent.parent
 
 
+@pytest.mark.slow  # the script's every part on the CPU: half a minute (CI runs it in `make test-slow`)
 def test_gpu_check_script_runs_on_the_cpu_and_refuses_without_cuda(tmp_path):
     script = [sys.executable, "benchmarks/gpu_check.py"]
     out = subprocess.run([*script, "--cpu", "--parts", "tests,torchsim,coverage", "--out", str(tmp_path)],

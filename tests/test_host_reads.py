@@ -42,12 +42,20 @@ def test_the_probe_catches_every_kind_of_read_and_honours_allow():
     assert host_reads_free("cpu")
 
 
-@pytest.mark.parametrize("method", registry.names())
+MAIN = ("ppo", "cvm", "rnd", "e3b", "apt-pm")  # one of each kind in `make test`; every other method in test-slow
+
+
+@pytest.mark.parametrize("method", [m if m in MAIN else pytest.param(m, marks=pytest.mark.slow)
+                                    for m in registry.names()])
 def test_a_training_iteration_reads_no_host(method):
     from cvm_bench.agents.ppo import PPOTrainer
 
     with emulate_accelerator():
-        trainer = PPOTrainer(TrainConfig(method=method, **BASE))
+        from cvm_bench.agents.config import _init_parameters
+
+        # the policy-mixture buffers: Table 8's 1e5 rows would only cost allocation here
+        small = {"buffer_capacity": 64} if "buffer_capacity" in _init_parameters(registry.method_class(method))[0] else {}
+        trainer = PPOTrainer(TrainConfig(method=method, method_kwargs=small, **BASE))
         try:
             trainer.iterate()  # the first iteration captures probes and buffers
             trainer._metrics_row = lambda *a, **k: {}  # the iteration's one designed device-to-host copy

@@ -60,13 +60,14 @@ def test_the_command_line_exits_130_when_the_interrupt_was_swallowed(monkeypatch
     assert "interrupted" in capsys.readouterr().err
 
 
+@pytest.mark.slow  # a real collect subprocess and its SIGINT (CI: `make test-slow`)
 def test_collect_stops_promptly_on_sigint_with_exit_130(tmp_path):
     env = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}
     env.pop("CVM_BENCH_DEBUG", None)
     out = tmp_path / "ds"
-    p = subprocess.Popen([sys.executable, "-m", "cvm_bench", "collect", "CVM-Grasp-v1", "--episodes", "200",
-                          "--out", str(out), "--no-progress"], env=env, stdout=subprocess.PIPE,
-                         stderr=subprocess.PIPE, text=True)
+    p = subprocess.Popen([sys.executable, "-m", "cvm_bench", "collect", "CVM-RoomCoverage-Easy-v1", "--episodes",
+                          "500", "--env-kwargs", '{"max_episode_steps": 15, "layout_seed": 0}', "--out", str(out),
+                          "--no-progress"], env=env, stdout=subprocess.PIPE, stderr=subprocess.PIPE, text=True)
     deadline = time.time() + 240
     while not any((out / "shards").glob("ep_000001.npz")) if (out / "shards").exists() else True:
         assert p.poll() is None and time.time() < deadline, p.stderr.read() if p.poll() is not None else "slow"

@@ -115,6 +115,7 @@ for i, extra in enumerate(([], ["--use-env-states"])):  # both modes in one proc
 """
 
 
+@pytest.mark.slow  # ManiSkill's replay tool in a subprocess per family (CI: `make test-slow`)
 @pytest.mark.parametrize("which", ["grasp_dataset", "nav_dataset"])
 def test_maniskills_replay_tool_replays_our_datasets_by_actions_and_by_env_states(which, tmp_path, request):
     """Datasets hold the env states as ManiSkill's RecordEpisode writes them (T + 1 rows of get_state_dict()), so

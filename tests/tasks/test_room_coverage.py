@@ -554,10 +554,12 @@ def test_torch_coverage_path_matches_the_reference_in_the_env():
     assert torch.equal(s0, s1)
 
 
-@pytest.mark.parametrize("task", ["CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"])
+@pytest.mark.parametrize("task", ["CVM-RoomCoverage-Easy-v1",
+                                  pytest.param("CVM-RoomCoverage-Medium-v1", marks=pytest.mark.slow),
+                                  pytest.param("CVM-RoomCoverage-Hard-v1", marks=pytest.mark.slow)])
 def test_gpu_subscenes_are_spaced_apart(task):
     """ManiSkill's GPU sim puts sub-scene k at ((k % g) - g // 2, (k // g) - g // 2) x spacing, g = ceil(sqrt(N)),
-    in one PhysX scene: the env's spacing exceeds every plan of its tier (checked over 30 seeds here; 200 were checked when the bounds were set), and in a 64-env
+    in one PhysX scene: the env's spacing exceeds every plan of its tier (checked over 64 seeds here; 200 were checked when the bounds were set), and in a 64-env
     layout of 64 different plans no wall box of one sub-scene meets another sub-scene's."""
     import math
 
@@ -567,13 +569,13 @@ def test_gpu_subscenes_are_spaced_apart(task):
     env = gym.make(task, obs_mode="state").unwrapped
     spacing, tier, bound = env.sim_config.spacing, env.TIER, env.MAX_PLAN_EXTENT_M
     env.close()
-    extents = [plan_extent(FloorPlan.generate(tier, s)) for s in range(30)]
+    extents = [plan_extent(FloorPlan.generate(tier, s)) for s in range(64)]  # the 64 plans of the layout below
     assert max(extents) < bound and spacing >= bound + SUBSCENE_MARGIN_M > 5.0  # ManiSkill's default: 5 m
     n, g = 64, math.ceil(math.sqrt(64))
     boxes = []  # (env, x0, y0, x1, y1) of every wall box, in the shared PhysX scene
     for k in range(n):
         ox, oy = (k % g - g // 2) * spacing, (k // g - g // 2) * spacing
-        for x0, y0, _, x1, y1, _ in FloorPlan.generate(tier, 1000 + k).wall_boxes():
+        for x0, y0, _, x1, y1, _ in FloorPlan.generate(tier, k).wall_boxes():
             boxes.append((k, x0 + ox, y0 + oy, x1 + ox, y1 + oy))
     b = np.array(boxes)
     env_of, lo, hi = b[:, 0], b[:, 1:3], b[:, 3:5]
