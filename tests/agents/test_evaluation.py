@@ -61,7 +61,7 @@ def test_evaluation_is_repeatable_and_leaves_the_global_rngs_alone(capsys):
     assert "eval @ it 4" in capsys.readouterr().err  # the progress bar, on stderr
 
 
-@pytest.mark.parametrize("backend", ["torch", "cpu"])
+@pytest.mark.parametrize("backend", ["torch", pytest.param("cpu", marks=pytest.mark.slow)])  # cpu: ManiSkill's env
 def test_evaluation_coverage_is_read_at_the_horizon_whatever_the_success(backend):
     """A goal reached at once (success radius 100 m) still gets its coverage read after the whole horizon:
     the same coverage and length as episodes that can never succeed, over the same random actions and

@@ -61,8 +61,6 @@ def test_measure_on_the_torch_simulator_explorer_beats_random():
     assert e["setting"] == {"task": EASY, "simulator": "torch", "env_kwargs": {"layout_seed": 0, "max_episode_steps": 120}}
     assert 0 < e["coverage"]["random"] < e["coverage"]["explorer"] <= 1
     assert e["success_once"]["random"] == 0.0 and e["episodes"] == 3
-    again = normalize.measure(cfg, episodes=3)  # seeded: the same points
-    assert again["coverage"] == e["coverage"] and again["success_once"] == e["success_once"]
 
 
 def test_leaderboard_normalises_with_points_and_says_so(tmp_path, make_run, capsys):

@@ -271,7 +271,7 @@ def test_visual_obs_carry_no_object_pose(task):
         env.close()
 
 
-@pytest.mark.parametrize("task", ["CVM-Grasp-v1", "CVM-TargetedHandover-v1"])
+@pytest.mark.parametrize("task", ["CVM-Grasp-v1", pytest.param("CVM-TargetedHandover-v1", marks=pytest.mark.slow)])
 def test_a_reset_clears_velocities_through_the_merged_objects_alone(task):
     """ManiSkill's _clear_sim_state writes every per-env actor (2 masked writes, host syncs on the GPU sim, per
     object per env: 18 N for TargetedHandover); ours writes the merged objects and the two arms, whatever N, and
@@ -297,7 +297,8 @@ def test_a_reset_clears_velocities_through_the_merged_objects_alone(task):
         env.close()
 
 
-@pytest.mark.parametrize("task", ["CVM-TargetedHandover-v1", "CVM-RoomCoverage-Hard-v1"])
+@pytest.mark.parametrize("task", ["CVM-TargetedHandover-v1",
+                                  pytest.param("CVM-RoomCoverage-Hard-v1", marks=pytest.mark.slow)])
 def test_a_scene_build_makes_one_render_material_per_colour(task, monkeypatch):
     import sapien
 
