@@ -279,7 +279,7 @@ def _read_npz(path: Path) -> tuple[dict[str, np.ndarray], dict]:
             arrays = {k: z[k] for k in z.files if k != "__meta__"}
             meta = json.loads(bytes(z["__meta__"]).decode())
     except (zipfile.BadZipFile, ValueError, KeyError, EOFError, UnicodeDecodeError, OSError) as e:
-        if isinstance(e, OSError) and not isinstance(e, CorruptFileError) and e.errno is not None:
+        if isinstance(e, OSError) and e.errno is not None:
             raise  # the filesystem's error (unreadable, vanished), not a damaged file
         raise CorruptFileError(path, f"damaged episode shard ({type(e).__name__}: {e}); delete it and re-run "
                                      f"collect to roll that episode out again") from None

@@ -95,9 +95,10 @@ class SACConfig:
         return cls(**{**PRESETS[domain], **overrides})
 
     @classmethod
-    def check_overrides(cls, overrides: dict, where: str = "offline_kwargs") -> None:
+    def check_overrides(cls, overrides: dict, where: str = "offline_kwargs", also: tuple[str, ...] = ()) -> None:
         """ValueError naming ``where``, the key and the valid ones for an unknown key, or a value whose type does
-        not fit the field (``hidden``: a list of ints >= 1; numbers finite): before anything is built or collected."""
+        not fit the field (``hidden``: a list of ints >= 1; numbers finite): before anything is built or collected.
+        ``also``: the other keys ``where`` accepts (named with the valid ones)."""
         import math
 
         from cvm_bench.agents.config import check_value
@@ -105,8 +106,7 @@ class SACConfig:
         annotations = {f.name: f.type for f in fields(cls)}
         unknown = sorted(set(overrides) - set(annotations))
         if unknown:
-            raise ValueError(f"unknown {where} key(s) {unknown}; valid keys: {', '.join(annotations)} "
-                             f"(and dataset_episodes, dataset_noise, dataset_only_successes, bonus_updates)")
+            raise ValueError(f"unknown {where} key(s) {unknown}; valid keys: {', '.join([*annotations, *also])}")
         for k, v in overrides.items():
             if k == "hidden":
                 if not isinstance(v, (list, tuple)) or not v or not all(

@@ -81,7 +81,7 @@ def check_offline_kwargs(offline_kwargs: dict) -> None:
         n = kwargs.pop("bonus_updates")
         if isinstance(n, bool) or not isinstance(n, int) or n < 0:
             raise ValueError(f"offline_kwargs['bonus_updates'] must be an int >= 0, got {n!r}")
-    SACConfig.check_overrides(kwargs)
+    SACConfig.check_overrides(kwargs, also=DATASET_KEYS)
 
 
 def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
@@ -163,9 +163,7 @@ class OfflineTrainer:
                                            kwargs.pop("dataset_noise", 0.0), kwargs.pop("dataset_only_successes", False))
         self.data = offline_data.load(self.dataset_dir, self.device)
         _check_matches(cfg, self.dataset_dir)
-        self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))
-        if self.bonus_updates < 0:
-            raise ValueError(f"offline_kwargs bonus_updates must be >= 0, got {self.bonus_updates}")
+        self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))  # checked by check_offline_kwargs
         spec = self.data.spec(1, self.device)
         self.sac_cfg = SACConfig.preset(spec.domain, **kwargs)
         seed_globals(cfg.seed)

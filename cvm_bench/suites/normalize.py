@@ -29,13 +29,12 @@ from importlib import resources
 from pathlib import Path
 from typing import Any
 
-from cvm_bench.suites.results import RunRecord
+from cvm_bench.suites.results import SUMMARY_KEYS, RunRecord
 
 FORMAT = "cvm-bench-normalization"
 VERSION = 1
 SHIPPED = "normalization.json"  # cvm_bench/suites/normalization.json
 NORMALIZED_METRICS = {"success_once": "solver", "coverage": "explorer"}  # metric -> its 100 point
-SUMMARY_KEYS = {"success_once": "success_rate", "coverage": "coverage"}  # final.json's summary key of each
 
 
 def simulator_of(config: dict[str, Any]) -> str:
@@ -116,7 +115,8 @@ def normalize_records(records: Sequence[RunRecord], entries: Sequence[dict[str, 
             continue
         entry = points_for(r.config, entries)
         final = dict(r.final)
-        for metric, summary in SUMMARY_KEYS.items():
+        for metric in NORMALIZED_METRICS:
+            summary = SUMMARY_KEYS.get(metric, metric)  # final.json's summary key of the metric
             raw = r.metric(metric)
             if raw is None:
                 continue
@@ -124,7 +124,7 @@ def normalize_records(records: Sequence[RunRecord], entries: Sequence[dict[str, 
             final[f"eval/{metric}"] = v
             final[summary] = v
         out.append(RunRecord(path=r.path, config=r.config, final=final, bench=r.bench, embedded=r.embedded))
-    missing = sorted({m for metric in SUMMARY_KEYS for m in missing_settings(records, entries, metric)})
+    missing = sorted({m for metric in NORMALIZED_METRICS for m in missing_settings(records, entries, metric)})
     return out, missing
 
 

@@ -43,15 +43,10 @@ def check_reset_args(env_name: str, num_envs: int, seed: Any, options: Any) -> N
             rows = torch.as_tensor(idx).reshape(-1)
         except (TypeError, ValueError, RuntimeError):
             rows = None
-        if rows is not None and not host_reads_free(rows.device):
-            # an accelerator batch's auto-reset passes its done envs every few steps: the kind is checked, the
-            # values are not (that would read the host at every partial reset)
-            if rows.is_floating_point() or rows.dtype == torch.bool:
-                rows = None
-            else:
-                return
-        if rows is None or rows.is_floating_point() or rows.dtype == torch.bool or rows.numel() == 0 or (
-                rows.min() < 0 or rows.max() >= num_envs):
+        indices = rows is not None and not rows.is_floating_point() and rows.dtype != torch.bool
+        if indices and not host_reads_free(rows.device):
+            return  # an accelerator batch's auto-reset passes its done envs every few steps: values not read
+        if not indices or rows.numel() == 0 or rows.min() < 0 or rows.max() >= num_envs:
             raise ValueError(f"{env_name}.reset(options={{'env_idx': {idx!r}}}): env_idx must hold env indices in "
                              f"[0, {num_envs})")
 
