@@ -2,7 +2,8 @@
 CPU take the GPU code paths (``cvm_bench/devices.py``) and the host-read probe (``tests/host_reads.py``) fails on
 any ``item``/``tolist``/``bool``/``nonzero``/``cpu``/``numpy``/``multinomial``/distribution validation made by
 cvm-bench's code: over one training iteration of every method (the metrics row's one designed copy aside), the
-torch simulator's step in every observation mode, the evaluation loop and the coverage update."""
+torch simulator's step in every observation mode, the ManiSkill rover's step in depth mode, the evaluation loop
+and the coverage update."""
 
 from __future__ import annotations
 
@@ -95,6 +96,28 @@ def test_the_simulator_step_and_its_auto_resets_read_no_host(obs_mode):
             for _ in range(14):  # two auto-resets of every env
                 env.step(torch.randint(0, 7, (5,), generator=gen))
         env.close()
+
+
+@pytest.mark.parametrize("task", [EASY, "CVM-RoomCoverage-Hard-v1"])  # the column scheme; the per-pixel cast
+def test_the_maniskill_rover_depth_step_reads_no_host(task):
+    """The ManiSkill env (CPU sim, on the GPU sim's path): its step in depth obs mode, the depth image and the
+    scan (the torch camera and the torch coverage) included, reads nothing in cvm-bench's code."""
+    import gymnasium as gym
+
+    import cvm_bench  # noqa: F401
+
+    with emulate_accelerator():
+        env = gym.make(task, num_envs=1, sim_backend="cpu", obs_mode="depth", image_size=16, layout_seed=3,
+                       max_episode_steps=50).unwrapped
+        try:
+            env.reset(seed=0)
+            assert env._depth_camera is not None and env.coverage_map.device is not None  # the device paths
+            with no_host_reads():
+                for a in (1, 3, 1, 5):
+                    obs, *_ = env.step(torch.tensor([a]))
+            assert obs["sensor_data"]["rover_camera"]["depth"].dtype == torch.int16
+        finally:
+            env.close()
 
 
 def test_the_evaluation_loop_reads_only_its_chunked_check():

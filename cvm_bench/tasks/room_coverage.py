@@ -36,6 +36,7 @@ from mani_skill.utils.structs.types import SimConfig
 
 from cvm_bench.coverage.backend import Coverage, make_coverage
 from cvm_bench.coverage.floorplan import FloorPlan
+from cvm_bench.devices import host_reads_free
 from cvm_bench.tasks import restore_lazy_specs
 from cvm_bench.tasks.common import check_action, check_reconfiguration, check_robot_uids
 from cvm_bench.tasks.env_api import check_reset_args, check_state_dict
@@ -177,6 +178,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         self.num_scene_builds = 0
         """How often the PhysX scene was built (reconfigurations), for checks that resets keep it."""
         self._coverage: Coverage | None = None
+        self._depth_camera = None  # the torch depth cast off the CPU (built on first use, see _raycast_depth)
         self._plan_history: dict[int, list[FloorPlan]] = {}
         self._plan_version = -1
         # the GPU sim's sub-scenes sit `spacing` apart in one PhysX scene (ManiSkill's default 5 m would put
@@ -245,10 +247,11 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         self._goal_marker = build_goal_marker(self.scene, materials)
         if self._coverage is None:
             # "auto": the torch path on the env device with the GPU sim (no host sync per step), the
-            # numpy/open3d reference with the CPU sim (fastest for one env there)
+            # numpy/open3d reference with the CPU sim (fastest for one env there); the project's one switch
+            # (cvm_bench.devices), so that emulate_accelerator() makes the CPU sim take the GPU sim's path
             dev = self._coverage_device
             if dev == "auto":
-                dev = self.device if self.gpu_sim_enabled else None
+                dev = None if host_reads_free(self.device) else self.device
             self._coverage = make_coverage(plans, cell_size=self.cell_size, fov_deg=self.fov_deg,
                                            max_range=self.max_range, device=dev)
         else:
@@ -256,6 +259,8 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         self._build_spawn_tables(plans)
         self._alloc_buffers()
         self._column_depth = ColumnDepth(plans, self.image_size, Rover.camera_fov_deg, self.depth_far)
+        if self._depth_camera is not None:
+            self._depth_camera.set_plans(plans)
 
     def _build_spawn_tables(self, plans: list[FloorPlan]) -> None:
         """Per env: candidate points of every room, room floors, valid mask and door hops (shared code:
@@ -483,8 +488,20 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
 
     def _raycast_depth(self) -> torch.Tensor:
         """(N, S, S, 1) int16 z-depth in mm of the forward camera against the plan meshes (0 beyond
-        ``depth_far``): by columns on single-floor plans without ramps, else one ray per pixel."""
-        p = self.agent.base_pose().cpu()  # the open3d raycasts run on the host (a sync on the GPU sim)
+        ``depth_far``): by columns on single-floor plans without ramps, else one ray per pixel. On the CPU
+        open3d casts on the host (:meth:`_host_depth`); elsewhere the same images are cast in torch on the
+        env device with no host read (:meth:`_device_depth`)."""
+        if not host_reads_free(self.device):
+            return self._device_depth()
+        # mm on the host (numpy: the raycasts are host arrays; torch's elementwise round here cost
+        # more than the raycast itself on a loaded 2-core CPU), then one copy to the env device
+        mm = np.rint(self._host_depth() * 1000.0).astype(np.int16)[..., None]
+        return torch.from_numpy(mm).to(self.device)
+
+    def _host_depth(self) -> np.ndarray:
+        """(N, S, S) float32 z-depth in m by open3d on the host (ColumnDepth where it is exact, else
+        PlanRaycaster.depth_image): the CPU sim's depth, the reference of :meth:`_device_depth`."""
+        p = self.agent.base_pose().cpu()  # the open3d raycasts run on the host
         x = p[:, 0] + CAMERA_FORWARD * torch.cos(p[:, 3])
         y = p[:, 1] + CAMERA_FORWARD * torch.sin(p[:, 3])
         if self._column_depth.exact:
@@ -493,10 +510,24 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
             d = self._coverage.raycaster.depth_image(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3], width=self.image_size,
                                                      height=self.image_size, hfov_deg=Rover.camera_fov_deg,
                                                      max_range=self.depth_far)
-        # mm on the host (numpy: the raycasts are host arrays; torch's elementwise round here cost
-        # more than the raycast itself on a loaded 2-core CPU), then one copy to the env device
-        mm = np.rint(np.asarray(d, dtype=np.float32) * 1000.0).astype(np.int16)[..., None]
-        return torch.from_numpy(mm).to(self.device)
+        return np.asarray(d, dtype=np.float32)
+
+    def _device_depth(self, mm: bool = True) -> torch.Tensor:
+        """:meth:`_raycast_depth` off the CPU, on the env device: :class:`cvm_bench.sim.camera.TorchCamera` (the
+        torch simulator's camera), ColumnDepth's column scheme where that is exact, else one ray per pixel
+        against the plans' boxes and ramp wedges (what the mesh holds). mm=False: (N, S, S) float32 m, the
+        values the int16 mm image rounds (docs/architecture.md: within micrometres of :meth:`_host_depth`)."""
+        cam = self._depth_camera
+        if cam is None:  # host work once (the plans' tables); _load_scene passes it every new layout
+            from cvm_bench.sim.camera import TorchCamera
+
+            cam = self._depth_camera = TorchCamera(self._plans, image_size=self.image_size,
+                                                   hfov_deg=Rover.camera_fov_deg, depth_far=self.depth_far,
+                                                   device=self.device)
+        p = self.agent.base_pose()
+        x = p[:, 0] + CAMERA_FORWARD * torch.cos(p[:, 3])
+        y = p[:, 1] + CAMERA_FORWARD * torch.sin(p[:, 3])
+        return (cam.depth_mm if mm else cam.depth)(x, y, p[:, 2] + CAMERA_HEIGHT, p[:, 3])
 
     def get_sensor_params(self) -> dict:
         """Camera parameters; outside the state modes the intrinsics only (the extrinsics are the
