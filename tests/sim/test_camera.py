@@ -4,9 +4,11 @@ Easy / Medium: ``ColumnDepth`` (what the env runs on single-floor plans), int16 
 column's wall distance comes from a float32 slab cast here and from open3d's float32 triangle hit there:
 the two can differ by an ulp or so (~5e-7 m at 5 m), and a column whose distance sits that close to a
 half millimetre rounds the other way in each of its wall pixels (1 mm). Hard: ``PlanRaycaster.depth_image``
-(open3d against the plan mesh), within 1 cm on >= 99.9% of pixels (measured: all but a pixel in ~10^5,
-a ray grazing a wall's top edge, where the reference's scene z, env i shifted up by 100 i m in float32,
-is rounded by ~1e-4 m).
+(open3d against the plan mesh) with each env in a scene of its own, as the CPU sim's one env casts it: within
+1 mm everywhere both hit, the same hit pixels (measured: 1.2e-5 m at most). Not against one scene of all N
+plans: PlanRaycaster stacks env i 100 i m up in float32 vertices and ray origins, so its own depths of env i
+are off by the rounding of that z (~6e-8 * 100 i m) divided by the ray's slope, mm at i ~ 10, and at the few
+rays grazing an edge a surface apart (cm to m by env 32; what the issue's 1 cm bound here was measuring).
 """
 
 import math
@@ -42,9 +44,14 @@ def poses(plans, rng, on_ramp_every=0):
 
 
 def reference_mm(plans, x, y, z, yaw):
-    """The env's depth observation (RoomCoverageEnv._raycast_depth) as int16 mm, and its float depth."""
+    """The env's depth observation (RoomCoverageEnv._raycast_depth) as int16 mm, and its float depth: the mesh
+    raycast of each env in its own scene (no z-stacking, see the module docstring)."""
     rc, col = PlanRaycaster(plans), ColumnDepth(plans, S, 90.0, FAR)
-    d = col(rc, x, y, z, yaw) if col.exact else rc.depth_image(x, y, z, yaw, width=S, height=S, max_range=FAR)
+    if col.exact:  # horizontal rays: stacking moves them with the walls, exactly
+        d = col(rc, x, y, z, yaw)
+    else:
+        d = np.concatenate([PlanRaycaster([p]).depth_image(x[i:i + 1], y[i:i + 1], z[i:i + 1], yaw[i:i + 1], width=S,
+                                                           height=S, max_range=FAR) for i, p in enumerate(plans)])
     return np.rint(np.asarray(d, np.float32) * 1000.0).astype(np.int16), d
 
 
@@ -84,17 +91,18 @@ def check_mesh(plans, device="cpu", rounds=3, upper_floor=None):
         x, y, z, yaw = poses(plans, rng, on_ramp_every=3)
         ref, ref_m = reference_mm(plans, x, y, z, yaw)
         d = cam.depth(*(torch.tensor(a, device=device) for a in (x, y, z, yaw))).cpu().numpy()
+        np.testing.assert_array_equal(d > 0, ref_m > 0)  # the same pixels hit within depth_far
         err = np.abs(d - ref_m)
-        assert (err <= 0.01).mean() >= 0.999 and (err <= 0.001).mean() >= 0.99, ((err <= 0.01).mean(), err.max())
+        assert err.max() <= 1e-3, err.max()
         buf = torch.full((len(plans), S, S, 1), -7, dtype=torch.int16, device=device)
         mm = cam.depth_mm(x, y, z, yaw, out=buf)[..., 0].cpu().numpy()
         assert mm.dtype == np.int16 and np.array_equal(mm, np.rint(d * 1000.0).astype(np.int16))
-        assert (np.abs(mm.astype(np.int64) - ref) <= 10).mean() >= 0.999
+        assert np.abs(mm.astype(np.int64) - ref).max() <= 1
         assert upper_floor is None or (z > 2.0).any() == upper_floor
         assert (ref == 0).mean() < 0.7 and np.percentile(ref[ref > 0], 90) - np.percentile(ref[ref > 0], 10) > 1500
 
 
-def test_hard_tier_within_1cm_of_the_mesh_raycast():
+def test_hard_tier_within_1mm_of_the_mesh_raycast():
     check_mesh([FloorPlan.generate("2F18R-hard", s) for s in range(12)], upper_floor=True)
 
 
@@ -109,7 +117,8 @@ def test_the_per_pixel_cast_on_single_floor_plans_too():
     x, y, z, yaw = poses(plans, np.random.default_rng(1))
     exact = cam.depth(x, y, z, yaw)
     cam.exact = False  # what rgb() casts
-    assert (torch.abs(cam.depth(x, y, z, yaw) - exact) <= 0.01).float().mean() >= 0.999
+    per_pixel = cam.depth(x, y, z, yaw)
+    assert torch.equal(per_pixel > 0, exact > 0) and float(torch.abs(per_pixel - exact).max()) <= 1e-3
 
 
 def test_set_plans_of_some_envs_gives_a_fresh_cameras_images():
