@@ -1,12 +1,16 @@
 """``cvm-bench solve``: run a task's scripted solver over seeded episodes and report its success rate.
 
-    cvm-bench solve TASK --episodes N --seed S [--json] [--video DIR [--video-size PX]] [--save-trajectories DIR]
+    cvm-bench solve TASK --episodes N --seed S [--action-noise L] [--json] [--video DIR [--video-size PX]]
+                    [--save-trajectories DIR]
 
-Episode i uses seed S + i. ``--video`` writes one MP4 per episode (ManiSkill's RecordEpisode, the
+Episode i uses seed S + i. ``--action-noise L`` executes the solver's actions with the offline datasets'
+action noise (``cvm-bench collect --action-noise``; the same draws: episode i here is episode i of
+``collect --seed S --action-noise L``), which is how the solvers' success under the offline suites'
+noise is measured. ``--video`` writes one MP4 per episode (ManiSkill's RecordEpisode, the
 env's human-render camera); ``--save-trajectories`` writes ManiSkill-format trajectory files
 (``<task>_solver.h5`` + ``.json``: actions, env states, reset kwargs), an offline demo dataset that
 ManiSkill's replay tools read. With ``--json`` the last line of stdout is one JSON object:
-``{"task", "episodes", "seed", "success_rate", "successes", "seconds"}``, plus ``"coverage"`` (mean)
+``{"task", "episodes", "seed", "action_noise", "success_rate", "successes", "seconds"}``, plus ``"coverage"`` (mean)
 when the solver reports coverage. Task-agnostic: any task with a registered solver works.
 """
 
@@ -24,6 +28,9 @@ def add_parser(sub) -> None:
     p.add_argument("task", help="task id with a registered solver, e.g. CVM-Grasp-v1")
     p.add_argument("--episodes", type=int, default=20, help="number of episodes (default 20)")
     p.add_argument("--seed", type=int, default=0, help="seed of the first episode; episode i uses seed + i")
+    p.add_argument("--action-noise", type=float, default=0.0,
+                   help="execute the actions with the datasets' action noise in [0, 1] (collect's --action-noise; "
+                        "the same draws per episode); default 0")
     p.add_argument("--json", action="store_true", help="print one JSON object alone on stdout (the report goes to stderr)")
     p.add_argument("--video", metavar="DIR", help="write one MP4 per episode into DIR")
     p.add_argument(
@@ -54,6 +61,7 @@ def solve(
     trajectory_dir: str | Path | None = None,
     progress: bool = True,
     video_size: int = 512,
+    action_noise: float = 0.0,
 ) -> dict:
     """Run the solver of ``task`` for ``episodes`` episodes (seeds seed..seed+episodes-1).
 
@@ -66,8 +74,11 @@ def solve(
     from cvm_bench.tasks import load_task_modules, task_ids
     from cvm_bench.tasks.solutions import get_solver
 
+    from cvm_bench.offline.datasets import NoisyActions, check_noise
+
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"--episodes must be an int >= 1, got {episodes!r}")
+    check_noise(action_noise, "--action-noise")
     load_task_modules()
     if task not in gym.registry:
         raise ValueError(f"unknown task {task!r}; cvm-bench tasks: {', '.join(task_ids())}")
@@ -102,6 +113,8 @@ def solve(
             env = RecordEpisode(
                 env, output_dir=str(video_dir), save_trajectory=False, save_video=True, video_fps=20
             )
+    if action_noise > 0:  # outermost: the recorded trajectories and videos hold the executed actions
+        env = NoisyActions(env, action_noise, seed)
     results = []
     start = time.perf_counter()
     try:
@@ -125,6 +138,7 @@ def solve(
         "task": task,
         "episodes": episodes,
         "seed": seed,
+        "action_noise": float(action_noise),
         "success_rate": sum(successes) / episodes,
         "successes": successes,
         "seconds": round(time.perf_counter() - start, 3),
@@ -145,6 +159,7 @@ def run(args: argparse.Namespace) -> int:
         trajectory_dir=args.save_trajectories,
         progress=not args.json,
         video_size=args.video_size,
+        action_noise=args.action_noise,
     )
     results = summary.pop("results")
     for r in results:
@@ -153,6 +168,8 @@ def run(args: argparse.Namespace) -> int:
     line = (
         f"{summary['task']}: success rate {summary['success_rate']:.2f} over {summary['episodes']} episodes"
     )
+    if summary["action_noise"]:
+        line += f" with action noise {summary['action_noise']:g}"
     if "coverage" in summary:
         line += f", mean coverage {summary['coverage']:.3f}"
     print(line + f" ({summary['seconds']:.1f} s)")

@@ -120,6 +120,57 @@ def _np(x) -> np.ndarray:
     return x[0] if x.ndim > 0 else x
 
 
+def perturb_action(action, space, level: float, rng: np.random.Generator) -> tuple[np.ndarray, np.ndarray]:
+    """The solver's ``action`` with the datasets' action noise of ``level`` in [0, 1] (see :class:`_Recorder`)
+    drawn from ``rng``: (the executed action flat, as recorded; the same in the action's own shape)."""
+    import gymnasium as gym
+
+    if not isinstance(space, (gym.spaces.Box, gym.spaces.Discrete)):
+        raise TypeError(f"action noise needs a Box or Discrete action space, got {space} (a Dict space: wrap the "
+                        f"env in ManiSkill's FlattenActionSpaceWrapper first)")
+    a = np.asarray(action.detach().cpu().numpy() if hasattr(action, "detach") else action)
+    if isinstance(space, gym.spaces.Discrete):
+        a = a.reshape(-1)[:1].astype(np.int64)
+        if level > 0 and rng.random() < level:
+            a = np.array([rng.integers(space.n)], dtype=np.int64)
+        return a.copy(), a
+    shape = a.shape
+    flat = a.reshape(-1).astype(np.float32)
+    if level > 0:
+        low, high = space.low.reshape(-1), space.high.reshape(-1)
+        half = np.where(np.isfinite(high - low), (high - low) / 2, 1.0)
+        flat = np.clip(flat + rng.normal(0.0, 1.0, flat.shape) * level * half, low, high).astype(np.float32)
+    return flat.copy(), flat.reshape(shape)
+
+
+def noise_rng(seed: int, episode: int) -> np.random.Generator:
+    """The action-noise generator of episode ``episode`` of a dataset (or ``solve`` run) seeded ``seed``."""
+    return np.random.default_rng([seed, episode, 7919])
+
+
+class NoisyActions:
+    """gym.Wrapper-like proxy that executes a solver's actions with the datasets' action noise
+    (:func:`perturb_action`), a fresh generator per reset (:func:`noise_rng`: episode k of
+    ``cvm-bench solve --seed S --action-noise L`` is episode k of ``cvm-bench collect --seed S
+    --action-noise L``); ``first_episode``: the index of the first reset's episode."""
+
+    def __init__(self, env, level: float, seed: int, first_episode: int = 0):
+        self.env, self.level, self.seed, self.episode = env, float(level), int(seed), int(first_episode) - 1
+        self.space = getattr(env, "single_action_space", None) or env.unwrapped.single_action_space
+        self.rng = noise_rng(self.seed, 0)
+
+    def __getattr__(self, name):
+        return getattr(self.env, name)
+
+    def reset(self, *args, **kwargs):
+        self.episode += 1
+        self.rng = noise_rng(self.seed, self.episode)
+        return self.env.reset(*args, **kwargs)
+
+    def step(self, action):
+        return self.env.step(perturb_action(action, self.space, self.level, self.rng)[1])
+
+
 class _Recorder:
     """gym.Wrapper-like proxy that records what the solver does; optionally perturbs its actions.
 
@@ -178,21 +229,7 @@ class _Recorder:
     def step(self, action):
         import torch
 
-        a = np.asarray(action.detach().cpu().numpy() if hasattr(action, "detach") else action)
-        if self.discrete:
-            a = a.reshape(-1)[:1].astype(np.int64)
-            if self.level > 0 and self.rng.random() < self.level:
-                a = np.array([self.rng.integers(self.space.n)], dtype=np.int64)
-            recorded = a.copy()
-        else:
-            shape = a.shape
-            flat = a.reshape(-1).astype(np.float32)
-            if self.level > 0:
-                low, high = self.space.low.reshape(-1), self.space.high.reshape(-1)
-                half = np.where(np.isfinite(high - low), (high - low) / 2, 1.0)
-                flat = np.clip(flat + self.rng.normal(0.0, 1.0, flat.shape) * self.level * half, low, high)
-                flat = flat.astype(np.float32)
-            recorded, a = flat.copy(), flat.reshape(shape)
+        recorded, a = perturb_action(action, self.space, self.level, self.rng)
         obs, reward, terminated, truncated, info = self.env.step(a)
         self.actions.append(recorded)
         self.rewards.append(np.float32(_np(reward)))
@@ -419,7 +456,7 @@ def _roll_out(task, solve_episode, make_kwargs, shards: Path, ids: range, seeds:
 
         for i in bar:
             check_interrupted()  # a Ctrl-C swallowed while the last episode's scene was torn down
-            arrays, meta = _one_demo(env, solve_episode, seeds[i], np.random.default_rng([seed, i, 7919]), noise)
+            arrays, meta = _one_demo(env, solve_episode, seeds[i], noise_rng(seed, i), noise)
             _write_npz(shards / f"ep_{i:06d}.npz", arrays, {"episode_id": i, **meta})
     finally:
         env.close()
@@ -481,7 +518,7 @@ def _roll_out_successes(task, solve_episode, make_kwargs, out: Path, done: int, 
                 raise ValueError(f"only_successes: {done} successful demos of {task} in {k} tries ({len(failed)} "
                                  f"failed); {episodes} were asked for (at most {MAX_TRIES_PER_DEMO} tries per demo): "
                                  f"lower the action noise or the episode count")
-            arrays, meta = _one_demo(env, solve_episode, seed + k, np.random.default_rng([seed, k, 7919]), noise)
+            arrays, meta = _one_demo(env, solve_episode, seed + k, noise_rng(seed, k), noise)
             if bool(arrays["success"].any()):
                 _write_npz(shards / f"ep_{done:06d}.npz", arrays, {"episode_id": done, "try_index": k, **meta})
                 done += 1

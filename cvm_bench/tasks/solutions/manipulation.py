@@ -8,6 +8,14 @@ The env runs ``pd_joint_pos`` control: every control step sends both arms an abs
 plus a gripper command, the idle arm holding its last target. The solvers read privileged state
 (the pepper's pose and generated geometry), as ManiSkill's own motion-planning solutions do.
 
+Closed loop (the offline datasets execute the solvers' actions with noise: 1% of the joint range per
+step moves a TCP by 1-4 cm): every grasp is planned from the pepper's pose at that moment and checked
+with the env's own grasp criterion (``is_grasped_left/right``); a missed grasp opens, backs off and
+re-plans, up to ``RETRIES`` times. The handovers also servo the joints (``_Arm.command``), make the
+right hand wait at the pepper until the grip point lies within ``ALIGN_TOL`` of its fingers' centre,
+and let the left hand go only once the right grip has held for ``HOLD_STEPS``. Measured with
+``cvm-bench solve TASK --episodes 50 --seed 5000 --action-noise 0.01``: see docs/protocol.md.
+
 Handover: the left hand grasps the pepper from above across its middle, carries it to
 ``HANDOVER_POINT`` with the pepper's tip pointing at the right arm, the right hand comes in from above
 and behind the tip (``RIGHT_TILT_DEG`` below the horizontal) and grips the tip end, the left hand
@@ -24,6 +32,12 @@ from transforms3d.quaternions import mat2quat
 
 OPEN, CLOSED = 1.0, -1.0
 RIGHT_TILT_DEG = 50.0
+RIGHT_GRIP_FROM_TIP = 0.035  # m along the spine from the tip: where the right fingers close (less taper than 0.025)
+RETRIES = 3  # attempts at each grasp
+HANDOVER_SERVO_GAIN = 1.0  # the handovers' joint servo (see _Arm.command)
+HOLD_STEPS = 4  # control steps the right grip settles before the left opens
+ALIGN_TOL = 0.01  # m: the grip point's offset from the open fingers' centre that the right hand closes at
+ALIGN_WAIT = 15  # control steps the right hand waits for that, at most
 
 
 class _Arm:
@@ -42,6 +56,17 @@ class _Arm:
         self.lower, self.upper = art.get_qlimits()[:7].T
         self.target = self.qpos()[:7].copy()
         self.gripper = OPEN
+        self.servo_gain = 0.0
+
+    def command(self) -> np.ndarray:
+        """The joint target sent this step: the planned one plus ``servo_gain`` x the arm's measured
+        deviation from it. Closed loop against what action noise does to the arm: a perturbed target
+        moves the joints and the drives take a few steps to bring them back (the deviation's
+        step-to-step correlation is 0.6-0.8 at 1% noise), so sending the deviation back damps it."""
+        if self.servo_gain == 0.0:
+            return self.target
+        q = self.qpos()[:7]
+        return np.clip(self.target + self.servo_gain * (self.target - q), self.lower, self.upper)
 
     def qpos(self) -> np.ndarray:
         return self.agent.robot.get_qpos()[0].cpu().numpy().astype(np.float64)
@@ -127,13 +152,14 @@ def _slerp(q0: np.ndarray, q1: np.ndarray, s: float) -> np.ndarray:
 class BimanualSolver:
     """Drives a (possibly wrapped) bimanual env with per-arm joint paths; stops at the episode end."""
 
-    def __init__(self, env):
+    def __init__(self, env, servo_gain: float = 0.0):
         self.env, self.base = env, env.unwrapped
         if self.base.control_mode != {a: "pd_joint_pos" for a in self.base.agent.agents_dict}:
             raise ValueError(f"the solver needs control_mode='pd_joint_pos', got {self.base.control_mode}")
         uids = list(self.base.agent.agents_dict)
         self.left = _Arm(self.base.left_agent, uids[0])
         self.right = _Arm(self.base.right_agent, uids[1])
+        self.left.servo_gain = self.right.servo_gain = float(servo_gain)
         self.dt = self.base.control_timestep
         # a FlattenActionSpaceWrapper'd env takes one vector: the robots' actions in the Dict's key order
         self.flat = not isinstance(env.action_space, gym.spaces.Dict)
@@ -141,11 +167,12 @@ class BimanualSolver:
         self.done = False
         self.info: dict = {}
         self.success_once = False
+        self.attempts = {"left": 0, "right": 0}  # grasps tried per hand (closed loop: > 1 after a miss)
 
     def step(self) -> None:
         if self.done:
             return
-        action = {a.uid: np.hstack([a.target, a.gripper]).astype(np.float32) for a in (self.left, self.right)}
+        action = {a.uid: np.hstack([a.command(), a.gripper]).astype(np.float32) for a in (self.left, self.right)}
         if self.flat:
             action = np.concatenate([action[k] for k in self.keys])
         _, _, terminated, truncated, info = self.env.step(action)
@@ -177,6 +204,8 @@ class BimanualSolver:
             "success": success,
             "success_once": self.success_once,
             "steps": int(self.base.elapsed_steps[0]),
+            "grasp_attempts_left": self.attempts["left"],
+            "grasp_attempts_right": self.attempts["right"],
         }
 
 
@@ -231,11 +260,39 @@ def _lift_left(solver: BimanualSolver, grasp: sapien.Pose, local_x: float = 0.0)
     return solver.move(solver.left, sapien.Pose(grasp.p + np.array([0, 0, 0.15]), grasp.q))
 
 
+def _held(solver: BimanualSolver, side: str) -> bool:
+    """Does the ``side`` ("left"/"right") hand grasp the pepper now (the env's own criterion)?"""
+    flag = solver.info.get(f"is_grasped_{side}")
+    return flag is not None and bool(np.asarray(flag).reshape(-1)[0])
+
+
+def _grasp_left(solver: BimanualSolver, plan) -> bool:
+    """Closed loop: grasp and lift with the left hand at ``plan()`` (the grasp pose from the pepper's
+    pose now, or None if none is reachable); check the grasp with the env's criterion and, if it missed,
+    open, back up and re-plan from where the pepper lies then. False once a motion cannot be planned or
+    the retries are spent."""
+    left = solver.left
+    for _ in range(RETRIES):
+        solver.attempts["left"] += 1
+        grasp = plan()
+        if grasp is None or not _lift_left(solver, grasp):
+            return False
+        if _held(solver, "left"):
+            return True
+        if solver.done:
+            return False
+        solver.set_gripper(left, OPEN)
+        up = left.tcp()
+        if not solver.move(left, sapien.Pose(up.p + np.array([0.0, 0.0, 0.05]), up.q)):
+            return False
+    return False
+
+
 def solve_grasp(env, seed: int) -> dict:
     """Top-down grasp of the pepper's middle with the left hand, lift, hold to the end."""
     env.reset(seed=seed, options={"reconfigure": True})
     solver = BimanualSolver(env)
-    solver.planned = _lift_left(solver, _top_grasp(solver, 0.0))
+    solver.planned = _grasp_left(solver, lambda: _top_grasp(solver, 0.0))
     return solver.finish()
 
 
@@ -274,25 +331,15 @@ def _plan_left_grasp(solver: BimanualSolver, local_x: float) -> tuple[sapien.Pos
     return best
 
 
-def _handover(solver: BimanualSolver, local_x: float = 0.0) -> bool:
-    """The whole handover; False as soon as a motion cannot be planned."""
-    env, left, right = solver.base, solver.left, solver.right
-    plan = _plan_left_grasp(solver, local_x)
-    if plan is None:
-        return False
-    grasp, _ = plan
-    if not _lift_left(solver, grasp):
-        return False
-    # carry: the pepper's actual pose in the hand decides the handover pose
-    pepper = env.pepper.pose.sp
-    handover = _handover_tcp_pose(left.tcp().inv() * pepper, np.asarray(env.HANDOVER_POINT))
-    if not solver.move(left, handover, settle=4):
-        return False
-    # right hand: comes in from above-behind the tip (tilted RIGHT_TILT_DEG below the horizontal, which
-    # keeps its wrist within joint limits), fingers closing horizontally across the tip end
+def _right_grip_options(solver: BimanualSolver) -> list[tuple[sapien.Pose, sapien.Pose]]:
+    """The right hand's (grip, pre-grip) poses on the pepper's tip end, from its pose now: comes in from
+    above-behind the tip (``RIGHT_TILT_DEG`` below the horizontal, which keeps its wrist within joint
+    limits), fingers closing horizontally across the tip end; the reachable closing sides, least joint
+    motion first."""
+    env, right = solver.base, solver.right
     p, rot, meta = _pepper_frame(env)
     tip_dir = rot[:, 0] / np.linalg.norm(rot[:, 0])
-    target = p + rot @ _spine_point(meta, meta["length"] / 2 - 0.025)
+    target = p + rot @ _spine_point(meta, meta["length"] / 2 - RIGHT_GRIP_FROM_TIP)
     tilt = np.deg2rad(RIGHT_TILT_DEG)
     horizontal = np.array([tip_dir[0], tip_dir[1], 0.0]) / np.linalg.norm(tip_dir[:2])
     approach = -np.cos(tilt) * horizontal + np.array([0.0, 0.0, -np.sin(tilt)])
@@ -304,12 +351,68 @@ def _handover(solver: BimanualSolver, local_x: float = 0.0) -> bool:
         q_pre = right.ik_restarts(pre, right.target)
         if q_pre is not None:
             options.append((np.abs(q_pre - right.target).sum(), sign, grip, pre))
-    if not options:
+    return [(grip, pre) for *_, grip, pre in sorted(options, key=lambda o: o[:2])]
+
+
+def _grip_error(solver: BimanualSolver) -> np.ndarray:
+    """(3,) m: the right grip point on the pepper now, in the right TCP's frame (x, y closing, z approach)."""
+    p, rot, meta = _pepper_frame(solver.base)
+    target = p + rot @ _spine_point(meta, meta["length"] / 2 - RIGHT_GRIP_FROM_TIP)
+    tcp = solver.right.tcp()
+    return tcp.to_transformation_matrix()[:3, :3].T @ (target - np.asarray(tcp.p))
+
+
+def _wait_aligned(solver: BimanualSolver) -> None:
+    """Hold until the pepper's grip point is within ``ALIGN_TOL`` of the open fingers' centre (both hands
+    and the pepper jitter under action noise; the jitter is correlated over a few steps, so aligned now
+    means aligned when the fingers meet it), for at most ``ALIGN_WAIT`` steps."""
+    for _ in range(ALIGN_WAIT):
+        e = _grip_error(solver)
+        if abs(e[1]) < ALIGN_TOL and abs(e[2]) < ALIGN_TOL or solver.done:
+            return
+        solver.step()
+
+
+def _right_grasp(solver: BimanualSolver) -> bool:
+    """Closed loop: to the pre-grip pose, re-plan the grip from the pepper's pose there (noise and the
+    arm's motion move it), in, close; check the grasp; if it failed, open, back out and try again."""
+    right = solver.right
+    for _ in range(RETRIES):
+        solver.attempts["right"] += 1
+        options = _right_grip_options(solver)
+        if not options or not solver.move(right, options[0][1]):
+            return False
+        options = _right_grip_options(solver)  # the pepper as it is now, seen from the pre-grip pose
+        if not options or not solver.move(right, options[0][0]):
+            return False
+        _wait_aligned(solver)
+        solver.set_gripper(right, CLOSED)
+        if _held(solver, "right"):  # and still, once the grip has settled
+            solver.set_gripper(right, CLOSED, steps=HOLD_STEPS)
+        if _held(solver, "right") or solver.done:
+            return _held(solver, "right")
+        solver.set_gripper(right, OPEN)
+        back = right.tcp()
+        approach = back.to_transformation_matrix()[:3, 2]
+        if not solver.move(right, sapien.Pose(back.p - 0.08 * approach, back.q)):
+            return False
+    return False
+
+
+def _handover(solver: BimanualSolver, local_x: float = 0.0) -> bool:
+    """The whole handover, closed loop: every grasp is checked with the env's grasp criterion and
+    retried from the pepper's pose at that moment; the left hand lets go only once the right holds.
+    False as soon as a motion cannot be planned or the retries are spent."""
+    env, left, right = solver.base, solver.left, solver.right
+    if not _grasp_left(solver, lambda: (_plan_left_grasp(solver, local_x) or (None,))[0]):
         return False
-    _, _, grip, pre = min(options, key=lambda o: o[:2])
-    if not solver.move(right, pre) or not solver.move(right, grip):
+    # carry: the pepper's actual pose in the hand decides the handover pose
+    pepper = env.pepper.pose.sp
+    handover = _handover_tcp_pose(left.tcp().inv() * pepper, np.asarray(env.HANDOVER_POINT))
+    if not solver.move(left, handover, settle=4):
         return False
-    solver.set_gripper(right, CLOSED)
+    if not _right_grasp(solver):
+        return False
     solver.set_gripper(left, OPEN)
     up = left.tcp()
     if not solver.move(left, sapien.Pose(up.p + np.array([0.0, -0.05, 0.08]), up.q)):
@@ -321,7 +424,7 @@ def _handover(solver: BimanualSolver, local_x: float = 0.0) -> bool:
 def solve_handover(env, seed: int) -> dict:
     """Left top-down grasp, carry to HANDOVER_POINT tip-first, right tilted grasp of the tip, release."""
     env.reset(seed=seed, options={"reconfigure": True})
-    solver = BimanualSolver(env)
+    solver = BimanualSolver(env, servo_gain=HANDOVER_SERVO_GAIN)
     _handover(solver)
     return solver.finish()
 
@@ -329,7 +432,7 @@ def solve_handover(env, seed: int) -> dict:
 def solve_targeted_handover(env, seed: int) -> dict:
     """As the handover: the top-down approach to the pepper's middle clears the pile around it."""
     env.reset(seed=seed, options={"reconfigure": True})
-    solver = BimanualSolver(env)
+    solver = BimanualSolver(env, servo_gain=HANDOVER_SERVO_GAIN)
     _handover(solver)
     out = solver.finish()
     out["grasped_distractor"] = bool(solver.info.get("grasped_distractor", False))
