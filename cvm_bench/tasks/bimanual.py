@@ -53,6 +53,7 @@ from mani_skill.sensors.camera import CameraConfig
 from mani_skill.utils import sapien_utils
 from mani_skill.utils.scene_builder.table import TableSceneBuilder
 from mani_skill.utils.structs.actor import Actor
+from mani_skill.utils.structs.link import Link
 from mani_skill.utils.structs.pose import Pose
 from mani_skill.utils.structs.types import GPUMemoryConfig, SimConfig
 
@@ -77,6 +78,56 @@ def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     q[:, 0] = torch.cos(yaw / 2)
     q[:, 3] = torch.sin(yaw / 2)
     return q
+
+
+def contact_pairs(fingers: list, actors: list, num_envs: int) -> list[tuple[Any, Any]]:
+    """(finger body, actor body) pairs, one per finger, sub-scene and actor, ordered [finger][sub-scene][actor].
+
+    ``fingers`` and ``actors`` are ManiSkill structs (``Link``/``Actor``: ``_bodies`` with their sub-scene
+    in ``_scene_idxs``), each with exactly one body in every sub-scene 0..num_envs-1; the two bodies of a
+    pair are those of the same sub-scene. This is the pair list of ``px.gpu_create_contact_pair_impulse_query``
+    (as ManiSkill's ``scene.get_pairwise_contact_impulses``: the finger first, so an impulse is the one on
+    the finger), whose ``cuda_impulses`` (len(pairs), 3) then reshape to (len(fingers), num_envs,
+    len(actors), 3).
+    """
+
+    def by_scene(struct) -> list:
+        idxs = [int(i) for i in struct._scene_idxs.tolist()]
+        if sorted(idxs) != list(range(num_envs)) or len(idxs) != len(struct._bodies):
+            raise ValueError(
+                f"{struct.name!r}: needs one body in each of the {num_envs} sub-scenes, has sub-scenes {idxs}"
+            )
+        out = [None] * num_envs
+        for i, body in zip(idxs, struct._bodies):
+            out[i] = body
+        return out
+
+    finger_bodies = [by_scene(f) for f in fingers]
+    actor_bodies = [by_scene(a) for a in actors]
+    return [(fb[n], ab[n]) for fb in finger_bodies for n in range(num_envs) for ab in actor_bodies]
+
+
+def grasp_from_forces(
+    forces: torch.Tensor, finger_dirs: torch.Tensor, min_force: float = 0.5, max_angle_deg: float = 85.0
+) -> torch.Tensor:
+    """Panda.is_grasping's criterion for two grippers, batched: (2, N, A) bool, [left, right].
+
+    forces (4, N, A, 3): the contact force (N) on each finger [left 1, left 2, right 1, right 2] from each
+    of A objects in each of N sub-scenes; finger_dirs (4, N, 3): each finger's opening direction (world).
+    A finger pushes on an object when the force is >= min_force and within max_angle_deg of that direction;
+    a gripper grasps it when both its fingers do. Pure torch on the tensors' device (no host sync).
+    """
+    if forces.ndim != 4 or forces.shape[0] != 4 or forces.shape[3] != 3:
+        raise ValueError(f"forces must be (4, N, A, 3), got {tuple(forces.shape)}")
+    if tuple(finger_dirs.shape) != (4, forces.shape[1], 3):
+        raise ValueError(f"finger_dirs must be (4, {forces.shape[1]}, 3), got {tuple(finger_dirs.shape)}")
+    norm = torch.linalg.norm(forces, dim=3)  # (4, N, A)
+    cos = (forces * finger_dirs[:, :, None, :]).sum(3) / (
+        norm * torch.linalg.norm(finger_dirs, dim=2)[:, :, None]
+    ).clamp(min=1e-9)
+    angle = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
+    ok = (norm >= min_force) & (angle <= max_angle_deg)  # (4, N, A)
+    return torch.stack([ok[0] & ok[1], ok[2] & ok[3]])
 
 
 class BimanualPepperEnv(BaseEnv):
@@ -242,6 +293,8 @@ class BimanualPepperEnv(BaseEnv):
         return actor
 
     def _load_scene(self, options: dict):
+        self._grasp_queries: dict = {}  # a new scene: the old GPU contact queries are stale (see _grasp_query)
+        self._grasp_query_builds = getattr(self, "_grasp_query_builds", 0)
         self._materials: dict = {}  # one RenderMaterial per colour for this build (tasks.common.render_material)
         self.table_scene = TableSceneBuilder(env=self, robot_init_qpos_noise=self.robot_init_qpos_noise)
         self.table_scene.build()
@@ -294,6 +347,8 @@ class BimanualPepperEnv(BaseEnv):
             self.distractor_active = torch.zeros((self.num_envs, d), dtype=torch.bool)
             self.object_order = torch.arange(1 + d).repeat(self.num_envs, 1)  # (N, 1+D), see _get_obs_extra
             self.handover_point = torch.tensor(self.HANDOVER_POINT, dtype=torch.float32)
+        if self.gpu_sim_enabled:  # the GPU is set up now: build the grasp flags' contact query once
+            self._grasp_query(self._contact_actors())
 
     # ---------------------------------------------------------------- episode
     def _initialize_episode(self, env_idx: torch.Tensor, options: dict):
@@ -426,18 +481,78 @@ class BimanualPepperEnv(BaseEnv):
     GRASP_MIN_FORCE = 0.5
     GRASP_MAX_ANGLE_DEG = 85.0
 
+    def _grasp_fingers(self) -> list[Link]:
+        """The four finger links, [left finger1, left finger2, right finger1, right finger2] (the rows of
+        ``_grasp_from_forces``'s forces)."""
+        return [link for a in (self.left_agent, self.right_agent) for link in (a.finger1_link, a.finger2_link)]
+
+    def _grasp_from_forces(self, forces: torch.Tensor, finger_dirs: torch.Tensor) -> torch.Tensor:
+        """``grasp_from_forces`` with this env's thresholds (the criterion of both sim backends)."""
+        return grasp_from_forces(forces, finger_dirs, self.GRASP_MIN_FORCE, self.GRASP_MAX_ANGLE_DEG)
+
+    def _contact_pairs(self, actors: list[Actor] | None = None) -> list[tuple[Any, Any]]:
+        """(finger body, actor body) pairs of the GPU contact query (``contact_pairs``); actors default to
+        [pepper, distractor 0..D-1]."""
+        actors = self._contact_actors() if actors is None else actors
+        return contact_pairs(self._grasp_fingers(), actors, self.num_envs)
+
+    def _contact_actors(self) -> list[Actor]:
+        return [self.pepper, *self.distractors]
+
+    def _grasp_query(self, actors: list[Actor]):
+        """The GPU contact-pair impulse query of all (finger, actor, sub-scene) pairs, built once per scene.
+
+        Cached by the identity of the finger links and actors (the structs that own the bodies; the entry keeps
+        them alive, so an id is not reused while cached), not by their names: both Pandas' finger links are
+        named alike, which makes ``scene.get_pairwise_contact_forces``'s name-keyed cache rebuild its query
+        every time the other arm asks. ``_load_scene`` empties the cache at every reconfiguration (a new
+        scene, new bodies); ``_after_reconfigure`` builds the query of [pepper, distractors] right away.
+        """
+        fingers = self._grasp_fingers()
+        key = tuple(id(s) for s in (*fingers, *actors))
+        entry = self._grasp_queries.get(key)
+        if entry is None:
+            pairs = contact_pairs(fingers, actors, self.num_envs)
+            entry = ((*fingers, *actors), self.scene.px.gpu_create_contact_pair_impulse_query(pairs))
+            self._grasp_queries[key] = entry
+            self._grasp_query_builds += 1
+        return entry[1]
+
+    def _gpu_grasp_forces(self, actors: list[Actor]) -> torch.Tensor:
+        """(4, N, A, 3) contact forces of the fingers on ``actors`` from one GPU query (no host sync)."""
+        query = self._grasp_query(actors)
+        self.scene.px.gpu_query_contact_pair_impulses(query)
+        impulses = query.cuda_impulses.torch()  # (4 * N * A, 3) in contact_pairs' order; divided below (a copy)
+        return impulses.reshape(4, self.num_envs, len(actors), 3) / self.scene.px.timestep
+
     def _grasp_flags(self, actors: list[Actor]) -> torch.Tensor:
         """(2, N, len(actors)) bool on the env device: does the [left, right] gripper grasp each actor?
 
         Same criterion as ManiSkill's ``Panda.is_grasping`` (both fingers push on the object with
-        >= 0.5 N, within 85 deg of the finger's closing direction). On the GPU it is that method; on
-        the CPU sim one pass over the contact list serves all fingers and objects (``is_grasping``
-        fetches the whole contact list twice per call, which dominated the step time with clutter).
+        >= 0.5 N, within 85 deg of the finger's closing direction), computed by ``_grasp_from_forces`` on
+        both backends. On the GPU sim the forces of every (finger, actor, sub-scene) pair come from one
+        contact-pair impulse query per step (``_grasp_query``; a subset of [pepper, distractors] reads
+        that query's columns). On the CPU sim one pass over the contact list serves all fingers and
+        objects (``is_grasping`` fetches the whole contact list twice per call, which dominated the step
+        time with clutter).
         """
-        agents = (self.left_agent, self.right_agent)
+        fingers = self._grasp_fingers()
+        # opening direction of each finger: +y of finger 1, -y of finger 2 (link frames)
+        dirs = torch.stack(
+            [
+                sign * link.pose.to_transformation_matrix()[..., :3, 1]
+                for link, sign in zip(fingers, (1.0, -1.0, 1.0, -1.0))
+            ]
+        )  # (4, N, 3)
         if self.gpu_sim_enabled:
-            return torch.stack([torch.stack([a.is_grasping(o) for o in actors], dim=1) for a in agents])
-        fingers = [link for a in agents for link in (a.finger1_link, a.finger2_link)]
+            full = self._contact_actors()
+            cols = [next((j for j, o in enumerate(full) if o is a), None) for a in actors]
+            if None in cols:  # not all among the env's objects: a query of their own
+                return self._grasp_from_forces(self._gpu_grasp_forces(actors), dirs)
+            forces = self._gpu_grasp_forces(full)
+            if cols != list(range(len(full))):
+                forces = forces[:, :, cols]
+            return self._grasp_from_forces(forces, dirs)
         finger_idx = {link._bodies[0].entity: i for i, link in enumerate(fingers)}
         actor_idx = {o._bodies[0].entity: j for j, o in enumerate(actors)}
         impulse = np.zeros((len(fingers), len(actors), 3))
@@ -451,20 +566,7 @@ class BimanualPepperEnv(BaseEnv):
                 continue
             impulse[i, j] += sign * np.sum([pt.impulse for pt in contact.points], axis=0)
         force = torch.as_tensor(impulse / self.scene.px.timestep, dtype=torch.float32, device=self.device)
-        # opening direction of each finger: +y of finger 1, -y of finger 2 (link frames)
-        dirs = torch.stack(
-            [
-                sign * link.pose.to_transformation_matrix()[0, :3, 1]
-                for link, sign in zip(fingers, (1.0, -1.0, 1.0, -1.0))
-            ]
-        )  # (4, 3)
-        norm = torch.linalg.norm(force, dim=2)  # (4, A)
-        cos = (force * dirs[:, None, :]).sum(2) / (norm * torch.linalg.norm(dirs, dim=1)[:, None]).clamp(
-            min=1e-9
-        )
-        angle = torch.rad2deg(torch.arccos(cos.clamp(-1, 1)))
-        ok = (norm >= self.GRASP_MIN_FORCE) & (angle <= self.GRASP_MAX_ANGLE_DEG)  # (4, A)
-        return torch.stack([ok[0] & ok[1], ok[2] & ok[3]])[:, None, :]  # (2, 1, A), N = 1 on the CPU sim
+        return self._grasp_from_forces(force[:, None], dirs)  # N = 1 on the CPU sim
 
     def _reach(self, tcp_p: torch.Tensor) -> torch.Tensor:
         """(N,) in [0, 1]: 1 - tanh(5 * distance from a TCP position (N, 3) to the pepper)."""
