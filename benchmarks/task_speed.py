@@ -3,6 +3,7 @@
     python benchmarks/task_speed.py                       # both groups below, 3 rounds
     python benchmarks/task_speed.py --groups navigation --nav-steps 500 --json
     python benchmarks/task_speed.py --groups manipulation --manip-tasks CVM-Grasp-v1 --manip-steps 30
+    python benchmarks/task_speed.py --groups cameras --manip-steps 50      # the small-camera option's cost
 
 Groups (each entry's ratio is over its group's reference, the first row):
 
@@ -11,6 +12,9 @@ Groups (each entry's ratio is over its group's reference, the first row):
   and the goal detection). Goal: depth >= 0.7x state.
 - ``manipulation``: ManiSkill's TwoRobotPickCube-v1 (reference) and the cvm-bench manipulation tasks,
   all in ``--manip-obs-mode`` (default ``rgb``: every camera rendered by lavapipe on the CPU).
+- ``cameras``: the small-camera option of the manipulation tasks on a CPU: CVM-Grasp-v1 in ``rgb`` with
+  every camera (top + two wrists) at the first of ``--camera-sizes`` (reference, default 128 = the
+  default size), then the smaller sizes, then ``state`` (no rendering) for scale.
 - ``torch``: the batched torch simulator (``sim_backend="torch"``, ``--torch-envs`` envs on the CPU)
   against the ManiSkill CPU env of the same task: reference the ManiSkill env in ``state``, then
   ManiSkill ``depth`` (``--nav-image-size``), torch ``egocentric`` (odometry, forward scan, goal
@@ -80,6 +84,12 @@ def _entries(args) -> list[dict]:
             out.append(dict(group="torch", label=f"torch N={args.torch_envs} {mode}", task=NAV_TASK,
                             steps=args.torch_steps, kwargs=dict(obs_mode=mode, sim_backend="torch", device="cpu",
                                                                 num_envs=args.torch_envs, **size)))
+    if "cameras" in args.groups:
+        for size in args.camera_sizes:
+            out.append(dict(group="cameras", label=f"CVM-Grasp-v1 rgb {size}x{size}", task="CVM-Grasp-v1",
+                            steps=args.manip_steps, kwargs=dict(obs_mode="rgb", camera_size=size)))
+        out.append(dict(group="cameras", label="CVM-Grasp-v1 state", task="CVM-Grasp-v1", steps=args.manip_steps,
+                        kwargs=dict(obs_mode="state")))
     if "manipulation" in args.groups:
         for task in [MANIP_REFERENCE] + [t for t in args.manip_tasks if t != MANIP_REFERENCE]:
             out.append(dict(group="manipulation", label=f"{task} {args.manip_obs_mode}", task=task,
@@ -90,7 +100,9 @@ def _entries(args) -> list[dict]:
 def main(argv: list[str] | None = None) -> dict:
     parser = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     parser.add_argument("--groups", default="navigation,manipulation",
-                        help="comma-separated: navigation, manipulation, torch")
+                        help="comma-separated: navigation, manipulation, cameras, torch")
+    parser.add_argument("--camera-sizes", default="128,64,32",
+                        help="cameras group: comma-separated camera sizes, the first the reference")
     parser.add_argument("--nav-steps", type=int, default=300, help="steps per round of each navigation entry")
     parser.add_argument("--nav-image-size", type=int, default=128, help="the depth camera's image size")
     parser.add_argument("--manip-steps", type=int, default=20, help="steps per round of each manipulation entry")
@@ -104,9 +116,15 @@ def main(argv: list[str] | None = None) -> dict:
     args = parser.parse_args(argv)
     args.groups = [g for g in args.groups.split(",") if g]
     args.manip_tasks = [t for t in args.manip_tasks.split(",") if t]
-    bad = sorted(set(args.groups) - {"navigation", "manipulation", "torch"})
+    bad = sorted(set(args.groups) - {"navigation", "manipulation", "cameras", "torch"})
     if bad or not args.groups:
-        raise SystemExit(f"--groups: unknown {bad or args.groups}; valid: navigation, manipulation, torch")
+        raise SystemExit(f"--groups: unknown {bad or args.groups}; valid: navigation, manipulation, cameras, torch")
+    try:
+        args.camera_sizes = [int(v) for v in args.camera_sizes.split(",") if v]
+    except ValueError:
+        raise SystemExit(f"--camera-sizes: comma-separated ints, got {args.camera_sizes!r}") from None
+    if not args.camera_sizes or any(not 16 <= v <= 1024 for v in args.camera_sizes):
+        raise SystemExit(f"--camera-sizes: ints in [16, 1024], got {args.camera_sizes}")
     for name in ("nav_steps", "manip_steps", "rounds", "threads", "torch_envs", "torch_steps"):
         if getattr(args, name) < 1:
             raise SystemExit(f"--{name.replace('_', '-')} must be >= 1, got {getattr(args, name)}")

@@ -1,7 +1,7 @@
 """``cvm-bench collect``: roll out a task's scripted solver into an offline demonstration dataset.
 
     cvm-bench collect TASK [--episodes N] [--out DIR] [--seed S] [--action-noise X]
-                      [--obs-mode state|rgb|depth|rgbd] [--env-kwargs JSON] [--only-successes] [--json]
+                      [--obs-mode state|rgb|depth|rgbd|egocentric] [--env-kwargs JSON] [--only-successes] [--json]
 
 Defaults: the paper's dataset sizes (navigation 150/170/200 per tier, manipulation
 100/150/200 per task) and ``$CVM_BENCH_CACHE/datasets/<task>__<obs>__noise<X>__seed<S>``.
@@ -27,7 +27,8 @@ def add_parser(sub) -> None:
     p.add_argument("--action-noise", type=float, default=0.0,
                    help="action noise in [0, 1] for diversity: Gaussian std as a fraction of half the action "
                         "range (continuous), or the probability of a uniform action (discrete); default 0")
-    p.add_argument("--obs-mode", default="state", help="state (default), rgb, depth or rgbd")
+    p.add_argument("--obs-mode", default="state",
+                   help="state (default), rgb, depth or rgbd; egocentric with --sim-backend torch")
     p.add_argument("--env-kwargs", default="{}", help='extra gym.make kwargs as JSON, e.g. \'{"max_episode_steps": 300}\'')
     p.add_argument("--sim-backend", choices=("cpu", "torch"), default=None,
                    help="cpu: ManiSkill's CPU sim (default); torch: the batched torch simulator (room coverage)")

@@ -84,7 +84,17 @@ def check_noise(noise: Any, name: str = "action_noise") -> None:
         raise ValueError(f"{name} must be a number in [0, 1], got {noise!r}")
 
 
-def _check_inputs(task: str, episodes: Any, obs_mode: str, action_noise: Any, seed: Any) -> None:
+def check_obs_mode(obs_mode: Any, backend: str = "cpu") -> None:
+    """ValueError naming ``obs_mode`` and the valid ones unless a dataset can be collected in it on ``backend``
+    (the torch simulator adds its ``egocentric`` mode: the visual modes' vector part, no image)."""
+    valid = OBS_MODES + (("egocentric",) if backend == "torch" else ())
+    if obs_mode not in valid:
+        raise ValueError(f"obs_mode={obs_mode!r}; valid values for a dataset on the {backend} backend: "
+                         f"{', '.join(valid)}")
+
+
+def _check_inputs(task: str, episodes: Any, obs_mode: str, action_noise: Any, seed: Any,
+                  backend: str = "cpu") -> None:
     import gymnasium as gym
 
     import cvm_bench  # noqa: F401  (registers the task ids)
@@ -96,8 +106,7 @@ def _check_inputs(task: str, episodes: Any, obs_mode: str, action_noise: Any, se
 
     get_solver(task)  # ValueError "no solver for task ..." listing the tasks that have one
     check_episodes(episodes)
-    if obs_mode not in OBS_MODES:
-        raise ValueError(f"obs_mode={obs_mode!r}; valid values: {', '.join(OBS_MODES)}")
+    check_obs_mode(obs_mode, backend)
     check_noise(action_noise)
     if isinstance(seed, bool) or not isinstance(seed, int) or seed < 0:
         raise ValueError(f"seed must be an int >= 0, got {seed!r}")
@@ -368,7 +377,7 @@ def collect(
         if episodes != len(episode_seeds):
             raise ValueError(f"episodes={episodes} but {len(episode_seeds)} episode_seeds given")
     episodes = default_episodes(task) if episodes is None else episodes
-    _check_inputs(task, episodes, obs_mode, action_noise, seed)
+    _check_inputs(task, episodes, obs_mode, action_noise, seed, (env_kwargs or {}).get("sim_backend", "cpu"))
     if not isinstance(only_successes, bool):
         raise ValueError(f"only_successes must be true or false, got {only_successes!r}")
     if only_successes and episode_seeds is not None:

@@ -116,6 +116,8 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float 
 
     _, solver_kwargs = get_solver(cfg.task)
     extra = {k: v for k, v in cfg.env_kwargs.items() if solver_kwargs.get(k) != v}
+    if cfg.sim_backend == "torch":  # collected on the simulator the run evaluates on (its obs modes too)
+        extra["sim_backend"] = "torch"
     out = default_dataset_dir(cfg.task, cfg.obs_mode, noise, 0, extra, only_successes)
     if episodes is not None:
         out = out.with_name(out.name + f"__{int(episodes)}ep")

@@ -96,6 +96,10 @@ def check_regime_inputs(cfg: TrainConfig) -> None:
         from cvm_bench.offline.train import check_offline_kwargs
 
         check_offline_kwargs(cfg.offline_kwargs)
+        if cfg.dataset == "auto":  # what collect can record, before a suite collects anything
+            from cvm_bench.offline.datasets import check_obs_mode
+
+            check_obs_mode(cfg.obs_mode, "torch" if cfg.sim_backend == "torch" else "cpu")
 
 
 def make_trainer(cfg: TrainConfig) -> PPOTrainer | OfflineTrainer:

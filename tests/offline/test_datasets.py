@@ -151,8 +151,8 @@ def test_maniskills_replay_tool_replays_our_datasets_by_actions_and_by_env_state
 
 
 def test_only_successes_keeps_the_solved_demos_resumably_and_says_how_many_were_tried(tmp_path):
-    """With heavy action noise and a short horizon the explorer fails some demos (the bimanual solvers do with 1%
-    noise: Handover kept 3 of 7): only the successes are kept, the card says tried / kept and which seeds failed,
+    """With heavy action noise and a short horizon the explorer fails some demos (the bimanual solvers fail 8-14%
+    with 1% noise): only the successes are kept, the card says tried / kept and which seeds failed,
     and a collection stopped half way resumes to the same bytes. The torch simulator: seconds, not minutes."""
     task = "CVM-RoomCoverage-Easy-v1"
     kw = dict(episodes=3, action_noise=0.5, only_successes=True, progress=False,

@@ -87,3 +87,21 @@ def test_offline_kwargs_are_checked_before_any_dataset_is_collected(tmp_path, mo
     with pytest.raises(ValueError, match=match):
         train(cfg, tmp_path / "run", progress=False)
     assert not (tmp_path / "cache").exists()
+
+
+def test_an_auto_dataset_in_an_obs_mode_collect_cannot_record_is_refused_before_anything_runs(tmp_path, monkeypatch):
+    """``egocentric`` exists on the torch simulator only: an offline run (or a suite, which validates its runs the
+    same way) on the ManiSkill sim with an "auto" dataset in it is refused up front, naming the valid modes,
+    instead of failing at collection; on the torch simulator the dataset is collected there."""
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.training import train
+    from cvm_bench.training.trainer import check_regime_inputs
+
+    monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path / "cache"))
+    kw = dict(task="CVM-RoomCoverage-Easy-v1", method="sac+bc", regime="offline", dataset="auto", total_steps=10,
+              num_steps=10, obs_mode="egocentric")
+    with pytest.raises(ValueError, match=r"obs_mode='egocentric'; valid values for a dataset on the cpu backend: "
+                                         r"state, rgb, depth, rgbd$"):
+        train(TrainConfig(**kw, sim_backend="cpu"), tmp_path / "run", progress=False)
+    assert not (tmp_path / "cache").exists()
+    check_regime_inputs(TrainConfig(**kw, sim_backend="torch"))  # the torch simulator records it
