@@ -95,7 +95,8 @@ class OfflineData:
 
 
 # the observation keys a dataset of each obs mode must hold (FlattenRGBDObservationWrapper's layout)
-_OBS_KEYS = {"state": ("state",), "rgb": ("rgb",), "depth": ("depth",), "rgbd": ("rgb", "depth")}
+_OBS_KEYS = {"state": ("state",), "rgb": ("rgb",), "depth": ("depth",), "rgbd": ("rgb", "depth"),
+             "egocentric": ("state",)}  # the torch simulator's vector-only mode (odometry, scan, goal detection)
 _ARRAYS = ("actions", "rewards", "terminated", "truncated", "success")  # (T, ...) rows per trajectory
 _CARD_FIELDS = {"task": str, "obs_mode": str, "episodes": int, "transitions": int, "action_space": dict,
                 "env_kwargs": dict}

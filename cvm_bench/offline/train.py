@@ -57,7 +57,7 @@ from cvm_bench.seeding import rng_state, seed_globals, set_rng_state
 BONUS_UPDATES = 500  # module.update calls on the dataset over the run, spread evenly over its iterations
 # (offline_kwargs["bonus_updates"])
 # env_kwargs of the dataset that the evaluation env must share (the action / observation spaces)
-_ENV_KEYS_IGNORED = ("obs_mode", "sim_backend")
+_ENV_KEYS_IGNORED = ("obs_mode", "sim_backend", "device", "auto_reset")  # how it was collected, not the task
 
 
 DATASET_KEYS = ("dataset_episodes", "dataset_noise", "dataset_only_successes", "bonus_updates")

@@ -105,3 +105,25 @@ def test_an_auto_dataset_in_an_obs_mode_collect_cannot_record_is_refused_before_
         train(TrainConfig(**kw, sim_backend="cpu"), tmp_path / "run", progress=False)
     assert not (tmp_path / "cache").exists()
     check_regime_inputs(TrainConfig(**kw, sim_backend="torch"))  # the torch simulator records it
+
+
+@pytest.mark.slow  # a real collection, training and evaluation (CI: `make test-slow`)
+def test_an_offline_run_on_the_torch_simulator_collects_trains_and_evaluates_there(tmp_path, monkeypatch):
+    """sim_backend="torch" with an "auto" dataset: the demos are collected on the torch simulator in its
+    egocentric mode, and the run (discrete SAC+BC) trains on them and evaluates on the same simulator."""
+    import json
+
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.training import train
+
+    monkeypatch.setenv("CVM_BENCH_CACHE", str(tmp_path / "cache"))
+    cfg = TrainConfig(task="CVM-RoomCoverage-Easy-v1", method="sac+bc", regime="offline", dataset="auto",
+                      sim_backend="torch", device="cpu", obs_mode="egocentric", total_steps=20, num_steps=10,
+                      eval_episodes=1, env_kwargs={"control_mode": "se2_discrete", "layout_seed": 0,
+                                                   "max_episode_steps": 30},
+                      offline_kwargs={"dataset_episodes": 2, "batch_size": 16})
+    train(cfg, tmp_path / "run", progress=False)
+    (card,) = [json.loads(p.read_text()) for p in (tmp_path / "cache").rglob("card.json")]
+    assert card["obs_mode"] == "egocentric" and card["env_kwargs"]["sim_backend"] == "torch"
+    final = json.loads((tmp_path / "run" / "final.json").read_text())
+    assert final["eval/episodes"] == 1
