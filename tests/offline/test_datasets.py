@@ -82,7 +82,7 @@ def test_resume_continues_and_matches_an_uninterrupted_collection(tmp_path, gras
     (dict(task="PushCube-v1"), "no solver for task 'PushCube-v1'.*CVM-Grasp-v1"),
     (dict(episodes=0), "episodes must be an int >= 1, got 0"),
     (dict(action_noise=2.0), r"action_noise must be a number in \[0, 1\]"),
-    (dict(obs_mode="pointcloud"), "obs_mode='pointcloud'; valid values: state"),
+    (dict(obs_mode="pointcloud"), "obs_mode='pointcloud'; valid values for a dataset on the cpu backend: state"),
 ])
 def test_named_errors(tmp_path, kwargs, match):
     args = {**dict(task="CVM-Grasp-v1", episodes=1, out_dir=tmp_path / "x", progress=False), **kwargs}
