@@ -29,6 +29,9 @@ privileged:
   ``target_onehot`` and the TCP-to-pepper vectors.
 
 Camera size: ``camera_size=128`` by default; the paper's manipulation runs use 224 (``camera_size=224``).
+On a CPU the cost is the number of cameras, not their size (lavapipe, `benchmarks/task_speed.py --groups
+cameras`: 2.7 steps/s with three 128x128 cameras, 2.9 at 32x32, 20 with the top camera alone):
+``robot_uids=("panda", "panda")`` drops the wrist cameras (same arms, same proprio and state).
 
 Actions (``control_mode``): a Dict with one ``Box(-1, 1, (8,))`` per arm (7 joints + gripper). The
 suites use ``"pd_joint_pos"`` (absolute joint position targets, 2 x 8 = 16-d over both arms: the
@@ -139,11 +142,13 @@ class BimanualPepperEnv(BaseEnv):
             0 <= min <= max <= MAX_DISTRACTORS.
         camera_size: width = height in pixels of every camera (top-down + two wrist cameras); 128 by
             default, 224 in the paper's manipulation protocol.
-        robot_uids: only ``("panda_wristcam", "panda_wristcam")`` (a list is accepted); anything else
-            is a ValueError.
+        robot_uids: ``("panda_wristcam", "panda_wristcam")`` (the default: top + two wrist cameras) or
+            ``("panda", "panda")`` (the same arms without wrist cameras: the top camera alone, the CPU
+            camera option, about 7x the steps/s of three cameras on lavapipe); a list is accepted;
+            anything else is a ValueError.
     """
 
-    SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam")]
+    SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam"), ("panda", "panda")]
     agent: MultiAgent[tuple[PandaWristCam, PandaWristCam]]
 
     ROBOT_Y = ARM_BASE_Y

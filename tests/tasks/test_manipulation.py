@@ -121,6 +121,23 @@ def test_bad_actions_and_kwargs(task):
         gym.make(task, robot_uids="panda")
 
 
+def test_the_cpu_camera_option_is_the_same_task_seen_by_the_top_camera_alone():
+    """robot_uids=("panda", "panda"): the same arms without wrist cameras. rgb holds the top camera only, and the
+    privileged state is the default robots' exactly (datasets, solvers and learners carry over)."""
+    a = gym.make("CVM-Grasp-v1", obs_mode="rgb", robot_uids=["panda", "panda"], camera_size=16)
+    obs, _ = a.reset(seed=3)
+    assert list(obs["sensor_data"]) == ["top_camera"] and obs["sensor_data"]["top_camera"]["rgb"].shape == (1, 16, 16, 3)
+    a.close()
+    states = []
+    for uids in (("panda", "panda"), ("panda_wristcam", "panda_wristcam")):
+        env = gym.make("CVM-Grasp-v1", obs_mode="state", robot_uids=uids)
+        states.append(env.reset(seed=3)[0])
+        env.close()
+    assert torch.equal(states[0], states[1])
+    with pytest.raises(ValueError, match=r"unsupported robot_uids \('panda', 'panda_wristcam'\)"):
+        gym.make("CVM-Grasp-v1", robot_uids=("panda", "panda_wristcam"))
+
+
 @pytest.mark.parametrize("control_mode", ["pd_joint_delta_pos", "pd_joint_pos", "pd_ee_delta_pose"])
 def test_control_modes(control_mode):
     env = _make("CVM-Grasp-v1", control_mode=control_mode)
