@@ -17,7 +17,6 @@ from __future__ import annotations
 
 import argparse
 import json
-import math
 import os
 
 TIERS = {"Easy": ("CVM-RoomCoverage-Easy-v1", 3), "Medium": ("CVM-RoomCoverage-Medium-v1", 3),
@@ -26,17 +25,9 @@ TIERS = {"Easy": ("CVM-RoomCoverage-Easy-v1", 3), "Medium": ("CVM-RoomCoverage-M
 
 def poses(plan, rng, count: int) -> list[tuple[float, float, float, float]]:
     """Body poses (x, y, z, yaw): random rooms of every floor and, every third, a ramp (z as the env sets it)."""
-    out = []
-    for k in range(count):
-        if plan.ramps and k % 3 == 0:
-            x0, y0, x1, y1 = plan.ramps[k % len(plan.ramps)].rect
-            (x, y), f = (rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3)), 0
-        else:
-            room = int(rng.choice(plan.room_indices(kind=None)))
-            (x, y), f = plan.sample_point(room, rng, margin=0.3), plan.rooms[room].floor
-        z = float(plan.surface_z(x, y, f)) - (0.005 if f > 0 else 0.0)
-        out.append((float(x), float(y), z, float(rng.uniform(-math.pi, math.pi))))
-    return out
+    from cvm_bench.tasks.rover_sensing import probe_poses
+
+    return probe_poses(plan, rng, count, margin=0.3)
 
 
 def tier_row(tier: str, size: int, count: int, device: str | None) -> dict:

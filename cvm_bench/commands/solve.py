@@ -71,10 +71,9 @@ def solve(
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import gymnasium as gym
 
+    from cvm_bench.offline.datasets import NoisyActions, check_noise
     from cvm_bench.tasks import load_task_modules, task_ids
     from cvm_bench.tasks.solutions import get_solver
-
-    from cvm_bench.offline.datasets import NoisyActions, check_noise
 
     if isinstance(episodes, bool) or not isinstance(episodes, int) or episodes < 1:
         raise ValueError(f"--episodes must be an int >= 1, got {episodes!r}")

@@ -13,7 +13,7 @@ import numpy as np
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.tasks.rover_spec import CAMERA_FORWARD
 
-__all__ = ["CAMERA_FORWARD", "ColumnDepth", "full_height_walls"]
+__all__ = ["CAMERA_FORWARD", "ColumnDepth", "full_height_walls", "probe_poses"]
 
 
 
@@ -59,3 +59,21 @@ class ColumnDepth:
         depth = np.where(t_floor < t_wall, t_floor, wall)
         depth = np.where(np.isfinite(depth) & (depth <= self.depth_far), depth, 0.0)
         return depth.astype(np.float32).reshape(-1, self.size, self.size)
+
+
+def probe_poses(plan: FloorPlan, rng: np.random.Generator, count: int,
+                margin: float = 0.25) -> list[tuple[float, float, float, float]]:
+    """``count`` rover body poses (x, y, z, yaw) to hold two depth casts together on: random rooms of every floor
+    (``margin`` m from the walls) and, every third where the plan has ramps, a ramp; z as the env puts the body
+    (the floor's surface; an upper floor's slab 5 mm lower, as the env's episode start)."""
+    out = []
+    for k in range(count):
+        if plan.ramps and k % 3 == 0:
+            x0, y0, x1, y1 = plan.ramps[k % len(plan.ramps)].rect
+            (x, y), f = (rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3)), 0
+        else:
+            room = int(rng.choice(plan.room_indices(kind=None)))
+            (x, y), f = plan.sample_point(room, rng, margin=margin), plan.rooms[room].floor
+        z = float(plan.surface_z(x, y, f)) - (0.005 if f > 0 else 0.0)
+        out.append((float(x), float(y), z, float(rng.uniform(-math.pi, math.pi))))
+    return out

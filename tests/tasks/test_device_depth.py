@@ -11,8 +11,6 @@ only where a depth sits within those micrometres of a half millimetre.
 
 from __future__ import annotations
 
-import math
-
 import gymnasium as gym
 import numpy as np
 import pytest
@@ -22,6 +20,7 @@ import cvm_bench.tasks.room_coverage  # noqa: F401  (registers the ids)
 from cvm_bench.coverage.backend import make_coverage
 from cvm_bench.coverage.floorplan import FloorPlan
 from cvm_bench.devices import emulate_accelerator
+from cvm_bench.tasks.rover_sensing import probe_poses
 
 S = 64
 TIERS = {"Easy": ("CVM-RoomCoverage-Easy-v1", "1F6R-easy"), "Medium": ("CVM-RoomCoverage-Medium-v1", "1F9R-medium"),
@@ -29,19 +28,8 @@ TIERS = {"Easy": ("CVM-RoomCoverage-Easy-v1", "1F6R-easy"), "Medium": ("CVM-Room
 
 
 def rover_poses(plan: FloorPlan, rng, count: int) -> list[tuple[float, float, float, float]]:
-    """Body poses (x, y, z, yaw) in random rooms of every floor (0.25 m from the walls) and, every third, on a ramp;
-    z as the env puts the body (the floor's surface; an upper floor's slab 5 mm lower, as _initialize_episode)."""
-    out = []
-    for k in range(count):
-        if plan.ramps and k % 3 == 0:
-            x0, y0, x1, y1 = plan.ramps[k % len(plan.ramps)].rect
-            (x, y), f = (rng.uniform(x0 + 0.3, x1 - 0.3), rng.uniform(y0 + 0.3, y1 - 0.3)), 0
-        else:
-            room = int(rng.choice(plan.room_indices(kind=None)))
-            (x, y), f = plan.sample_point(room, rng, margin=0.25), plan.rooms[room].floor
-        z = float(plan.surface_z(x, y, f)) - (0.005 if f > 0 else 0.0)
-        out.append((float(x), float(y), z, float(rng.uniform(-math.pi, math.pi))))
-    return out
+    """Body poses in random rooms of every floor (0.25 m from the walls) and, every third, on a ramp."""
+    return probe_poses(plan, rng, count, margin=0.25)
 
 
 @pytest.mark.parametrize("tier", list(TIERS))
