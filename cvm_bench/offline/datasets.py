@@ -191,13 +191,11 @@ class _Recorder:
     """
 
     def __init__(self, env, level: float, rng: np.random.Generator):
-        import gymnasium as gym
 
         from cvm_bench.metrics import declared_metrics
 
         self.env, self.level, self.rng = env, float(level), rng
         space = getattr(env, "single_action_space", None) or env.unwrapped.single_action_space
-        self.discrete = isinstance(space, gym.spaces.Discrete)
         self.space = space
         self.metrics = declared_metrics(type(env.unwrapped))
         # "success" always: ManiSkill's trajectory layout has it
