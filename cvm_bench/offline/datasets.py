@@ -224,6 +224,9 @@ class _Recorder:
         from cvm_bench.metrics import EpisodeStats
 
         obs, info = self.env.reset(*args, **kwargs)
+        # what the solver reset with (the bimanual solvers reconfigure: a new object per seed), as RecordEpisode
+        # records it, so ManiSkill's replay tool resets to the same scene
+        self.reset_kwargs = {k: kwargs[k] for k in ("seed", "options") if kwargs.get(k) is not None}
         self.obs.clear()
         self.states.clear()
         for lst in (self.actions, self.rewards, self.term, self.trunc):
@@ -484,7 +487,8 @@ def _one_demo(env, solve_episode, episode_seed: int, rng: np.random.Generator, n
     rec = _Recorder(env, noise, rng)
     result = solve_episode(rec, episode_seed)
     arrays, values = rec.episode()
-    return arrays, {"episode_seed": episode_seed, "action_space": _space_info(rec.space),
+    return arrays, {"episode_seed": episode_seed, "reset_kwargs": getattr(rec, "reset_kwargs", {"seed": episode_seed}),
+                    "action_space": _space_info(rec.space),
                     "solver_result": {k: (v.item() if hasattr(v, "item") else v) for k, v in result.items()},
                     "metrics": values}
 
@@ -567,7 +571,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
             ok = bool(arrays["success"].any())
             successes.append(ok)
             entry = {"episode_id": i, "episode_seed": meta["episode_seed"],
-                     "reset_kwargs": {"seed": meta["episode_seed"]},
+                     "reset_kwargs": meta.get("reset_kwargs", {"seed": meta["episode_seed"]}),
                      "control_mode": params["env_kwargs"].get("control_mode"), "elapsed_steps": T,
                      "success": ok, "info": {"solver": meta["solver_result"]}}
             if "coverage" in arrays:

@@ -150,6 +150,43 @@ def test_maniskills_replay_tool_replays_our_datasets_by_actions_and_by_env_state
             np.testing.assert_allclose(replayed[0], recorded[0], atol=1e-5)
 
 
+REPLAY_RGB = """
+import sys, tyro, cvm_bench.tasks
+cvm_bench.tasks.load_task_modules()
+from mani_skill.trajectory import replay_trajectory as r
+r.main(tyro.cli(r.Args, args=["--traj-path", sys.argv[1], "-b", "physx_cpu", "-o", "rgb", "--save-traj",
+                              "--allow-failure", "--count", "1"]))
+"""
+
+
+@pytest.mark.slow  # two collections and ManiSkill's replay tool in a subprocess (CI: `make test-slow`)
+def test_collect_in_rgb_gives_the_images_of_maniskills_replay_of_the_state_dataset(tmp_path):
+    """The ManiSkill way to image datasets: collect in `state`, replay with `-o rgb`. The demos record the reset
+    kwargs their solver used (a reconfiguring reset: the same pepper), so the replay by actions reproduces the
+    demo, and its images are `collect --obs-mode rgb`'s pixel for pixel (top camera, 16x16, 1% action noise)."""
+    import glob
+    import os
+    import subprocess
+    import sys
+
+    kw = dict(episodes=1, seed=5, action_noise=0.01, progress=False,
+              env_kwargs={"control_mode": "pd_joint_pos", "camera_size": 16, "robot_uids": ["panda", "panda"]})
+    collect("CVM-Grasp-v1", out_dir=tmp_path / "state", **kw)
+    collect("CVM-Grasp-v1", out_dir=tmp_path / "rgb", obs_mode="rgb", **kw)
+    meta = json.loads((tmp_path / "state" / "trajectories.json").read_text())
+    assert meta["episodes"][0]["reset_kwargs"] == {"seed": 5, "options": {"reconfigure": True}}
+    env = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}
+    r = subprocess.run([sys.executable, "-c", REPLAY_RGB, str(tmp_path / "state" / "trajectories.h5")],
+                       capture_output=True, text=True, env=env, timeout=300)
+    assert r.returncode == 0, r.stderr[-3000:]
+    (replayed,) = glob.glob(str(tmp_path / "state" / "trajectories.rgb.*.h5"))
+    with h5py.File(replayed) as a, h5py.File(tmp_path / "rgb" / "trajectories.h5") as b:
+        images, collected = a["traj_0/obs/sensor_data/top_camera/rgb"][:], b["traj_0/obs/rgb"][:]
+        assert np.array_equal(a["traj_0/actions"][:], b["traj_0/actions"][:])
+    assert images.shape == collected.shape == (len(collected), 16, 16, 3) and len(collected) > 10
+    assert np.array_equal(images, collected)
+
+
 def test_only_successes_keeps_the_solved_demos_resumably_and_says_how_many_were_tried(tmp_path):
     """With heavy action noise and a short horizon the explorer fails some demos (the bimanual solvers fail 8-14%
     with 1% noise): only the successes are kept, the card says tried / kept and which seeds failed,
