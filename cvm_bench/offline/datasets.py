@@ -227,6 +227,8 @@ class _Recorder:
         # what the solver reset with (the bimanual solvers reconfigure: a new object per seed), as RecordEpisode
         # records it, so ManiSkill's replay tool resets to the same scene
         self.reset_kwargs = {k: kwargs[k] for k in ("seed", "options") if kwargs.get(k) is not None}
+        if isinstance(self.reset_kwargs.get("seed"), (int, np.integer)):
+            self.reset_kwargs["seed"] = int(self.reset_kwargs["seed"])  # JSON (a numpy int is not)
         self.obs.clear()
         self.states.clear()
         for lst in (self.actions, self.rewards, self.term, self.trunc):
