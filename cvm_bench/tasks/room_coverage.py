@@ -102,7 +102,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
       ``extra.goal`` ((N, 2) bearing in rad (left positive) and distance in m from the
       camera while seen, zeros otherwise), and the forward camera ``rover_camera``:
       ``depth`` (N, S, S, 1) int16 mm z-depth raycast against the plan mesh (0 beyond
-      ``depth_far``; ManiSkill's depth convention; the goal post is not in it) and/or
+      ``depth_far``, 10 m by default and at most 16.38 m; ManiSkill's depth convention; the goal post is not in it) and/or
       ``rgb`` (N, S, S, 3) uint8 (SAPIEN; slow on CPU: lavapipe), S = ``image_size``.
       ``sensor_param`` holds the camera intrinsics only. No global pose, floor index, map,
       unseen goal or 360-degree scan.

@@ -146,6 +146,11 @@ def subscene_spacing(tier_max_extent: float, plans: Sequence[FloorPlan] | None =
 IMAGE_SIZE_RANGE = (8, 1024)  # the rover camera's image side in pixels (the manipulation cameras: 16-1024)
 
 
+DEPTH_FAR_MAX_M = 16.38
+"""The depth image is int16 millimetres on both backends; the device cast keeps 0x4000 (16.384 m) as its "nothing"
+value, so no backend casts farther (the host cast would overflow int16 past 32.767 m)."""
+
+
 def check_room_options(cell_size: Any, fov_deg: Any, max_range: Any, scan_rays: Any, scan_fov_deg: Any,
                        image_size: Any, depth_far: Any, success_radius: Any, success_hold_steps: Any) -> None:
     """The numeric options of a room task, checked the same way on both backends: ValueError naming the option,
@@ -163,9 +168,9 @@ def check_room_options(cell_size: Any, fov_deg: Any, max_range: Any, scan_rays: 
             rng = f"in [{low}, {high}]" if high is not None else f">= {low}"
             raise ValueError(f"{name} must be an int {rng}, got {v!r}")
 
-    for name, v in (("cell_size", cell_size), ("max_range", max_range), ("success_radius", success_radius),
-                    ("depth_far", depth_far)):
+    for name, v in (("cell_size", cell_size), ("max_range", max_range), ("success_radius", success_radius)):
         real(name, v, 0.0)
+    real("depth_far", depth_far, 0.0, DEPTH_FAR_MAX_M)
     real("fov_deg", fov_deg, 0.0, 360.0)
     real("scan_fov_deg", scan_fov_deg, 0.0, 360.0)
     integer("scan_rays", scan_rays, 1, 4096)

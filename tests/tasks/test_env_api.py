@@ -86,7 +86,8 @@ def test_image_size_must_be_an_int_in_range_on_both_backends(backend, value, mat
 def test_room_options_are_checked_alike(backend):
     for kw, match in ((dict(fov_deg=400), r"fov_deg must be a finite number in \(0, 360\], got 400"),
                       (dict(cell_size=float("nan")), "cell_size must be a finite number > 0"),
-                      (dict(scan_rays=2.0), r"scan_rays must be an int in \[1, 4096\], got 2.0")):
+                      (dict(scan_rays=2.0), r"scan_rays must be an int in \[1, 4096\], got 2.0"),
+                      (dict(depth_far=40.0), r"depth_far must be a finite number in \(0, 16.38\], got 40.0")):
         with pytest.raises(ValueError, match=match):
             gym.make("CVM-RoomCoverage-Easy-v1", sim_backend=backend, **kw)
 
