@@ -209,6 +209,11 @@ def metric_table_spec(metric: Metric) -> MetricTable:
     return MetricTable(key=metric.name.replace("_", "-"), title=metric.doc or metric.name, caption=_GENERIC_CAPTION)
 
 
+def _privileged_mark(groups: list[Group]) -> tuple[str, ...]:
+    """("privileged",) if any run of these groups (one method's) trained on privileged observations, else ()."""
+    return ("privileged",) if any(r.privileged for g in groups for r in g.runs) else ()
+
+
 # row marks: "privileged" (trained on state observations, results.RunRecord.privileged), "mixed versions" (seeds
 # under different software versions, results.version_mix)
 
@@ -245,8 +250,8 @@ def metric_table(groups: list[Group], suite: str, reward_free: bool, metric: Met
         pooled = [float(v) for v in pooled if v is not None and math.isfinite(v)]
         rank_by = float(stats.iqm(np.asarray(pooled))) if pooled else None  # the IQM of every run of the row
         mixed = any(by[(t, label)].mixed_versions for t in tasks if (t, label) in by)
-        privileged = any(r.privileged for t in tasks if (t, label) in by for r in by[(t, label)].runs)
-        marks = (("privileged",) if privileged else ()) + (("mixed versions",) if mixed else ())
+        marks = _privileged_mark([by[(t, label)] for t in tasks if (t, label) in by]) + (
+            ("mixed versions",) if mixed else ())
         rows.append(Row(method=label, cells=cells, sim=", ".join(sims), extra={"rank_by": rank_by}, marks=marks))
     _rank(rows, len(tasks), metric.higher_is_better)
     _bold_best(rows, len(tasks) + 1, metric.higher_is_better)
@@ -309,7 +314,7 @@ def aggregate_table(groups: list[Group], suite: str, reward_free: bool, metric: 
                 poi = Interval(1 - poi.value, 1 - poi.high, 1 - poi.low, poi.runs)
             cells.append(Cell(None, unit="p", interval=poi) if poi is not None else Cell(None))
         sims = sorted({r.simulator for g in reporting if g.label == lab for r in g.runs})
-        marks = ("privileged",) if any(r.privileged for g in reporting if g.label == lab for r in g.runs) else ()
+        marks = _privileged_mark([g for g in reporting if g.label == lab])
         rows.append(Row(method=lab, cells=cells, sim=", ".join(sims), extra={"rank_by": agg[lab]["iqm"].value},
                         marks=marks))
     _rank(rows, 1, metric.higher_is_better)

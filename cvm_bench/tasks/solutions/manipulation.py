@@ -331,15 +331,20 @@ def _plan_left_grasp(solver: BimanualSolver, local_x: float) -> tuple[sapien.Pos
     return best
 
 
+def _right_grip_point(solver: BimanualSolver) -> tuple[np.ndarray, np.ndarray]:
+    """The right hand's grip point on the pepper now (world, ``RIGHT_GRIP_FROM_TIP`` along the spine from the
+    tip) and the pepper's tip direction (unit, world)."""
+    p, rot, meta = _pepper_frame(solver.base)
+    return p + rot @ _spine_point(meta, meta["length"] / 2 - RIGHT_GRIP_FROM_TIP), rot[:, 0] / np.linalg.norm(rot[:, 0])
+
+
 def _right_grip_options(solver: BimanualSolver) -> list[tuple[sapien.Pose, sapien.Pose]]:
     """The right hand's (grip, pre-grip) poses on the pepper's tip end, from its pose now: comes in from
     above-behind the tip (``RIGHT_TILT_DEG`` below the horizontal, which keeps its wrist within joint
     limits), fingers closing horizontally across the tip end; the reachable closing sides, least joint
     motion first."""
-    env, right = solver.base, solver.right
-    p, rot, meta = _pepper_frame(env)
-    tip_dir = rot[:, 0] / np.linalg.norm(rot[:, 0])
-    target = p + rot @ _spine_point(meta, meta["length"] / 2 - RIGHT_GRIP_FROM_TIP)
+    right = solver.right
+    target, tip_dir = _right_grip_point(solver)
     tilt = np.deg2rad(RIGHT_TILT_DEG)
     horizontal = np.array([tip_dir[0], tip_dir[1], 0.0]) / np.linalg.norm(tip_dir[:2])
     approach = -np.cos(tilt) * horizontal + np.array([0.0, 0.0, -np.sin(tilt)])
@@ -356,8 +361,7 @@ def _right_grip_options(solver: BimanualSolver) -> list[tuple[sapien.Pose, sapie
 
 def _grip_error(solver: BimanualSolver) -> np.ndarray:
     """(3,) m: the right grip point on the pepper now, in the right TCP's frame (x, y closing, z approach)."""
-    p, rot, meta = _pepper_frame(solver.base)
-    target = p + rot @ _spine_point(meta, meta["length"] / 2 - RIGHT_GRIP_FROM_TIP)
+    target, _ = _right_grip_point(solver)
     tcp = solver.right.tcp()
     return tcp.to_transformation_matrix()[:3, :3].T @ (target - np.asarray(tcp.p))
 
