@@ -184,7 +184,7 @@ def test_doctor_plan_estimates_a_runs_memory_and_warns_past_the_device(capsys):
     est = json.loads(capsys.readouterr().out)
     # egocentric: 39 float32 per observation, kept twice (obs, next obs), a discrete action, log-prob, one value,
     # reward, three flags
-    assert est["obs_shapes"] == {"state": [39]} and est["per_transition"] == 2 * 39 * 4 + 8 + 4 + 4 + 4 + 3
+    assert est["obs_shapes"] == {"state": [39]} and est["per_transition"] == 39 * 4 + 39 * 2 + 8 + 8 + 4 + 4 + 4 + 3  # obs once, half as many finals + index
     assert est["parts"]["rollout"] == est["num_steps"] * 64 * est["per_transition"]
     assert est["parts"]["mixture buffer"] > 0 and est["parts"]["model"] > 0 and est["warning"] is None
     assert est["parts"]["per-env state"] >= 64 * 32 * 32 * 4  # CVM's covariance per env (d = 32)

@@ -60,8 +60,9 @@ def test_a_training_iteration_reads_no_host(method):
         try:
             trainer.iterate()  # the first iteration captures probes and buffers
             trainer._metrics_row = lambda *a, **k: {}  # the iteration's one designed device-to-host copy
-            # PPO's target-KL early stop reads approx_kl once per epoch (as CleanRL and ManiSkill do): allowed
-            with no_host_reads(allow=("update",) if trainer.cfg.target_kl is not None else ()):
+            # PPO's target-KL early stop reads approx_kl once per epoch (as CleanRL and ManiSkill do), and the
+            # rollout store reads its packed count once or twice per rollout (RolloutStore reads: below): allowed
+            with no_host_reads(allow=("_reserve", "update") if trainer.cfg.target_kl is not None else ("_reserve",)):
                 trainer.iterate()
         finally:
             trainer.close()
@@ -75,7 +76,7 @@ def test_without_target_kl_the_update_reads_nothing_either():
         try:
             trainer.iterate()
             trainer._metrics_row = lambda *a, **k: {}
-            with no_host_reads():
+            with no_host_reads(allow=("_reserve",)):
                 trainer.iterate()
         finally:
             trainer.close()

@@ -22,7 +22,7 @@ from torch import nn
 from torch.distributions import Categorical, Normal
 
 from cvm_bench.agents import sampling
-from cvm_bench.agents.types import EnvSpec, Obs
+from cvm_bench.agents.types import EnvSpec, NextObs, Obs
 
 IMAGE_KEYS = ("rgb", "depth")
 OBS_KEYS = ("state", *IMAGE_KEYS)
@@ -209,11 +209,20 @@ def make_phi(spec: EnvSpec, latent_dim: int = 32, hidden: int = 256) -> PhiNet:
     return PhiNet(spec, latent_dim=latent_dim, hidden=hidden).to(spec.device)
 
 
-def encode_chunked(net: nn.Module, obs: Obs, chunk: int = 8192) -> torch.Tensor:
+ENCODE_CHUNK = 8192
+"""Rows an encoder sees at once over a whole rollout (``encode_chunked``)."""
+
+
+def encode_chunked(net: nn.Module, obs: Obs | NextObs, chunk: int = ENCODE_CHUNK) -> torch.Tensor:
     """``net(obs)`` for obs of shape (M, *shape) in chunks of ``chunk`` rows -> (M, out).
 
-    Bounds the activation memory of image encoders on large rollouts (T * N rows).
+    Bounds the activation memory of image encoders on large rollouts (T * N rows). ``obs`` may be a rollout's
+    ``NextObs`` (its T * N flat rows, gathered one chunk at a time, never as a whole copy).
     """
+    if isinstance(obs, NextObs):
+        if obs.num_rows <= chunk:
+            return net(obs.rows(slice(0, obs.num_rows)))
+        return torch.cat([net(o) for o in obs.chunks(chunk)], dim=0)
     m = next(iter(obs.values())).shape[0]
     if m <= chunk:
         return net(obs)

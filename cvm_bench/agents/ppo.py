@@ -128,13 +128,13 @@ class PPOTrainer:
         b, ep, T = self.batch, self.episode, self.cfg.num_steps
         sums = {k: torch.zeros((), device=self.device) for k in ("count", "return", "episode_len")}
         obs = self.obs
+        b.next_obs.begin()
         for t in range(T):
             z = self.intrinsic.latent()
             action, logprob, value = self.agent.act(obs, z, generator=self.generator)
             res = self.env.step(action)
-            for k in obs:
-                b.obs[k][t] = obs[k]
-                b.next_obs[k][t] = res.final_obs[k]
+            done = res.terminated | res.truncated
+            b.next_obs.write(t, obs, res.final_obs, done)  # s_t into b.obs[t]; s_{t+1} stored once
             b.actions[t] = action
             b.logprobs[t] = logprob
             b.values[t] = value
@@ -144,12 +144,12 @@ class PPOTrainer:
             if b.latents is not None:
                 b.latents[t] = z
             # episode statistics, batched (no host sync)
-            done = res.terminated | res.truncated
             sums["count"] += done.float().sum()
             for k, v in ep.step(res.reward, res.info, done).items():  # 0 where no episode ended
                 sums[k] = sums.get(k, 0) + v.sum()
             self.intrinsic.observe_step(done)
             obs = res.obs
+        b.next_obs.finish(obs)
         self.obs = obs
         b.policy_version = self.iteration
         return b, sums
@@ -159,12 +159,10 @@ class PPOTrainer:
     def next_values(self, batch: RolloutBatch) -> torch.Tensor:
         """V(next_obs) for every transition: (T, N, num_values), in minibatch-sized chunks."""
         T, N = batch.num_steps, batch.num_envs
-        flat_obs = flatten_time(batch.next_obs)
         flat_z = flatten_time(batch.latents) if batch.latents is not None else None
         chunk = max(1, (T * N) // max(1, self.cfg.num_minibatches))
         out = []
-        for i in range(0, T * N, chunk):
-            o = {k: v[i:i + chunk] for k, v in flat_obs.items()}
+        for i, o in zip(range(0, T * N, chunk), batch.next_obs.chunks(chunk)):
             out.append(self.agent.values(o, None if flat_z is None else flat_z[i:i + chunk]))
         return torch.cat(out).reshape(T, N, self.num_values)
 

@@ -8,7 +8,8 @@ depend on the plug-in package.
 
 from __future__ import annotations
 
-from collections.abc import Callable
+import math
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass, field
 
 import torch
@@ -58,6 +59,178 @@ class EnvSpec:
         return n
 
 
+def final_capacity_default(num_steps: int, num_envs: int) -> int:
+    """Final observations a trainer's rollout store holds before it grows: half its T x N transitions.
+
+    The store knows only a host-side bound on its packed count (N more rows per step) and reads the count (one
+    host read) when that bound reaches the room. With half the transitions' room, a rollout in which fewer than
+    N episodes end reads it once or twice (half-way through, and maybe near the end), never per step, and the
+    store grows only when more than T x N / 2 episodes end in one rollout. Observation memory: 1.5 (T x N)
+    observations against 2 (T x N) for a second full copy."""
+    return max(num_envs, math.ceil(num_steps * num_envs / 2))
+
+
+class NextObs(Mapping):
+    """s_{t+1} of a rollout's T x N transitions, flat row ``r = t * N + n``, stored once.
+
+    Two layouts behind one interface:
+
+    * compact (what a trainer allocates, ``NextObs.allocate``): the sequence ``seq`` (T+1, N, ...) of the
+      observations the policy saw (``seq[:T]`` is the rollout's ``obs``, ``seq[T]`` the observation after the
+      last step), plus the FINAL observations of the episodes that ended, packed into ``final`` (C, ...) in the
+      order they ended, with ``final_row`` (T, N) int64 naming each one's row (-1 where the episode ran on).
+      s_{t+1} is ``seq[t+1]`` where the episode ran on and ``final[final_row[t]]`` where it ended (``seq[t+1]``
+      is then the reset observation). This halves a rollout's observation memory against a second (T, N) copy.
+    * dense (``NextObs.dense``): a (T, N, ...) dict, e.g. an offline dataset's next observations.
+
+    Read it by rows without building the (T, N) copy: ``rows(idx)`` (an index tensor or a slice of flat rows),
+    ``chunks(size)`` (consecutive row blocks) or ``networks.encode_chunked(net, next_obs)``. As a ``Mapping``
+    (``next_obs[key]``, ``items()``), each value is the whole (T, N, ...) tensor of that key: a view in the dense
+    layout, a fresh copy in the compact one (convenient for small batches and tests).
+    """
+
+    def __init__(self, seq: Obs | None = None, final: Obs | None = None, final_row: torch.Tensor | None = None,
+                 dense: Obs | None = None):
+        if (dense is None) == (seq is None):
+            raise ValueError("NextObs: give either dense (T, N, ...) tensors or seq/final/final_row")
+        self._dense, self._seq, self._final, self._final_row = dense, seq, final, final_row
+        ref = next(iter((dense if dense is not None else seq).values()))
+        self.num_steps = ref.shape[0] - (0 if dense is not None else 1)
+        self.num_envs = ref.shape[1]
+        # packed-row bookkeeping of the compact layout (see ``write``)
+        self._count = None if dense is not None else torch.zeros((), dtype=torch.int64, device=ref.device)
+        self._bound = 0  # host-side upper bound on the rows packed so far in this rollout
+        self.reads = 0  # host reads of the packed count in this rollout (diagnostics; see ``write``)
+
+    @classmethod
+    def dense(cls, next_obs: Obs) -> NextObs:
+        return cls(dense=dict(next_obs))
+
+    @classmethod
+    def allocate(cls, obs: Obs, capacity: int) -> NextObs:
+        """The compact layout over ``obs`` (T+1, N, ...) zero-filled tensors, with room for ``capacity`` final
+        observations (it grows on demand; see ``write``)."""
+        T, N = next(iter(obs.values())).shape[:2]
+        T -= 1
+        dev = next(iter(obs.values())).device
+        final = {k: torch.zeros((capacity + 1, *v.shape[2:]), dtype=v.dtype, device=dev) for k, v in obs.items()}
+        return cls(seq=obs, final=final, final_row=torch.full((T, N), -1, dtype=torch.int64, device=dev))
+
+    # ---------------------------------------------------------------- the compact layout's writes
+    @property
+    def capacity(self) -> int:
+        """Final observations the compact layout holds before it grows (0 for the dense layout)."""
+        return 0 if self._final is None else next(iter(self._final.values())).shape[0] - 1
+
+    def begin(self) -> None:
+        """Start a rollout: forget the packed final observations (the allocation is kept)."""
+        self._count.zero_()
+        self._bound = 0
+        self.reads = 0
+
+    def write(self, t: int, obs: Obs, final_obs: Obs, done: torch.Tensor) -> None:
+        """Step t: ``obs`` is s_t (N, ...), ``final_obs`` s_{t+1} of the transition (the final observation where
+        ``done`` (N,) bool, else the next observation), packed on the device.
+
+        Each done row takes the next packed row (a cumulative sum on the device); rows that ran on go to a spare
+        row past the end. Room is checked against a host-side bound (N more rows per step): only when the bound
+        could pass the capacity is the packed count read (``_reserve``: one host read, and the store grows when
+        it is really short; see ``final_capacity_default`` for how often that is).
+        """
+        n = done.shape[0]
+        self._reserve(n)
+        done = done.to(torch.int64)
+        slot = self._count + torch.cumsum(done, 0) - 1
+        spare = self.capacity
+        dest = torch.where(done.bool(), slot, torch.full_like(slot, spare))
+        self._final_row[t] = torch.where(done.bool(), slot, torch.full_like(slot, -1))
+        for k, v in obs.items():
+            self._seq[k][t] = v
+            self._final[k].index_copy_(0, dest, final_obs[k].to(self._final[k].dtype))
+        self._count += done.sum()
+        self._bound += n
+
+    def finish(self, last_obs: Obs) -> None:
+        """End of the rollout: ``last_obs`` (N, ...) is the observation after its last step (``seq[T]``)."""
+        for k, v in last_obs.items():
+            self._seq[k][self.num_steps] = v
+
+    def _reserve(self, n: int) -> None:
+        if self._bound + n <= self.capacity:
+            return
+        self._bound = int(self._count)  # the one host read: only when the bound reaches the capacity
+        self.reads += 1
+        if self._bound + n <= self.capacity:
+            return
+        T, N = self.num_steps, self.num_envs
+        grown = min(self._bound + max(self.capacity, n), T * N)  # at least doubles; T x N always suffices
+        for k, v in self._final.items():
+            bigger = torch.zeros((grown + 1, *v.shape[1:]), dtype=v.dtype, device=v.device)
+            bigger[: self._bound] = v[: self._bound]
+            self._final[k] = bigger
+
+    # ---------------------------------------------------------------- reads
+    @property
+    def num_rows(self) -> int:
+        return self.num_steps * self.num_envs
+
+    def rows(self, idx: torch.Tensor | slice) -> Obs:
+        """s_{t+1} of flat rows ``idx`` (an int64 tensor (M,) or a slice): {key: (M, ...)}."""
+        if self._dense is not None:
+            return {k: v.reshape(-1, *v.shape[2:])[idx] for k, v in self._dense.items()}
+        if isinstance(idx, slice):
+            start, stop, step = idx.indices(self.num_rows)
+            idx = torch.arange(start, stop, step, device=self._final_row.device)
+        fr = self._final_row.reshape(-1)[idx]
+        ended, at = fr >= 0, fr.clamp_min(0)
+        out = {}
+        for k, v in self._seq.items():
+            nxt = v.reshape(-1, *v.shape[2:])[idx + self.num_envs]  # seq[t+1, n] is flat row r + N
+            fin = self._final[k][at]
+            out[k] = torch.where(ended.reshape(-1, *[1] * (nxt.dim() - 1)), fin, nxt)
+        return out
+
+    def chunks(self, size: int) -> Iterator[Obs]:
+        """Consecutive blocks of at most ``size`` flat rows, in row order."""
+        for i in range(0, self.num_rows, size):
+            yield self.rows(slice(i, min(i + size, self.num_rows)))
+
+    def flat(self) -> Obs:
+        """Every row: {key: (T*N, ...)} (a view in the dense layout, a copy in the compact one)."""
+        return {k: v.reshape(-1, *v.shape[2:]) for k, v in self.items()}
+
+    @property
+    def final_rows(self) -> torch.Tensor | None:
+        """(T, N) int64: the packed row of each ended transition's final observation, -1 elsewhere (compact
+        layout); None for the dense layout."""
+        return self._final_row
+
+    def nbytes(self) -> int:
+        """Bytes this object holds beyond the rollout's ``obs`` (the packed finals and their index; the whole
+        tensors in the dense layout)."""
+        if self._dense is not None:
+            return sum(v.numel() * v.element_size() for v in self._dense.values())
+        seq_last = sum(v[0].numel() * v.element_size() for v in self._seq.values())  # seq[T]
+        return (seq_last + sum(v.numel() * v.element_size() for v in self._final.values())
+                + self._final_row.numel() * 8)
+
+    # ---------------------------------------------------------------- Mapping: whole (T, N, ...) tensors
+    def __getitem__(self, key: str) -> torch.Tensor:
+        if self._dense is not None:
+            return self._dense[key]
+        fr = self._final_row.reshape(-1)
+        v = self._seq[key]
+        nxt = v.reshape(-1, *v.shape[2:])[self.num_envs:]
+        fin = self._final[key][fr.clamp_min(0)]
+        out = torch.where((fr >= 0).reshape(-1, *[1] * (nxt.dim() - 1)), fin, nxt)
+        return out.reshape(self.num_steps, self.num_envs, *out.shape[1:])
+
+    def __iter__(self):
+        return iter(self._dense if self._dense is not None else self._seq)
+
+    def __len__(self) -> int:
+        return len(self._dense if self._dense is not None else self._seq)
+
 
 @dataclass
 class RolloutBatch:
@@ -65,9 +238,10 @@ class RolloutBatch:
 
     obs: observation s_t per key, (T, N, *shape) -- keys as in ``EnvSpec.obs_shapes``
         (``state`` float32, ``rgb``/``depth`` as the env gives them).
-    next_obs: s_{t+1} per key, (T, N, *shape). Where an episode ended at step t this is
-        the FINAL observation of that episode (not the reset observation), so
-        ``(obs[t], next_obs[t])`` is always a real transition.
+    next_obs: s_{t+1} of every transition, a ``NextObs`` (give a (T, N, *shape) dict and it is wrapped). Where
+        an episode ended at step t this is the FINAL observation of that episode (not the reset observation),
+        so ``(obs[t], next_obs[t])`` is always a real transition. A trainer's batch stores each observation
+        once (``NextObs``'s compact layout): read it by rows (``next_obs.rows(idx)``, ``encode_chunked``).
     actions: a_t, (T, N, *action_shape); int64 (T, N) for discrete actions.
     rewards: extrinsic reward r_ext(s_t, a_t), (T, N) float32.
     terminated: (T, N) bool, the episode ended in a terminal state at step t.
@@ -81,7 +255,7 @@ class RolloutBatch:
     """
 
     obs: Obs
-    next_obs: Obs
+    next_obs: NextObs
     actions: torch.Tensor
     rewards: torch.Tensor
     terminated: torch.Tensor
@@ -91,23 +265,34 @@ class RolloutBatch:
     values: torch.Tensor | None = None
     policy_version: int = 0
 
+    def __post_init__(self):
+        if not isinstance(self.next_obs, NextObs):
+            self.next_obs = NextObs.dense(self.next_obs)
+
     @classmethod
     def allocate(cls, num_steps: int, spec: EnvSpec, obs_dtypes: dict[str, torch.dtype],
-                 latent_dim: int | None = None, num_values: int = 1) -> RolloutBatch:
+                 latent_dim: int | None = None, num_values: int = 1,
+                 final_capacity: int | None = None) -> RolloutBatch:
         """Zero-filled storage of T = ``num_steps`` steps for ``spec``'s batch, on ``spec.device``.
 
         A trainer allocates one batch per run and writes every step into it in place
-        (``batch.obs[k][t] = ...``), so a rollout allocates nothing.
+        (``batch.next_obs.write(t, ...)`` stores s_t and the transition's s_{t+1}), so a rollout allocates
+        nothing unless more episodes end in it than ``final_capacity`` final observations (default
+        ``final_capacity_default(T, N)``); the store then grows once and keeps its size.
         ``obs_dtypes``: dtype per observation key (e.g. uint8 for ``rgb``).
         """
         T, N, dev = num_steps, spec.num_envs, spec.device
-        obs = {k: torch.zeros((T, N, *shape), dtype=obs_dtypes[k], device=dev) for k, shape in spec.obs_shapes.items()}
+        seq = {k: torch.zeros((T + 1, N, *shape), dtype=obs_dtypes[k], device=dev)
+               for k, shape in spec.obs_shapes.items()}
+        cap = final_capacity_default(T, N) if final_capacity is None else int(final_capacity)
+        next_obs = NextObs.allocate(seq, cap)
+        obs = {k: v[:T] for k, v in seq.items()}
         if spec.num_actions is not None:
             actions = torch.zeros((T, N), dtype=torch.int64, device=dev)
         else:
             actions = torch.zeros((T, N, spec.action_dim), dtype=torch.float32, device=dev)  # policy output width
         return cls(
-            obs=obs, next_obs={k: torch.zeros_like(v) for k, v in obs.items()}, actions=actions,
+            obs=obs, next_obs=next_obs, actions=actions,
             rewards=torch.zeros((T, N), device=dev),
             terminated=torch.zeros((T, N), dtype=torch.bool, device=dev),
             truncated=torch.zeros((T, N), dtype=torch.bool, device=dev),

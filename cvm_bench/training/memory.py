@@ -3,8 +3,10 @@
 Built from one- and two-env trainers of the same configuration on the CPU (so a GPU plan can be checked on a
 laptop): the observation and action layout, the networks and the intrinsic module are the run's own. Per part:
 
-    rollout          num_steps x N transitions as the PPO rollout stores them: obs and next_obs (both kept
-                     today), action, log-prob, values, reward, the done flags (and a latent where the method has one)
+    rollout          num_steps x N transitions as the PPO rollout stores them: each observation once, plus room
+                     for the final observations of half as many ended episodes (``RolloutBatch.allocate``; it
+                     grows beyond that only when more end in one rollout) and their int64 index, action,
+                     log-prob, values, reward, the done flags (and a latent where the method has one)
     mixture buffer   the policy-mixture buffer of the methods that have one (Table 8 capacity, obs and next obs)
     model            every parameter of the policy and the intrinsic module, with its gradient and two Adam moments
     per-env state    the intrinsic module's per-env buffers (CVM's covariances: N x d x d), scaled from 1 and 2 envs
@@ -59,7 +61,7 @@ def estimate(cfg: TrainConfig) -> dict[str, Any]:
         obs = _obs_bytes(spec.obs_shapes)
         act = 8 if spec.num_actions is not None else 4 * int(spec.action_dim or 1)
         latent = 4 * int(getattr(t1.intrinsic, "latent_dim", None) or 0)
-        per_transition = 2 * obs + act + 4 + 4 * t1.num_values + 4 + 3 + latent
+        per_transition = obs + (obs + 1) // 2 + 8 + act + 4 + 4 * t1.num_values + 4 + 3 + latent
         model = 4 * (_module_bytes(t1.agent) + _module_bytes(t1.intrinsic))  # params, grads, 2 Adam moments
         buffer = getattr(t1.intrinsic, "buffer", None)
         mixture = int(buffer.capacity) * (2 * obs + act) if buffer is not None else 0

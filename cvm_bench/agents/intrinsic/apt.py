@@ -27,7 +27,6 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
 from cvm_bench.agents.intrinsic.encoders import ForwardDynamics, InverseDynamics
 from cvm_bench.agents.intrinsic.normalize import RunningMeanStd
@@ -105,7 +104,7 @@ class APT(TrainedReward):
 
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
-        y = encode_chunked(self.rep, flatten_time(batch.next_obs))
+        y = encode_chunked(self.rep, batch.next_obs)
         dist = knn_mean_distance(y, self.knn_k, self.max_particles, self.generator)
         self.distance_rms.update(dist)
         return torch.log1p(dist / (self.distance_rms.mean + 1e-8)).reshape(batch.rewards.shape)
@@ -115,7 +114,7 @@ class APT(TrainedReward):
         """(T, M): the particles are the trajectories' own next states, distances divided by their
         mean (not the running one); particle subsampling from a generator seeded with ``seed``.
         No state changes."""
-        y = encode_chunked(self.rep, flatten_time(batch.next_obs))
+        y = encode_chunked(self.rep, batch.next_obs)
         g = torch.Generator(device=self.device)
         g.manual_seed(self.seed)
         dist = knn_mean_distance(y, self.knn_k, self.max_particles, g)

@@ -41,7 +41,7 @@ from torch import nn
 
 from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.mixture import PolicyMixtureBuffer
-from cvm_bench.agents.types import EnvSpec, RolloutBatch
+from cvm_bench.agents.types import EnvSpec, NextObs, RolloutBatch
 from cvm_bench.seeding import seeded
 
 
@@ -126,7 +126,7 @@ class RolloutTable:
 
     def __init__(self, batch: RolloutBatch):
         self.rows = {
-            "obs": flatten_time(batch.obs), "next_obs": flatten_time(batch.next_obs),
+            "obs": flatten_time(batch.obs), "next_obs": batch.next_obs,
             "actions": flatten_time(batch.actions), "rewards": batch.rewards.reshape(-1).float(),
             "dones": batch.dones.reshape(-1),
         }
@@ -135,8 +135,8 @@ class RolloutTable:
         """n rows drawn uniformly with replacement (device-side indices, no host sync)."""
         rewards = self.rows["rewards"]
         idx = torch.randint(0, rewards.shape[0], (n,), generator=generator, device=rewards.device)
-        return {k: ({kk: vv[idx] for kk, vv in v.items()} if isinstance(v, dict) else v[idx])
-                for k, v in self.rows.items()}
+        return {k: (v.rows(idx) if isinstance(v, NextObs) else {kk: vv[idx] for kk, vv in v.items()}
+                    if isinstance(v, dict) else v[idx]) for k, v in self.rows.items()}
 
 
 class LatentSchedule(nn.Module):

@@ -172,7 +172,7 @@ class CVM(TrainedReward):
         t, n = batch.rewards.shape
         with torch.no_grad():
             z = encode_chunked(self.phi, flatten_time(batch.obs))
-            zn = encode_chunked(self.phi, flatten_time(batch.next_obs))
+            zn = encode_chunked(self.phi, batch.next_obs)
         return (zn - z).reshape(t, n, self.phi_dim)
 
     def _variant(self, dphi: torch.Tensor, cvm: torch.Tensor, latents: torch.Tensor | None) -> torch.Tensor:
@@ -224,7 +224,7 @@ class CVM(TrainedReward):
 
     def update(self, batch: RolloutBatch) -> None:
         if not self.probe.captured:
-            self.probe.capture(flatten_time(batch.obs), flatten_time(batch.next_obs), self.phi,
+            self.probe.capture(flatten_time(batch.obs), batch.next_obs, self.phi,
                                generator=self.generator)
         data = self.training_data(batch)
         sums: dict[str, torch.Tensor] = {}

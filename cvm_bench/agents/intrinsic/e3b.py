@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
 from cvm_bench.agents.intrinsic.encoders import InverseDynamics
 from cvm_bench.agents.intrinsic.registry import register
@@ -59,7 +58,7 @@ class E3B(TrainedReward):
     def _scan(self, batch: RolloutBatch, cinv: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
         """Bonuses (T, N) and the final C^-1 (N, d, d), starting from C^-1 = ``cinv`` (N, d, d)."""
         T, N = batch.rewards.shape
-        u = encode_chunked(self.phi, flatten_time(batch.next_obs)).reshape(T, N, -1)
+        u = encode_chunked(self.phi, batch.next_obs).reshape(T, N, -1)
         reset = torch.eye(u.shape[-1], device=self.device) / self.ridge
         bonus = torch.empty(T, N, device=self.device)
         for t in range(T):  # time loop, batched over envs

@@ -96,7 +96,7 @@ class EME(TrainedReward):
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         T, N = batch.rewards.shape
         z = encode_chunked(self.phi, flatten_time(batch.obs))
-        z_next = encode_chunked(self.phi, flatten_time(batch.next_obs))
+        z_next = encode_chunked(self.phi, batch.next_obs)
         actions = batch.actions.reshape(T * N, *batch.actions.shape[2:])
         return (self.scale(z, actions) * (z_next - z).norm(dim=-1)).reshape(T, N)
 

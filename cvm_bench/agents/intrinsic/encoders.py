@@ -25,7 +25,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cvm_bench.agents.networks import encode_chunked, make_phi, mlp
-from cvm_bench.agents.types import EnvSpec, Obs
+from cvm_bench.agents.types import EnvSpec, NextObs, Obs
 
 
 def action_input(actions: torch.Tensor, spec: EnvSpec) -> torch.Tensor:
@@ -313,13 +313,14 @@ class DriftProbe(nn.Module):
             return encode_chunked(phi, next_obs) - encode_chunked(phi, obs)
 
     def capture(
-        self, obs: Obs, next_obs: Obs, phi: nn.Module, generator: torch.Generator | None = None
+        self, obs: Obs, next_obs: Obs | NextObs, phi: nn.Module, generator: torch.Generator | None = None
     ) -> None:
         m = next(iter(obs.values())).shape[0]
         dev = next(iter(obs.values())).device
         idx = torch.randperm(m, device=dev, generator=generator)[: self.size]
         self._obs = {k: v[idx].clone() for k, v in obs.items()}
-        self._next_obs = {k: v[idx].clone() for k, v in next_obs.items()}
+        self._next_obs = (next_obs.rows(idx) if isinstance(next_obs, NextObs)
+                          else {k: v[idx].clone() for k, v in next_obs.items()})
         self._dphi = self._dphi_of(phi, self._obs, self._next_obs)
 
     def drift(self, phi: nn.Module) -> torch.Tensor:

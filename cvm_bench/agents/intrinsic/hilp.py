@@ -109,7 +109,7 @@ class HILP(TrainedReward):
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         z = require_latents(batch, self.latent_dim, "hilp")
         T, N = batch.rewards.shape
-        delta = encode_chunked(self.phi1, flatten_time(batch.next_obs)) - encode_chunked(self.phi1, flatten_time(batch.obs))
+        delta = encode_chunked(self.phi1, batch.next_obs) - encode_chunked(self.phi1, flatten_time(batch.obs))
         return (delta.reshape(T, N, -1) * z).sum(-1)
 
     @torch.no_grad()
@@ -148,15 +148,15 @@ class HILP(TrainedReward):
         return (l1 + l2).mean()
 
     def update(self, batch: RolloutBatch) -> None:
-        obs, nxt = flatten_time(batch.obs), flatten_time(batch.next_obs)
+        obs, nxt = flatten_time(batch.obs), batch.next_obs
         ends = episode_ends(batch.dones)
         total = torch.zeros((), device=self.device)
         for _ in range(self.num_updates):
             rows, traj_rows, random_rows, use_traj = self.sample_goals(ends, self.batch_size)
-            traj_goals, random_goals = _rows(nxt, traj_rows), _rows(obs, random_rows)
+            traj_goals, random_goals = nxt.rows(traj_rows), _rows(obs, random_rows)
             goals = {k: torch.where(use_traj.reshape(-1, *[1] * (v.dim() - 1)), v, random_goals[k])
                      for k, v in traj_goals.items()}
-            loss = self.loss(_rows(obs, rows), _rows(nxt, rows), goals)
+            loss = self.loss(_rows(obs, rows), nxt.rows(rows), goals)
             self.step(loss)
             total = total + loss.detach()
             with torch.no_grad():

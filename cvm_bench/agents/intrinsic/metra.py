@@ -82,7 +82,7 @@ class METRA(TrainedReward):
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
         z = require_latents(batch, self.latent_dim, "metra")
         T, N = batch.rewards.shape
-        delta = encode_chunked(self.phi, flatten_time(batch.next_obs)) - encode_chunked(self.phi, flatten_time(batch.obs))
+        delta = encode_chunked(self.phi, batch.next_obs) - encode_chunked(self.phi, flatten_time(batch.obs))
         return (delta.reshape(T, N, -1) * z).sum(-1)
 
     @torch.no_grad()
@@ -102,12 +102,12 @@ class METRA(TrainedReward):
 
     def update(self, batch: RolloutBatch) -> None:
         z_all = require_latents(batch, self.latent_dim, "metra").reshape(-1, self.latent_dim)
-        obs, nxt = flatten_time(batch.obs), flatten_time(batch.next_obs)
+        obs, nxt = flatten_time(batch.obs), batch.next_obs
         m = z_all.shape[0]
         sums = {"phi": 0.0, "dual": 0.0, "progress": 0.0, "violation": 0.0}
         for _ in range(self.num_updates):
             idx = torch.randint(0, m, (self.batch_size,), generator=self.generator, device=self.device)
-            out = self.losses({k: v[idx] for k, v in obs.items()}, {k: v[idx] for k, v in nxt.items()}, z_all[idx])
+            out = self.losses({k: v[idx] for k, v in obs.items()}, nxt.rows(idx), z_all[idx])
             self.step(out["phi"] + out["dual"])
             sums = {k: sums[k] + out[k].detach() for k in sums}
         stats = {f"metra_{k}": v / self.num_updates for k, v in sums.items()}

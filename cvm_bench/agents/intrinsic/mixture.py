@@ -139,16 +139,19 @@ class PolicyMixtureBuffer(nn.Module):
         t, n = batch.rewards.shape
         m = t * n
         rows = {f"obs.{k}": x.reshape(m, *x.shape[2:]) for k, x in batch.obs.items()}
-        rows.update({f"next_obs.{k}": x.reshape(m, *x.shape[2:]) for k, x in batch.next_obs.items()})
+        nxt = batch.next_obs  # gathered at the kept rows only (below): never a whole (T, N) copy
         rows["actions"] = batch.actions.reshape(m, *batch.actions.shape[2:])
         rows["rewards"] = batch.rewards.reshape(m)
         rows["dones"] = batch.dones.reshape(m)
+        keys = sorted([*rows, *(f"next_obs.{k}" for k in nxt)])
         if self._store is None:
-            self._store = {k: torch.zeros((self.capacity, *x.shape[1:]), dtype=x.dtype, device=self.device)
-                           for k, x in rows.items()}
-        if sorted(rows) != sorted(self._store):
+            shapes = {**{k: (x.shape[1:], x.dtype) for k, x in rows.items()},
+                      **{f"next_obs.{k}": (x.shape[2:], x.dtype) for k, x in batch.obs.items()}}
+            self._store = {k: torch.zeros((self.capacity, *shape), dtype=dtype, device=self.device)
+                           for k, (shape, dtype) in shapes.items()}
+        if keys != sorted(self._store):
             raise ValueError(
-                f"PolicyMixtureBuffer.add: batch fields {sorted(rows)} differ from the stored ones {sorted(self._store)}")
+                f"PolicyMixtureBuffer.add: batch fields {keys} differ from the stored ones {sorted(self._store)}")
         if v == self._newest:
             slot = self._slot_version.index(v)
         else:  # the oldest snapshot's slot (an empty slot first)
@@ -158,6 +161,8 @@ class PolicyMixtureBuffer(nn.Module):
         start = slot * self.slot_size
         for k, x in rows.items():
             self._store[k][start:start + keep] = x.to(self.device)[idx].to(self._store[k].dtype)
+        for k, x in nxt.rows(idx.to(batch.device)).items():
+            self._store[f"next_obs.{k}"][start:start + keep] = x.to(self.device).to(self._store[f"next_obs.{k}"].dtype)
         self._slot_version[slot], self._slot_fill[slot], self._newest = v, keep, v
 
     def sample(self, n: int, generator: torch.Generator | None = None) -> dict:

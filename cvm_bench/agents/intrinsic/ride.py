@@ -27,7 +27,7 @@ from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
 from cvm_bench.agents.intrinsic.encoders import ForwardDynamics, InverseDynamics
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.networks import encode_chunked, make_phi
+from cvm_bench.agents.networks import ENCODE_CHUNK, encode_chunked, make_phi
 from cvm_bench.agents.types import EnvSpec, RolloutBatch
 
 
@@ -98,9 +98,9 @@ class RIDE(TrainedReward):
     def _scan(self, batch: RolloutBatch, counts: torch.Tensor) -> torch.Tensor:
         """Bonuses (T, N); advances the visit ``counts`` (N, 2^bits) in place."""
         T, N = batch.rewards.shape
-        obs, nxt = flatten_time(batch.obs), flatten_time(batch.next_obs)
+        obs, nxt = flatten_time(batch.obs), batch.next_obs
         impact = (encode_chunked(self.phi, nxt) - encode_chunked(self.phi, obs)).norm(dim=-1).reshape(T, N)
-        codes = self.codes(nxt).reshape(T, N)
+        codes = torch.cat([self.codes(o) for o in nxt.chunks(ENCODE_CHUNK)]).reshape(T, N)
         dones = batch.dones
         rows = torch.arange(N, device=self.device)
         visits = torch.empty(T, N, device=self.device)

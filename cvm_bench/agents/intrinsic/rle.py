@@ -23,7 +23,6 @@ from __future__ import annotations
 
 import torch
 
-from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import (
     LatentSchedule,
     TrainedReward,
@@ -65,7 +64,7 @@ class RLE(TrainedReward):
         self.schedule.observe_step(dones)
 
     def _features(self, batch: RolloutBatch) -> torch.Tensor:
-        return encode_chunked(self.features, flatten_time(batch.next_obs)).reshape(*batch.rewards.shape, self.latent_dim)
+        return encode_chunked(self.features, batch.next_obs).reshape(*batch.rewards.shape, self.latent_dim)
 
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:

@@ -28,12 +28,11 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.intrinsic.base import TrainedReward, check_positive, mask_after_end
 from cvm_bench.agents.intrinsic.normalize import ObsNormalizer
 from cvm_bench.agents.intrinsic.registry import register
-from cvm_bench.agents.networks import encode_chunked, make_phi, mlp
-from cvm_bench.agents.types import EnvSpec, RolloutBatch
+from cvm_bench.agents.networks import ENCODE_CHUNK, encode_chunked, make_phi, mlp
+from cvm_bench.agents.types import EnvSpec, NextObs, RolloutBatch
 
 
 class _Predictor(nn.Module):
@@ -88,12 +87,14 @@ class RND(TrainedReward):
             norm.update(obs[k].float())
 
     def _error(self, obs) -> torch.Tensor:
+        if isinstance(obs, NextObs):  # a rollout's next observations, one encoder chunk at a time
+            return torch.cat([self._error(o) for o in obs.chunks(ENCODE_CHUNK)])
         x = self._inputs(obs)
         return (encode_chunked(self.predictor, x) - encode_chunked(self.target, x)).square().mean(-1)
 
     @torch.no_grad()
     def compute(self, batch: RolloutBatch) -> torch.Tensor:
-        nxt = flatten_time(batch.next_obs)
+        nxt = batch.next_obs
         if not self.stats_ready:  # first rollout: it initialises the statistics (counted once)
             self._update_stats(nxt)
             self.stats_pending = False
@@ -103,7 +104,7 @@ class RND(TrainedReward):
     @torch.no_grad()
     def score_trajectories(self, batch: RolloutBatch) -> torch.Tensor:
         """(T, M) prediction error with the current observation statistics; no state changes."""
-        err = self._error(flatten_time(batch.next_obs)).reshape(batch.rewards.shape)
+        err = self._error(batch.next_obs).reshape(batch.rewards.shape)
         return mask_after_end(err, batch.dones)
 
     def update(self, batch: RolloutBatch) -> None:
