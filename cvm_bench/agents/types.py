@@ -86,7 +86,8 @@ class NextObs(Mapping):
     Read it by rows without building the (T, N) copy: ``rows(idx)`` (an index tensor or a slice of flat rows),
     ``chunks(size)`` (consecutive row blocks) or ``networks.encode_chunked(net, next_obs)``. As a ``Mapping``
     (``next_obs[key]``, ``items()``), each value is the whole (T, N, ...) tensor of that key: a view in the dense
-    layout, a fresh copy in the compact one (convenient for small batches and tests).
+    layout, a fresh copy in the compact one (convenient for small batches and tests; a write into that copy
+    does not reach the store: write through ``write``/``finish``, or hand a batch a ``NextObs.dense``).
     """
 
     def __init__(self, seq: Obs | None = None, final: Obs | None = None, final_row: torch.Tensor | None = None,

@@ -12,7 +12,7 @@ import torch
 
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.ppo import PPOTrainer
-from cvm_bench.agents.types import EnvSpec
+from cvm_bench.agents.types import EnvSpec, NextObs
 
 T, N = 8, 4
 pytestmark = pytest.mark.usefixtures("one_torch_thread")
@@ -51,7 +51,7 @@ def rollout(tr: PPOTrainer, seed: int = 0):
     g = torch.Generator().manual_seed(seed)
     b = tr.batch
     b.obs["state"].copy_(torch.randn(T, N, 3, generator=g))
-    b.next_obs["state"].copy_(torch.randn(T, N, 3, generator=g))
+    b.next_obs = NextObs.dense({"state": torch.randn(T, N, 3, generator=g)})
     b.rewards.copy_(torch.rand(T, N, generator=g))
     b.terminated.zero_()
     b.truncated.zero_()
