@@ -8,7 +8,7 @@ actions are the same commands as ``DISCRETE_ACTIONS`` rows), per tier: the scrip
 held random discrete and continuous actions from resets, slides into the top wall of the largest room at
 three angles (then turning away), two near head-on pushes into it and two drives into its corner (pushing,
 then turning there); on Hard also the ramp up, a turn and the ramp down.
-Each segment's qpos / qvel (``robot.get_qpos()`` / ``get_qvel()``) per control step and its commands.
+Each segment's qpos / qvel (the rover's ``world_qpos()`` / ``robot.get_qvel()``) per control step and its commands.
 
 Fit: the URDF, controller and solver constants stay as they are (DriveParams docs); the contact constants
 (FITTED) are fitted by coordinate search (3 rounds, a shrinking 9-point grid per constant) on the window
@@ -51,20 +51,22 @@ def make_env(tier: str, layout_seed: int):
 
 
 def teleport(env, x: float, y: float, z: float, yaw: float) -> None:
-    robot = env.unwrapped.agent.robot
-    robot.set_qpos(torch.tensor([[x, y, z, yaw]], dtype=torch.float32))
+    agent = env.unwrapped.agent
+    robot = agent.robot
+    agent.set_base_pose(torch.tensor([[x, y, z, yaw]], dtype=torch.float32))
     robot.set_qvel(torch.zeros(1, 4))
 
 
 def record(env, policy, steps: int) -> dict:
     """Step ``env`` ``steps`` times with ``policy(t)`` -> action in [-1, 1]^2; qpos / qvel (T+1, 4), cmd (T, 2)."""
-    robot = env.unwrapped.agent.robot
-    q, dq, cmd = [robot.get_qpos()[0].numpy().copy()], [robot.get_qvel()[0].numpy().copy()], []
+    agent = env.unwrapped.agent
+    robot = agent.robot
+    q, dq, cmd = [agent.world_qpos()[0].numpy().copy()], [robot.get_qvel()[0].numpy().copy()], []
     for t in range(steps):
         a = np.asarray(policy(t), np.float32)
         env.step(a[None])
         cmd.append(a * SCALE)
-        q.append(robot.get_qpos()[0].numpy().copy())
+        q.append(agent.world_qpos()[0].numpy().copy())
         dq.append(robot.get_qvel()[0].numpy().copy())
     return dict(q=np.array(q), dq=np.array(dq), cmd=np.array(cmd))
 

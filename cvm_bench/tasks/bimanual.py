@@ -133,6 +133,18 @@ def grasp_from_forces(
     return torch.stack([ok[0] & ok[1], ok[2] & ok[3]])
 
 
+PARK_ROW_X0, PARK_ROW_DX, PARK_ROW_Y = -1.0, 0.3, 2.5
+"""The parking row on the floor, far behind the right arm: distractor slot s at (X0 + s DX, Y), the pepper (slot -1)
+before it. Unused distractors wait there; every object is built there (the GPU sim initialises before the first
+episode places them)."""
+
+
+def parked_xy(slot: int) -> tuple[float, float]:
+    """(x, y) of parking place ``slot`` (the pepper: -1) in a sub-scene's frame, 0.3 m apart: more than any two
+    objects' radii (a pepper reaches 0.10 m from its centre, a distractor 0.04 m; a test measures every variant)."""
+    return PARK_ROW_X0 + PARK_ROW_DX * slot, PARK_ROW_Y
+
+
 class BimanualPepperEnv(BaseEnv):
     """Base class of CVM-Grasp-v1, CVM-Handover-v1 and CVM-TargetedHandover-v1 (not registered itself).
 
@@ -284,7 +296,10 @@ class BimanualPepperEnv(BaseEnv):
     def right_agent(self) -> PandaWristCam:
         return self.agent.agents[1]
 
-    def _build_object(self, asset: ObjectAsset, scene_idx: int, name: str, density: float) -> Actor:
+    def _build_object(self, asset: ObjectAsset, scene_idx: int, name: str, density: float, slot: int) -> Actor:
+        """One sub-scene's object, built at its place in the parking row on the floor (``parked_xy(slot)``; the
+        pepper is slot -1): no two objects, and no object and arm or table, overlap when the GPU sim initialises,
+        before the first episode places them."""
         builder = self.scene.create_actor_builder()
         material = sapien.physx.PhysxMaterial(static_friction=1.0, dynamic_friction=1.0, restitution=0.0)
         for f in asset.collision_files:
@@ -292,7 +307,8 @@ class BimanualPepperEnv(BaseEnv):
         for f, rgba in asset.visual:
             builder.add_visual_from_file(f, material=render_material(self._materials, rgba))
         builder.set_scene_idxs([scene_idx])
-        builder.initial_pose = sapien.Pose(p=[0.0, 2.0 + scene_idx * 1e-3, 0.1 + asset.rest_z])
+        x, y = parked_xy(slot)
+        builder.initial_pose = sapien.Pose(p=[x, y, asset.rest_z - self.table_scene.table_height])
         actor = builder.build(name=f"{name}-{scene_idx}")
         self.remove_from_state_dict_registry(actor)
         return actor
@@ -307,7 +323,7 @@ class BimanualPepperEnv(BaseEnv):
         pepper_variants = np.asarray(self._batched_episode_rng.randint(0, self.PEPPER_VARIANTS)).reshape(n)
         self.pepper_assets = [pepper_asset(int(v)) for v in pepper_variants]
         self.pepper = Actor.merge(
-            [self._build_object(a, i, "pepper", density=400.0) for i, a in enumerate(self.pepper_assets)],
+            [self._build_object(a, i, "pepper", density=400.0, slot=-1) for i, a in enumerate(self.pepper_assets)],
             name="pepper",
         )
         self.add_to_state_dict_registry(self.pepper)
@@ -322,7 +338,7 @@ class BimanualPepperEnv(BaseEnv):
                 assets = [distractor_asset(int(variants[i, s])) for i in range(n)]
                 self.distractor_assets.append(assets)
                 actor = Actor.merge(
-                    [self._build_object(a, i, f"distractor{s}", density=300.0) for i, a in enumerate(assets)],
+                    [self._build_object(a, i, f"distractor{s}", density=300.0, slot=s) for i, a in enumerate(assets)],
                     name=f"distractor{s}",
                 )
                 self.add_to_state_dict_registry(actor)
@@ -425,9 +441,10 @@ class BimanualPepperEnv(BaseEnv):
             over, 2 * self.pepper_rest_z[env_idx][:, None] + rest_z + 0.003, xyz[..., 2]
         )
         # inactive ones: parked on the floor, in a row far behind the right arm
-        slot = torch.arange(d).float()
+        slot = torch.arange(d).float()  # parked_xy(slot), in float32
         parked = (
-            torch.stack([0.3 * slot - 1.0, torch.full_like(slot, 2.5), torch.zeros_like(slot)], dim=1)
+            torch.stack([PARK_ROW_DX * slot + PARK_ROW_X0, torch.full_like(slot, PARK_ROW_Y), torch.zeros_like(slot)],
+                        dim=1)
             .expand(b, d, 3)
             .clone()
         )

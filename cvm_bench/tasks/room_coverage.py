@@ -217,7 +217,7 @@ class RoomCoverageEnv(EpisodeRecords, RoomTier, BaseEnv):
         return super().reset(seed=seed, options=options)
 
     def _load_agent(self, options: dict):
-        super()._load_agent(options, sapien.Pose())
+        super()._load_agent(options, sapien.Pose([*Rover.ROOT_XY, 0.0]))  # clear of every wall (see rover.py)
 
     def _draw_plans(self) -> list[FloorPlan]:
         """The N plans of a (re)configuration: fixed, drawn from the pool with the episode RNG

@@ -17,6 +17,12 @@ Two controllers (``control_mode``), both ego-centric unicycle commands
   left, turn right, forward-left, forward-right).
 - ``"se2_vel"``: ``(N, 2)`` float in [-1, 1], scaled to ``(v, omega)`` in
   ``[-MAX_LINEAR, MAX_LINEAR] x [-MAX_ANGULAR, MAX_ANGULAR]``.
+
+The fixed root, where the planar joints start (qpos = 0), sits at the agent's initial pose. The room tasks build it
+at ``ROOT_XY``, outside every floor plan's walls (plans lie in x, y >= -0.05 m) and inside the margin between two
+GPU sub-scenes (``room_task.SUBSCENE_MARGIN_M``): the body touches no wall when the GPU sim initialises, before the
+first episode places it (ManiSkill's advice for an agent's initial pose). The joints' qpos is the body's pose
+relative to the root: read and set the world pose through ``base_pose`` / ``set_base_pose`` / ``world_qpos``.
 """
 
 from __future__ import annotations
@@ -123,7 +129,10 @@ class Rover(BaseAgent):
         link=dict(base_link=dict(material="body")),
     )
     fix_root_link = True
-    keyframes = dict(rest=Keyframe(pose=sapien.Pose(), qpos=np.zeros(4, dtype=np.float32)))
+    ROOT_XY = (-1.0, -1.0)
+    """Where the room tasks build the fixed root (qpos = 0): 0.77 m clear of any plan's walls, 1 m clear of the
+    previous GPU sub-scene's (see the module docstring)."""
+    keyframes = dict(rest=Keyframe(pose=sapien.Pose([*ROOT_XY, 0.0]), qpos=np.zeros(4, dtype=np.float32)))
     base_joint_names = ("root_x_joint", "root_y_joint", "root_yaw_joint")
     camera_fov_deg = CAMERA_FOV_DEG
     camera_size = CAMERA_SIZE
@@ -163,7 +172,29 @@ class Rover(BaseAgent):
         """``(N, 4)`` float32 on the env device: world ``x, y, z, yaw`` (yaw wrapped to [-pi, pi))."""
         q = self.robot.get_qpos()
         yaw = torch.remainder(q[:, 3] + math.pi, 2 * math.pi) - math.pi
-        return torch.stack([q[:, 0], q[:, 1], q[:, 2], yaw], dim=1)
+        return torch.stack([q[:, 0] + self.root_xy[0], q[:, 1] + self.root_xy[1], q[:, 2], yaw], dim=1)
+
+    def _load_articulation(self, initial_pose=None):
+        """ManiSkill's, remembering where the root is (x, y; the same in every sub-scene's frame)."""
+        p = np.zeros((1, 3)) if initial_pose is None else np.asarray(
+            initial_pose.p if isinstance(initial_pose, sapien.Pose) else initial_pose.p.cpu(), np.float64).reshape(-1, 3)
+        if not np.allclose(p, p[:1]) or abs(p[0, 2]) > 1e-9:
+            raise ValueError(f"cvm_rover: the root must sit at one (x, y, 0) in every sub-scene, got {p.tolist()}")
+        self.root_xy = (float(p[0, 0]), float(p[0, 1]))
+        super()._load_articulation(initial_pose)
+
+    def _root(self, like: torch.Tensor) -> torch.Tensor:
+        """(4,) the root's x, y, 0, 0 on ``like``'s device (built once per device: no copy per step)."""
+        cached = getattr(self, "_root_cache", None)
+        if cached is None or cached.device != like.device or cached.dtype != like.dtype:
+            cached = self._root_cache = torch.tensor([*self.root_xy, 0.0, 0.0], dtype=like.dtype, device=like.device)
+        return cached
+
+    def world_qpos(self) -> torch.Tensor:
+        """``(N, 4)`` float32: the joints' qpos in world coordinates (x, y offset by the root's; z; yaw unwrapped):
+        the torch simulator's ``qpos``."""
+        q = self.robot.get_qpos()
+        return q + self._root(q)
 
     def body_velocity(self) -> torch.Tensor:
         """``(N, 4)`` float32: forward, leftward, upward speed (m/s) and turn rate (rad/s) in the body frame."""
@@ -182,5 +213,5 @@ class Rover(BaseAgent):
 
         Inside ``_initialize_episode`` ManiSkill writes only the rows of the envs being reset.
         """
-        self.robot.set_qpos(xyz_yaw)
+        self.robot.set_qpos(xyz_yaw - self._root(xyz_yaw))
         self.robot.set_qvel(torch.zeros_like(xyz_yaw))

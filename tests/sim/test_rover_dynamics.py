@@ -27,14 +27,15 @@ SCALE = np.array([MAX_LINEAR, MAX_ANGULAR], np.float32)
 
 
 def _record(env, policy, steps):
-    robot = env.unwrapped.agent.robot
-    state = [torch.cat([robot.get_qpos()[0], robot.get_qvel()[0]]).numpy().copy()]
+    agent = env.unwrapped.agent
+    robot = agent.robot
+    state = [torch.cat([agent.world_qpos()[0], robot.get_qvel()[0]]).numpy().copy()]
     cmd = []
     for t in range(steps):
         a = np.asarray(policy(t), np.float32)
         env.step(a[None])
         cmd.append(a * SCALE)
-        state.append(torch.cat([robot.get_qpos()[0], robot.get_qvel()[0]]).numpy().copy())
+        state.append(torch.cat([agent.world_qpos()[0], robot.get_qvel()[0]]).numpy().copy())
     return np.array(state), np.array(cmd)
 
 
@@ -55,13 +56,13 @@ def _largest_rect(plan):
                key=lambda q: (q[2] - q[0]) * (q[3] - q[1]))
 
 
-def _wander(robot, rect, rng):
+def _wander(agent, rect, rng):
     """A policy of discrete actions toward random waypoints in ``rect``: turn in place when off by > 0.6 rad, arc
     when off by > 0.2, else forward; now and then a stop or a step back (held 2 steps)."""
     state = dict(goal=None, hold=0, a=0)
 
     def policy(t):
-        x, y, _, yaw = robot.get_qpos()[0].tolist()
+        x, y, _, yaw = agent.world_qpos()[0].tolist()
         if state["hold"] > 0:
             state["hold"] -= 1
             return DISCRETE_ACTIONS[state["a"]]
@@ -102,10 +103,11 @@ def recorded(request):
     env = gym.make(f"CVM-RoomCoverage-{tier}-v1", obs_mode="none", control_mode="se2_vel",  # physics only
                    layout_seed=TIERS[tier], sim_backend="cpu")
     plan = env.unwrapped.plans[0]
-    robot = env.unwrapped.agent.robot
+    agent = env.unwrapped.agent
+    robot = agent.robot
 
     def teleport(x, y, z, yaw):
-        robot.set_qpos(torch.tensor([[x, y, z, yaw]], dtype=torch.float32))
+        agent.set_base_pose(torch.tensor([[x, y, z, yaw]], dtype=torch.float32))
         robot.set_qvel(torch.zeros(1, 4))
     segs = {}
     # "free": discrete actions steering to random waypoints inside the largest room rectangle (0.5 m in), with
@@ -113,7 +115,7 @@ def recorded(request):
     env.reset(seed=1)
     x0, y0, x1, y1 = _largest_rect(plan)
     teleport((x0 + x1) / 2, (y0 + y1) / 2, 0.0, 0.0)
-    segs["free"] = _record(env, _wander(robot, (x0 + 0.5, y0 + 0.5, x1 - 0.5, y1 - 0.5), np.random.default_rng(3)), 100)
+    segs["free"] = _record(env, _wander(agent, (x0 + 0.5, y0 + 0.5, x1 - 0.5, y1 - 0.5), np.random.default_rng(3)), 100)
     env.reset(seed=1)
     held = np.repeat(np.random.default_rng(8).integers(0, 7, 25), 4)
     segs["random"] = _record(env, lambda t: DISCRETE_ACTIONS[held[t]], 100)

@@ -350,3 +350,40 @@ def test_a_scene_build_makes_one_render_material_per_colour(task, monkeypatch):
     env.close()
     ours = [c for c in made if c]  # (the robots' own materials come from their URDF loader, not from here)
     assert ours and len(ours) == len(set(ours))  # never the same colour twice
+
+
+def test_objects_are_built_apart_in_the_parking_row_off_the_table():
+    """Before the first episode places them (when the GPU sim initialises), the pepper and the 8 distractor slots
+    sit in the parking row on the floor: each farther from the next than their two radii (measured on every
+    variant's collision hulls), clear of the table's footprint and of the arms' bases."""
+    import trimesh
+
+    from cvm_bench.tasks.bimanual import PARK_ROW_DX, BimanualPepperEnv, parked_xy
+    from cvm_bench.tasks.objects import distractor_asset, pepper_asset
+
+    def radius(asset):
+        pts = np.concatenate([trimesh.load(f).vertices for f in asset.collision_files])
+        return float(np.linalg.norm(pts[:, :2], axis=1).max())
+
+    r_pepper = max(radius(pepper_asset(v)) for v in range(0, BimanualPepperEnv.PEPPER_VARIANTS, 8))
+    r_dist = max(radius(distractor_asset(v)) for v in range(0, BimanualPepperEnv.DISTRACTOR_VARIANTS, 32))
+    assert r_pepper + r_dist < PARK_ROW_DX and 2 * r_dist < PARK_ROW_DX
+
+    env = gym.make("CVM-TargetedHandover-v1", obs_mode="state")
+    try:
+        u = env.unwrapped
+        objects = [u.pepper, *u.distractors]
+        assert len(objects) == 1 + u.MAX_DISTRACTORS
+        xyz = np.array([a.initial_pose.p.numpy()[0] for a in objects])
+        assert np.allclose(xyz[:, :2], [parked_xy(s) for s in range(-1, u.MAX_DISTRACTORS)], atol=1e-6)
+        gaps = np.linalg.norm(xyz[:, None, :2] - xyz[None, :, :2], axis=-1) + np.eye(len(objects)) * 9
+        assert gaps.min() >= PARK_ROW_DX - 1e-6  # no two overlap
+        floor = -u.table_scene.table_height
+        assert (xyz[:, 2] > floor).all() and (xyz[:, 2] < floor + 0.1).all()  # resting on the floor
+        table = u.table_scene.table.get_first_collision_mesh(to_world_frame=True).bounds
+        assert (xyz[:, 1] - r_pepper > table[1, 1] + 0.5).all()  # beyond the table's far edge
+        for agent in u.agent.agents:
+            base = agent.robot.initial_pose.p.numpy()[0]
+            assert np.linalg.norm(xyz[:, :2] - base[:2], axis=1).min() > 1.5
+    finally:
+        env.close()

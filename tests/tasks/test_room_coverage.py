@@ -590,6 +590,52 @@ def test_gpu_subscenes_are_spaced_apart(task):
     env.close()
 
 
+@pytest.mark.parametrize("task", TASKS)
+def test_the_rover_is_built_clear_of_every_wall_of_every_subscene(task):
+    """Before the first episode places it (when the GPU sim initialises), the body sits at its root, Rover.ROOT_XY:
+    farther than its radius from every wall box and ramp of the tier's plans (200 seeds), and from the neighbouring
+    sub-scenes' in the GPU layout of 64 envs. The first episode then puts it at its start, in world coordinates."""
+    import math
+
+    from cvm_bench.coverage.floorplan import FloorPlan
+    from cvm_bench.tasks.room_task import plan_extent
+
+    env = gym.make(task, obs_mode="state", layout_seed=0)
+    u = env.unwrapped
+    try:
+        rx, ry = rover.Rover.ROOT_XY
+        assert u.agent.root_xy == (rx, ry)
+        assert np.allclose(u.agent.robot.initial_pose.p.numpy()[0], [rx, ry, 0.0])
+        env.reset(seed=0)
+        start = u._start[0]
+        assert torch.allclose(u.agent.base_pose()[0, :2], start[:2], atol=1e-5)  # world, not root-relative
+        assert torch.allclose(u.agent.world_qpos()[0, :2], start[:2], atol=1e-5)
+        spacing = u.sim_config.spacing
+    finally:
+        env.close()
+
+    def clearance(boxes, x, y):
+        """Distance from (x, y) to the nearest box (x0, y0, x1, y1)."""
+        b = np.asarray(boxes, np.float64)
+        gap = np.maximum(np.maximum(b[:, :2] - [x, y], [x, y] - b[:, 2:4]), 0.0)
+        return float(np.linalg.norm(gap, axis=1).min())
+
+    tier = u.TIER
+    plans = [FloorPlan.generate(tier, s) for s in range(200)]
+    for p in plans:
+        boxes = [(x0, y0, x1, y1) for x0, y0, _, x1, y1, _ in p.wall_boxes()] + [rp.rect for rp in p.ramps]
+        assert clearance(boxes, rx, ry) > rover.ROVER_RADIUS + 0.5
+    g = math.ceil(math.sqrt(64))  # ManiSkill's grid of sub-scenes; the rover of sub-scene k against all 64 plans
+    boxes = []
+    for k in range(64):
+        ox, oy = (k % g - g // 2) * spacing, (k // g - g // 2) * spacing
+        boxes += [(x0 + ox, y0 + oy, x1 + ox, y1 + oy) for x0, y0, _, x1, y1, _ in plans[k].wall_boxes()]
+    for k in range(64):
+        ox, oy = (k % g - g // 2) * spacing, (k // g - g // 2) * spacing
+        assert clearance(boxes, rx + ox, ry + oy) > rover.ROVER_RADIUS + 0.5, k
+    assert max(plan_extent(p) for p in plans) < spacing
+
+
 def test_a_goal_set_outside_reset_is_pushed_to_the_gpu_buffers(monkeypatch):
     """On the GPU sim a pose set outside reset reaches the simulation only when applied: set_goal and
     set_state_dict push it (and fetch back); the CPU sim needs nothing."""
