@@ -29,6 +29,8 @@ class OfflineData:
     rewards: (L,) float32. terminated, truncated, success: (L,) bool.
     traj_id: (L,) int64 trajectory of each transition; lengths: (M,) int64; starts: (M,) first transition.
     card, env_info: the dataset card and ManiSkill ``env_info`` (env_id, env_kwargs, max_episode_steps).
+    expert_actions: like ``actions``, the solver's actions before the collection's noise (DART-style labels), or
+        None for a dataset that lacks them (collected before they were recorded).
     """
 
     frames: dict[str, torch.Tensor]
@@ -44,6 +46,7 @@ class OfflineData:
     card: dict
     env_info: dict
     discrete: bool
+    expert_actions: torch.Tensor | None = None
 
     @property
     def num_transitions(self) -> int:
@@ -204,6 +207,13 @@ def _read_trajectories(d: Path, card: dict, meta: dict) -> tuple[dict[str, list]
                 if not np.isfinite(cols["rewards"][-1].astype(np.float64)).all():
                     raise CorruptFileError(h5_path, f"{name}/rewards hold non-finite values")
                 _check_actions(h5_path, name, cols["actions"][-1], space)
+                if "expert_actions" in g:  # the solver's actions before the noise (newer datasets)
+                    expert = g["expert_actions"][:]
+                    if expert.shape != cols["actions"][-1].shape:
+                        raise CorruptFileError(h5_path, f"{name}/expert_actions has shape {expert.shape}, its actions "
+                                                        f"{cols['actions'][-1].shape}")
+                    _check_actions(h5_path, name, expert, space)
+                    cols.setdefault("expert_actions", []).append(expert)
                 if ep.get("elapsed_steps", T) != T:
                     raise CorruptFileError(d / JSON_NAME, f"{name}: elapsed_steps is {ep['elapsed_steps']} but "
                                                           f"{H5_NAME} holds {T} actions")
@@ -259,6 +269,10 @@ def load(dataset_dir: str | Path, device: torch.device | str = "cpu") -> Offline
     actions = np.concatenate(cols["actions"])
     discrete = np.issubdtype(actions.dtype, np.integer)
     actions_t = torch.from_numpy(actions.reshape(-1) if discrete else actions.astype(np.float32))
+    expert_t = None  # only when every trajectory has them (a dataset collected before they were recorded has none)
+    if len(cols.get("expert_actions", [])) == len(lengths):
+        expert = np.concatenate(cols["expert_actions"])
+        expert_t = torch.from_numpy(expert.reshape(-1) if discrete else expert.astype(np.float32)).to(dev)
     card = {**card, "num_actions": card.get("num_actions")}
     return OfflineData(
         frames={k: torch.from_numpy(np.concatenate(v)).to(dev) for k, v in frames.items()},
@@ -268,5 +282,5 @@ def load(dataset_dir: str | Path, device: torch.device | str = "cpu") -> Offline
         truncated=torch.from_numpy(np.concatenate(cols["truncated"]).astype(bool)).to(dev),
         success=torch.from_numpy(np.concatenate(cols["success"]).astype(bool)).to(dev),
         traj_id=traj_id.to(dev), lengths=lengths_t.to(dev), starts=starts.to(dev),
-        card=card, env_info=meta["env_info"], discrete=discrete,
+        card=card, env_info=meta["env_info"], discrete=discrete, expert_actions=expert_t,
     )

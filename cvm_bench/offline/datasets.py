@@ -4,7 +4,8 @@
 ``episodes`` seeded episodes and writes, in ``out_dir``::
 
     trajectories.h5     ManiSkill trajectory layout: traj_<i>/{obs/<key>, actions, rewards,
-                        terminated, truncated, success, <metric key>...}; obs holds T+1 rows
+                        terminated, truncated, success, <metric key>...}, plus expert_actions
+                        (the solver's own actions before the noise; see below); obs holds T+1 rows
                         (the reset observation first), the others T rows; one (T,) row per
                         info key of the task's declared metrics (``cvm_bench.metrics``)
     trajectories.json   {"env_info": {"env_id", "env_kwargs", "max_episode_steps"},
@@ -23,6 +24,9 @@ ManiSkill's ``ManiSkillTrajectoryDataset`` (which ``vstack``s actions) reads the
 
 Episode i is reset with seed ``seed + i``; action noise is drawn from a generator seeded
 by (seed, i), so a resumed collection writes the same bytes as an uninterrupted one.
+``actions`` are the executed (noisy) actions, what replays the trajectory; ``expert_actions`` the
+solver's commands before the noise, the labels of DART-style imitation (Laskey et al., 2017:
+collect with noise, learn the expert's correction): ``offline_kwargs.bc_labels = "expert"``.
 Every file goes through :mod:`cvm_bench.io` (atomic writes).
 """
 
@@ -202,6 +206,7 @@ class _Recorder:
         self.keys = tuple(dict.fromkeys(("success", *(m.info_key for m in self.metrics))))
         self.obs: list[dict] = []
         self.actions, self.rewards, self.term, self.trunc = [], [], [], []
+        self.expert: list[np.ndarray] = []  # the solver's actions before the noise
         self.info: dict[str, list] = {}
         self.stats = None
         # ManiSkill's RecordEpisode layout: the env state at the reset and after every step (T + 1 rows), so
@@ -231,7 +236,7 @@ class _Recorder:
             self.reset_kwargs["seed"] = int(self.reset_kwargs["seed"])  # JSON (a numpy int is not)
         self.obs.clear()
         self.states.clear()
-        for lst in (self.actions, self.rewards, self.term, self.trunc):
+        for lst in (self.actions, self.rewards, self.term, self.trunc, self.expert):
             lst.clear()
         self.info = {}
         self.stats = EpisodeStats(self.metrics, 1)  # one env, on the CPU
@@ -244,6 +249,7 @@ class _Recorder:
         recorded, a = perturb_action(action, self.space, self.level, self.rng)
         obs, reward, terminated, truncated, info = self.env.step(a)
         self.actions.append(recorded)
+        self.expert.append(perturb_action(action, self.space, 0.0, self.rng)[0])  # level 0: no draw
         self.rewards.append(np.float32(_np(reward)))
         self.term.append(bool(_np(terminated)))
         self.trunc.append(bool(_np(truncated)))
@@ -268,6 +274,7 @@ class _Recorder:
             out.update({f"env_states/{k}": np.stack([st[k] for st in self.states]).astype(np.float32)
                         for k in self.states[0]})
         out["actions"] = np.stack(self.actions)
+        out["expert_actions"] = np.stack(self.expert)
         out["rewards"] = np.asarray(self.rewards, dtype=np.float32)
         out["terminated"] = np.asarray(self.term, dtype=bool)
         out["truncated"] = np.asarray(self.trunc, dtype=bool)
@@ -565,7 +572,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
             action_space = meta["action_space"]
             g = f.create_group(f"traj_{i}")
             for k, v in arrays.items():
-                if k == "actions" and v.ndim == 1:
+                if k in ("actions", "expert_actions") and v.ndim == 1:
                     v = v[:, None]
                 g.create_dataset(k, data=v, compression="gzip" if v.dtype == np.uint8 else None)
             T = int(arrays["actions"].shape[0])

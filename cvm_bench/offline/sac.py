@@ -41,6 +41,8 @@ from cvm_bench.agents.networks import IMAGE_KEYS, ObsEncoder
 from cvm_bench.agents.types import EnvSpec, Obs
 
 ALGOS = ("sac_bc", "bc")
+BC_LOSSES = ("nll", "mse")
+BC_LABELS = ("executed", "expert")
 
 
 @dataclass(frozen=True)
@@ -64,6 +66,14 @@ class SACConfig:
     """None: the tables' value, 0.98 log|A| (discrete) or -|A| (continuous)."""
     bc_weight: float = 1.0
     """lambda_BC."""
+    bc_labels: str = "executed"
+    """What the BC term imitates: ``executed``, the dataset's actions (what the paper's teleoperated datasets record),
+    or ``expert``, the solver's actions before the collection noise (DART-style; the dataset's ``expert_actions``).
+    The critic always learns from the executed actions."""
+    bc_loss: str = "nll"
+    """Continuous actions: ``nll``, the dataset action's negative log-likelihood under the tanh-Gaussian (the
+    paper's SAC+BC), or ``mse``, the squared error of the deterministic action tanh(mu) to it in the normalised
+    action box (TD3+BC's form). Discrete actions: the log-likelihood either way."""
     q_normalize: bool = True
     """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
     shift_pad: int = 4
@@ -73,6 +83,10 @@ class SACConfig:
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
             raise ValueError(f"SACConfig.algo={self.algo!r}; valid values: {', '.join(ALGOS)}")
+        if self.bc_labels not in BC_LABELS:
+            raise ValueError(f"SACConfig.bc_labels={self.bc_labels!r}; valid values: {', '.join(BC_LABELS)}")
+        if self.bc_loss not in BC_LOSSES:
+            raise ValueError(f"SACConfig.bc_loss={self.bc_loss!r}; valid values: {', '.join(BC_LOSSES)}")
         for name in ("batch_size", "num_q"):
             if getattr(self, name) < 1:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r} must be >= 1")
@@ -247,9 +261,11 @@ class SACBC(nn.Module):
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor | Obs], generator: torch.Generator) -> dict[str, torch.Tensor]:
         """One gradient update on a minibatch: obs, next_obs (dicts of (B, ...)), actions, rewards (B,),
-        terminated (B,) bool. Returns detached 0-d loss tensors (no host sync)."""
+        terminated (B,) bool, and optionally bc_actions (the BC term's labels; default: actions). Returns
+        detached 0-d loss tensors (no host sync)."""
         cfg = self.cfg
         obs, next_obs, act = batch["obs"], batch["next_obs"], batch["actions"]
+        bc_act = batch.get("bc_actions", act)
         if cfg.shift_pad and any(k in IMAGE_KEYS for k in obs):  # DrQ: every image moved, obs and next obs apart
             obs = {k: random_shift(v, cfg.shift_pad, generator) if k in IMAGE_KEYS else v for k, v in obs.items()}
             next_obs = {k: random_shift(v, cfg.shift_pad, generator) if k in IMAGE_KEYS else v
@@ -282,14 +298,17 @@ class SACBC(nn.Module):
         afeat = feat.detach()
         if self.discrete:
             probs, logp = self._policy(afeat)
-            bc = F.nll_loss(logp, act.long().reshape(-1))
+            bc = F.nll_loss(logp, bc_act.long().reshape(-1))
             entropy = -(probs * logp).sum(-1)
         else:
             a, logp, mu, log_std = self._policy(afeat, generator)
             # negative log-likelihood of the dataset action under the tanh-Gaussian (its constant
             # change-of-variables term dropped); clamped off +-1 so atanh stays finite
-            u = torch.atanh(self.to_norm(act).clamp(-1 + 1e-3, 1 - 1e-3))
-            bc = (0.5 * ((u - mu) / log_std.exp()).pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
+            if cfg.bc_loss == "mse":
+                bc = (torch.tanh(mu) - self.to_norm(bc_act)).pow(2).sum(-1).mean()
+            else:
+                u = torch.atanh(self.to_norm(bc_act).clamp(-1 + 1e-3, 1 - 1e-3))
+                bc = (0.5 * ((u - mu) / log_std.exp()).pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
             entropy = -logp
         actor_loss = cfg.bc_weight * bc
         if cfg.algo == "sac_bc":

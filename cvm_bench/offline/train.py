@@ -168,6 +168,10 @@ class OfflineTrainer:
         self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))  # checked by check_offline_kwargs
         spec = self.data.spec(1, self.device)
         self.sac_cfg = SACConfig.preset(spec.domain, **kwargs)
+        if self.sac_cfg.bc_labels == "expert" and self.data.expert_actions is None:
+            raise ValueError(f"offline_kwargs bc_labels='expert' needs the solver's actions before the noise "
+                             f"(expert_actions), and dataset {str(self.dataset_dir)!r} has none (collected before "
+                             f"cvm-bench recorded them): collect it again, or use bc_labels='executed'")
         seed_globals(cfg.seed)
         low = high = None
         if not self.data.discrete:
@@ -305,6 +309,8 @@ class OfflineTrainer:
             idx = torch.randint(0, d.num_transitions, (B,), device=self.device, generator=self.generator)
             mb = {"obs": d.obs(idx), "next_obs": d.obs(idx, next_=True), "actions": d.actions[idx],
                   "rewards": self._rewards[idx], "terminated": d.terminated[idx]}
+            if self.sac_cfg.bc_labels == "expert":
+                mb["bc_actions"] = d.expert_actions[idx]
             for k, v in self.learner.update(mb, self.generator).items():
                 sums[k] = sums.get(k, 0.0) + v
         dt = time.perf_counter() - t0

@@ -5,6 +5,7 @@ import json
 import h5py
 import numpy as np
 import pytest
+import torch
 
 from cvm_bench.offline import data as offline_data
 from cvm_bench.offline.datasets import collect
@@ -217,3 +218,34 @@ def test_only_successes_with_no_success_is_named(tmp_path):
     with pytest.raises(ValueError, match=r"only_successes: 0 successful demos of CVM-RoomCoverage-Easy-v1 in 10 tries"):
         collect("CVM-RoomCoverage-Easy-v1", episodes=1, out_dir=tmp_path / "n", only_successes=True, progress=False,
                 env_kwargs={"max_episode_steps": 4, "layout_seed": 0, "sim_backend": "torch"})
+
+
+def test_the_solvers_actions_before_the_noise_are_recorded_beside_the_executed_ones(nav_dataset, grasp_dataset):
+    """expert_actions: the solver's commands (DART-style labels); actions: what was executed (what replays). At 10%
+    discrete noise about 10% x 6/7 of the executed actions differ from the solver's; without noise none."""
+    d = offline_data.load(nav_dataset)
+    assert d.expert_actions is not None and d.expert_actions.shape == d.actions.shape
+    differ = float((d.expert_actions != d.actions).float().mean())
+    assert 0.02 < differ < 0.2
+    g = offline_data.load(grasp_dataset)  # collected without noise
+    assert torch.equal(g.expert_actions, g.actions)
+
+
+def test_expert_labels_from_a_dataset_without_them_are_refused_by_name(nav_dataset, tmp_path):
+    import shutil
+
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+
+    old = tmp_path / "old"
+    shutil.copytree(nav_dataset, old)
+    with h5py.File(old / "trajectories.h5", "r+") as f:  # as a dataset collected before they were recorded
+        for name in f:
+            del f[name]["expert_actions"]
+    assert offline_data.load(old).expert_actions is None
+    cfg = TrainConfig(**{**dict(task="CVM-RoomCoverage-Easy-v1", method="sac+bc", regime="offline", dataset=str(old),
+                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
+                         **offline_defaults(old), "offline_kwargs": {"bc_labels": "expert"}})
+    with pytest.raises(ValueError, match="bc_labels='expert'.*expert_actions.*collect it again"):
+        OfflineTrainer(cfg)
+    OfflineTrainer(TrainConfig(**{**cfg.__dict__, "offline_kwargs": {"bc_labels": "expert"}, "dataset": str(nav_dataset)}))

@@ -192,6 +192,42 @@ def test_continuous_bc_hits_the_dataset_actions_in_the_action_bounds():
     assert ((sampled >= low) & (sampled <= high)).all()
 
 
+def test_the_mse_bc_loss_is_the_squared_error_of_the_deterministic_action_in_the_normalised_box():
+    spec = continuous_spec(dim=2, actions=2)
+    low, high = torch.tensor([-2.0, 0.0]), torch.tensor([2.0, 4.0])
+    torch.manual_seed(0)
+    model = SACBC(spec, SACConfig(algo="bc", bc_loss="mse", hidden=(16,)), action_low=low, action_high=high)
+    states, targets = torch.tensor([[1.0, 0.0], [0.0, 1.0]]), torch.tensor([[1.0, 3.0], [-1.5, 0.5]])
+    with torch.no_grad():
+        _, _, mu, _ = model._policy(model.features({"state": states}))
+    want = (torch.tanh(mu) - (targets - (low + high) / 2) / ((high - low) / 2)).pow(2).sum(-1).mean()
+    out = model.update(batch(states, targets, [0.0, 0.0], [1, 1]), torch.Generator().manual_seed(0))
+    torch.testing.assert_close(out["offline/bc_loss"], want)
+    with pytest.raises(ValueError, match="bc_loss='l1'.*nll, mse"):
+        SACConfig(bc_loss="l1")
+    with pytest.raises(ValueError, match="bc_labels='teacher'.*executed, expert"):
+        SACConfig(bc_labels="teacher")
+
+
+@pytest.mark.parametrize("bc_loss", ["nll", "mse"])
+def test_bc_actions_are_the_bc_terms_labels_and_the_critic_keeps_the_executed_ones(bc_loss):
+    """A minibatch's ``bc_actions`` replace ``actions`` in the BC term only: the BC loss equals the one of a batch
+    whose actions are the labels, and the critic loss the one of the executed actions."""
+    spec = continuous_spec(dim=2, actions=2)
+    states = [[1.0, 0.0], [0.0, 1.0]]
+    executed, labels = torch.tensor([[0.5, -0.5], [0.2, 0.1]]), torch.tensor([[0.4, -0.3], [0.0, 0.2]])
+    outs = {}
+    for name, acts, bc in (("split", executed, labels), ("labels", labels, None), ("executed", executed, None)):
+        model = make(spec, seed=3, bc_loss=bc_loss)
+        b = batch(states, acts, [1.0, 0.0], [0, 1], next_obs=[[0.0, 1.0], [1.0, 1.0]])
+        if bc is not None:
+            b["bc_actions"] = bc
+        outs[name] = model.update(b, torch.Generator().manual_seed(0))
+    torch.testing.assert_close(outs["split"]["offline/bc_loss"], outs["labels"]["offline/bc_loss"])
+    torch.testing.assert_close(outs["split"]["offline/critic_loss"], outs["executed"]["offline/critic_loss"])
+    assert not torch.allclose(outs["labels"]["offline/bc_loss"], outs["executed"]["offline/bc_loss"])
+
+
 def test_optimiser_state_round_trip_continues_identically():
     """What a resumed offline run relies on: weights + optimisers + generator decide the next updates."""
     b = batch(torch.randn(8, 2), [0, 1, 2, 0, 1, 2, 0, 1], torch.rand(8), torch.zeros(8))
