@@ -114,14 +114,14 @@ class NextObs(Mapping):
         T, N = next(iter(obs.values())).shape[:2]
         T -= 1
         dev = next(iter(obs.values())).device
-        final = {k: torch.zeros((capacity + 1, *v.shape[2:]), dtype=v.dtype, device=dev) for k, v in obs.items()}
+        final = {k: torch.zeros((capacity + N, *v.shape[2:]), dtype=v.dtype, device=dev) for k, v in obs.items()}
         return cls(seq=obs, final=final, final_row=torch.full((T, N), -1, dtype=torch.int64, device=dev))
 
     # ---------------------------------------------------------------- the compact layout's writes
     @property
     def capacity(self) -> int:
         """Final observations the compact layout holds before it grows (0 for the dense layout)."""
-        return 0 if self._final is None else next(iter(self._final.values())).shape[0] - 1
+        return 0 if self._final is None else next(iter(self._final.values())).shape[0] - self.num_envs
 
     def begin(self) -> None:
         """Start a rollout: forget the packed final observations (the allocation is kept)."""
@@ -133,8 +133,8 @@ class NextObs(Mapping):
         """Step t: ``obs`` is s_t (N, ...), ``final_obs`` s_{t+1} of the transition (the final observation where
         ``done`` (N,) bool, else the next observation), packed on the device.
 
-        Each done row takes the next packed row (a cumulative sum on the device); rows that ran on go to a spare
-        row past the end. Room is checked against a host-side bound (N more rows per step): only when the bound
+        Each done row takes the next packed row (a cumulative sum on the device); a row that ran on goes to its own
+        spare row past the end (N of them: every index written once, so the copy is deterministic on any device). Room is checked against a host-side bound (N more rows per step): only when the bound
         could pass the capacity is the packed count read (``_reserve``: one host read, and the store grows when
         it is really short; see ``final_capacity_default`` for how often that is).
         """
@@ -142,8 +142,10 @@ class NextObs(Mapping):
         self._reserve(n)
         done = done.to(torch.int64)
         slot = self._count + torch.cumsum(done, 0) - 1
-        spare = self.capacity
-        dest = torch.where(done.bool(), slot, torch.full_like(slot, spare))
+        if getattr(self, "_spare_at", None) != self.capacity:  # rebuilt only when the store grows
+            self._spare = self.capacity + torch.arange(n, device=done.device)
+            self._spare_at = self.capacity
+        dest = torch.where(done.bool(), slot, self._spare)
         self._final_row[t] = torch.where(done.bool(), slot, torch.full_like(slot, -1))
         for k, v in obs.items():
             self._seq[k][t] = v
@@ -166,7 +168,7 @@ class NextObs(Mapping):
         T, N = self.num_steps, self.num_envs
         grown = min(self._bound + max(self.capacity, n), T * N)  # at least doubles; T x N always suffices
         for k, v in self._final.items():
-            bigger = torch.zeros((grown + 1, *v.shape[1:]), dtype=v.dtype, device=v.device)
+            bigger = torch.zeros((grown + N, *v.shape[1:]), dtype=v.dtype, device=v.device)
             bigger[: self._bound] = v[: self._bound]
             self._final[k] = bigger
 

@@ -87,9 +87,11 @@ def test_a_rollout_reads_its_packed_count_at_most_twice_when_few_episodes_end():
     assert batch.next_obs.capacity == final_capacity_default(T, N) == T * N // 2
     assert 1 <= batch.next_obs.reads <= 2
     assert torch.equal(batch.next_obs["state"], dense["state"])
-    # observation memory: one (T+1, N) sequence plus half as many packed rows, against 2 (T, N) copies before
-    obs_bytes = sum(v.numel() * v.element_size() for v in batch.obs.values())
-    assert batch.next_obs.nbytes() < 0.52 * obs_bytes + 64 * T * N
+    # observation memory: one (T+1, N) sequence plus room for T x N / 2 finals (and N spare rows) and an int64 index,
+    # against a second (T, N) copy before
+    row = sum(v[0, 0].numel() * v.element_size() for v in batch.obs.values())
+    assert batch.next_obs.nbytes() == N * row + (T * N // 2 + N) * row + T * N * 8
+    assert batch.next_obs.nbytes() < 0.6 * T * N * row + T * N * 8
 
 
 def test_a_dense_next_obs_dict_is_wrapped_and_read_the_same_way():
