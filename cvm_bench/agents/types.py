@@ -80,7 +80,8 @@ class NextObs(Mapping):
       last step), plus the FINAL observations of the episodes that ended, packed into ``final`` (C, ...) in the
       order they ended, with ``final_row`` (T, N) int64 naming each one's row (-1 where the episode ran on).
       s_{t+1} is ``seq[t+1]`` where the episode ran on and ``final[final_row[t]]`` where it ended (``seq[t+1]``
-      is then the reset observation). This halves a rollout's observation memory against a second (T, N) copy.
+      is then the reset observation). With the default room (``final_capacity_default``) that is 1.5 observations
+      per transition against 2 for a second (T, N) copy.
     * dense (``NextObs.dense``): a (T, N, ...) dict, e.g. an offline dataset's next observations.
 
     Read it by rows without building the (T, N) copy: ``rows(idx)`` (an index tensor or a slice of flat rows),
@@ -133,10 +134,11 @@ class NextObs(Mapping):
         """Step t: ``obs`` is s_t (N, ...), ``final_obs`` s_{t+1} of the transition (the final observation where
         ``done`` (N,) bool, else the next observation), packed on the device.
 
-        Each done row takes the next packed row (a cumulative sum on the device); a row that ran on goes to its own
-        spare row past the end (N of them: every index written once, so the copy is deterministic on any device). Room is checked against a host-side bound (N more rows per step): only when the bound
-        could pass the capacity is the packed count read (``_reserve``: one host read, and the store grows when
-        it is really short; see ``final_capacity_default`` for how often that is).
+        Each done row takes the next packed row (a cumulative sum on the device); a row that ran on goes to its
+        own spare row past the end (N of them: every index is written once, so the copy is deterministic on any
+        device). Room is checked against a host-side bound (N more rows per step): only when the bound could pass
+        the capacity is the packed count read (``_reserve``: one host read, and the store grows when it is really
+        short; see ``final_capacity_default`` for how often that is).
         """
         n = done.shape[0]
         self._reserve(n)
