@@ -4,6 +4,8 @@ from __future__ import annotations
 
 import torch
 
+from cvm_bench.agents.types import NextObs
+
 
 def compute_gae(
     rewards: torch.Tensor,
@@ -50,8 +52,12 @@ def compute_gae(
     return advantages, advantages + values
 
 
-def flatten_time(x: torch.Tensor | dict[str, torch.Tensor]):
-    """(T, N, ...) -> (T*N, ...) for a tensor or each tensor of a dict (a view where possible)."""
+def flatten_time(x):
+    """(T, N, ...) -> (T*N, ...) for a tensor or each tensor of a dict (a view where possible). A rollout's
+    ``next_obs`` (a ``NextObs``, a mapping) gives its flat rows as a dict: a copy in a trainer's compact store, so
+    a module that reads them all at once should rather use ``encode_chunked`` or ``next_obs.rows``."""
+    if isinstance(x, NextObs):
+        return x.flat()
     if isinstance(x, dict):
         return {k: v.reshape(-1, *v.shape[2:]) for k, v in x.items()}
     return x.reshape(-1, *x.shape[2:])

@@ -9,6 +9,7 @@ from __future__ import annotations
 import pytest
 import torch
 
+from cvm_bench.agents.gae import flatten_time
 from cvm_bench.agents.networks import encode_chunked
 from cvm_bench.agents.types import EnvSpec, NextObs, RolloutBatch, final_capacity_default
 
@@ -63,6 +64,7 @@ def test_the_compact_store_reads_back_the_dense_next_observations(p_done, capaci
     for k in seq:
         assert torch.equal(torch.cat([c[k] for c in chunks]), flat[k])
         assert torch.equal(store.flat()[k], flat[k])
+        assert torch.equal(flatten_time(store)[k], flat[k])  # what a plug-in written for the old dict reads
     # packed: exactly one final row per ended transition, in the order they ended
     packed = int(done.sum())
     assert int((store.final_rows >= 0).sum()) == packed
