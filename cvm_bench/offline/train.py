@@ -169,9 +169,11 @@ class OfflineTrainer:
         spec = self.data.spec(1, self.device)
         self.sac_cfg = SACConfig.preset(spec.domain, **kwargs)
         if self.sac_cfg.bc_labels == "expert" and self.data.expert_actions is None:
+            again = ("delete that cached dataset (dataset='auto' collects it again)" if cfg.dataset == "auto"
+                     else "collect it again")
             raise ValueError(f"offline_kwargs bc_labels='expert' needs the solver's actions before the noise "
                              f"(expert_actions), and dataset {str(self.dataset_dir)!r} has none (collected before "
-                             f"cvm-bench recorded them): collect it again, or use bc_labels='executed'")
+                             f"cvm-bench recorded them): {again}, or use bc_labels='executed'")
         seed_globals(cfg.seed)
         low = high = None
         if not self.data.discrete:
