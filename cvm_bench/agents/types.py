@@ -59,6 +59,23 @@ class EnvSpec:
         return n
 
 
+def _wide(x: torch.Tensor) -> torch.Tensor:
+    """A contiguous (M, ...) tensor as an (M, W) view of the widest integer type that divides one row's bytes: the
+    row copies and gathers of the rollout store run element by element, so 8-byte elements make them several times
+    faster than 1-byte ones (uint8 images). The bits are untouched (``_narrow`` views them back)."""
+    row = (x[0].numel() if x.shape[0] else 0) * x.element_size()
+    flat = x.reshape(x.shape[0], -1)
+    for dt, size in ((torch.int64, 8), (torch.int32, 4), (torch.int16, 2)):
+        if row % size == 0 and flat.shape[1] > 0:
+            return flat.view(dt)
+    return flat.view(torch.uint8)
+
+
+def _narrow(w: torch.Tensor, like: torch.Tensor) -> torch.Tensor:
+    """``_wide``'s inverse: (M, W) -> (M, *like.shape[1:]) of like's dtype."""
+    return w.view(like.dtype).reshape(w.shape[0], *like.shape[1:])
+
+
 def final_capacity_default(num_steps: int, num_envs: int) -> int:
     """Final observations a trainer's rollout store holds before it grows: half its T x N transitions.
 
@@ -151,7 +168,8 @@ class NextObs(Mapping):
         self._final_row[t] = torch.where(done.bool(), slot, torch.full_like(slot, -1))
         for k, v in obs.items():
             self._seq[k][t] = v
-            self._final[k].index_copy_(0, dest, final_obs[k].to(self._final[k].dtype))
+            fin = self._final[k]
+            _wide(fin).index_copy_(0, dest, _wide(final_obs[k].to(fin.dtype).contiguous()))
         self._count += done.sum()
         self._bound += n
 
@@ -179,20 +197,22 @@ class NextObs(Mapping):
     def num_rows(self) -> int:
         return self.num_steps * self.num_envs
 
-    def rows(self, idx: torch.Tensor | slice) -> Obs:
-        """s_{t+1} of flat rows ``idx`` (an int64 tensor (M,) or a slice): {key: (M, ...)}."""
+    def rows(self, idx: torch.Tensor | slice, keys=None) -> Obs:
+        """s_{t+1} of flat rows ``idx`` (an int64 tensor (M,) or a slice): {key: (M, ...)} (``keys``: only these)."""
         if self._dense is not None:
-            return {k: v.reshape(-1, *v.shape[2:])[idx] for k, v in self._dense.items()}
+            return {k: v.reshape(-1, *v.shape[2:])[idx] for k, v in self._dense.items() if keys is None or k in keys}
         if isinstance(idx, slice):
             start, stop, step = idx.indices(self.num_rows)
             idx = torch.arange(start, stop, step, device=self._final_row.device)
         fr = self._final_row.reshape(-1)[idx]
-        ended, at = fr >= 0, fr.clamp_min(0)
+        ended, at = (fr >= 0)[:, None], fr.clamp_min(0)
         out = {}
         for k, v in self._seq.items():
-            nxt = v.reshape(-1, *v.shape[2:])[idx + self.num_envs]  # seq[t+1, n] is flat row r + N
-            fin = self._final[k][at]
-            out[k] = torch.where(ended.reshape(-1, *[1] * (nxt.dim() - 1)), fin, nxt)
+            if keys is not None and k not in keys:
+                continue
+            seq = v.reshape(-1, *v.shape[2:])
+            nxt = _wide(seq)[idx + self.num_envs]  # seq[t+1, n] is flat row r + N
+            out[k] = _narrow(torch.where(ended, _wide(self._final[k])[at], nxt), seq)
         return out
 
     def chunks(self, size: int) -> Iterator[Obs]:
@@ -223,11 +243,7 @@ class NextObs(Mapping):
     def __getitem__(self, key: str) -> torch.Tensor:
         if self._dense is not None:
             return self._dense[key]
-        fr = self._final_row.reshape(-1)
-        v = self._seq[key]
-        nxt = v.reshape(-1, *v.shape[2:])[self.num_envs:]
-        fin = self._final[key][fr.clamp_min(0)]
-        out = torch.where((fr >= 0).reshape(-1, *[1] * (nxt.dim() - 1)), fin, nxt)
+        out = self.rows(slice(0, self.num_rows), keys=(key,))[key]
         return out.reshape(self.num_steps, self.num_envs, *out.shape[1:])
 
     def __iter__(self):
