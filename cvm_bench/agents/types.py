@@ -63,10 +63,10 @@ def _wide(x: torch.Tensor) -> torch.Tensor:
     """A contiguous (M, ...) tensor as an (M, W) view of the widest integer type that divides one row's bytes: the
     row copies and gathers of the rollout store run element by element, so 8-byte elements make them several times
     faster than 1-byte ones (uint8 images). The bits are untouched (``_narrow`` views them back)."""
-    row = (x[0].numel() if x.shape[0] else 0) * x.element_size()
-    flat = x.reshape(x.shape[0], -1)
+    row = math.prod(x.shape[1:]) * x.element_size()
+    flat = x.reshape(x.shape[0], math.prod(x.shape[1:]))  # a view: the store's tensors are contiguous (a write must reach them)
     for dt, size in ((torch.int64, 8), (torch.int32, 4), (torch.int16, 2)):
-        if row % size == 0 and flat.shape[1] > 0:
+        if row and row % size == 0:
             return flat.view(dt)
     return flat.view(torch.uint8)
 

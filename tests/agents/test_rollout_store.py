@@ -145,3 +145,21 @@ def test_a_trainer_rollout_stores_the_final_observations_the_env_returned():
             assert not torch.equal(batch.obs[k][1:][done[:-1]], want[:-1][done[:-1]])
     finally:
         trainer.close()
+
+
+def test_the_wide_row_view_keeps_every_bit_of_every_dtype():
+    """The store copies rows through the widest integer view of a row; viewed back, every tensor is itself."""
+    from cvm_bench.agents.types import _narrow, _wide
+
+    g = torch.Generator().manual_seed(5)
+    cases = [torch.randn(5, 3, generator=g), torch.randn(0, 3), torch.randn(4, 0),
+             torch.randint(0, 256, (4, 7, 3), generator=g).to(torch.uint8), torch.rand(6, 2, generator=g) > 0.5,
+             torch.randint(-9, 9, (3, 5), generator=g).to(torch.int16), torch.randn(2, 4, 4, generator=g)]
+    wide = []
+    for x in cases:
+        w = _wide(x)
+        assert w.dim() == 2 and w.shape[0] == x.shape[0] and w.data_ptr() == x.data_ptr()  # a view, not a copy
+        y = _narrow(w, x)
+        assert y.dtype == x.dtype and torch.equal(y, x)
+        wide.append(w.dtype)
+    assert wide[0] == torch.int32 and wide[-1] == torch.int64 and wide[3] == torch.uint8
