@@ -120,6 +120,7 @@ class NextObs(Mapping):
         self._count = None if dense is not None else torch.zeros((), dtype=torch.int64, device=ref.device)
         self._bound = 0  # host-side upper bound on the rows packed so far in this rollout
         self.reads = 0  # host reads of the packed count in this rollout (diagnostics; see ``write``)
+        self._spare, self._spare_at = None, -1  # the N spare rows' indices, for the capacity they were built at
 
     @classmethod
     def dense(cls, next_obs: Obs) -> NextObs:
@@ -159,18 +160,17 @@ class NextObs(Mapping):
         """
         n = done.shape[0]
         self._reserve(n)
-        done = done.to(torch.int64)
-        slot = self._count + torch.cumsum(done, 0) - 1
-        if getattr(self, "_spare_at", None) != self.capacity:  # rebuilt only when the store grows
-            self._spare = self.capacity + torch.arange(n, device=done.device)
-            self._spare_at = self.capacity
-        dest = torch.where(done.bool(), slot, self._spare)
-        self._final_row[t] = torch.where(done.bool(), slot, torch.full_like(slot, -1))
+        done = done.bool()
+        slot = self._count + torch.cumsum(done.long(), 0) - 1
+        if self._spare_at != self.capacity:  # rebuilt only when the store grows
+            self._spare, self._spare_at = self.capacity + torch.arange(n, device=done.device), self.capacity
+        dest = torch.where(done, slot, self._spare)
+        self._final_row[t] = torch.where(done, slot, torch.full_like(slot, -1))
         for k, v in obs.items():
             self._seq[k][t] = v
             fin = self._final[k]
             _wide(fin).index_copy_(0, dest, _wide(final_obs[k].to(fin.dtype).contiguous()))
-        self._count += done.sum()
+        self._count += done.long().sum()
         self._bound += n
 
     def finish(self, last_obs: Obs) -> None:

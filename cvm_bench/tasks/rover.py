@@ -170,9 +170,9 @@ class Rover(BaseAgent):
 
     def base_pose(self) -> torch.Tensor:
         """``(N, 4)`` float32 on the env device: world ``x, y, z, yaw`` (yaw wrapped to [-pi, pi))."""
-        q = self.robot.get_qpos()
+        q = self.world_qpos()
         yaw = torch.remainder(q[:, 3] + math.pi, 2 * math.pi) - math.pi
-        return torch.stack([q[:, 0] + self.root_xy[0], q[:, 1] + self.root_xy[1], q[:, 2], yaw], dim=1)
+        return torch.cat([q[:, :3], yaw[:, None]], dim=1)
 
     def _load_articulation(self, initial_pose=None):
         """ManiSkill's, remembering where the root is (x, y; the same in every sub-scene's frame)."""
