@@ -5,6 +5,7 @@ episodes on the torch simulator, written where a run writes its final evaluation
 
 from __future__ import annotations
 
+import base64
 import importlib.util
 import json
 import re
@@ -48,23 +49,26 @@ def results_dir(tmp_path_factory):
     return root
 
 
+# Synchronous on purpose: at the load event every image of the page has loaded (the initial frames and the
+# heat maps are checked there); the slider then swaps each frame's src, and the new src is compared with the
+# frame the report wrote (decoded in Python). Waiting on img.decode() raced chromium's virtual-time dump on a
+# loaded machine: the dump came before the promise and the probe never ran.
 PROBE = """<script>window.addEventListener('load', () => {
   const sec = document.querySelector('section.viewer');
+  const ok = i => i.complete && i.naturalWidth > 0;
+  const loaded = [...sec.querySelectorAll('figure.episode img.frame')].map(ok);
   const s = sec.querySelector('input.step');
   s.value = 5; s.dispatchEvent(new Event('input'));
-  Promise.all([...sec.querySelectorAll('img')].map(i => i.decode())).then(() => {
-  const figs = [...sec.querySelectorAll('figure.episode')].map(f => ({
+  const figs = [...sec.querySelectorAll('figure.episode')].map((f, k) => ({
     method: f.dataset.method, index: Number(f.querySelector('img.frame').dataset.index), step: Number(f.dataset.step),
-    coverage: Number(f.dataset.coverage), text: f.querySelector('.cov').textContent,
-    drawn: f.querySelector('img.frame').complete && f.querySelector('img.frame').naturalWidth > 0,
-    src: f.querySelector('img.frame').getAttribute('src').length}));
+    coverage: Number(f.dataset.coverage), text: f.querySelector('.cov').textContent, loaded: loaded[k],
+    src: f.querySelector('img.frame').getAttribute('src')}));
   const heat = [...sec.querySelectorAll('figure.heat')].map(f => ({method: f.dataset.method,
-    episodes: Number(f.dataset.episodes), drawn: f.querySelector('img').naturalWidth > 0}));
+    episodes: Number(f.dataset.episodes), drawn: ok(f.querySelector('img'))}));
   const c = sec.querySelector('line.cursor');
   document.body.setAttribute('data-probe', JSON.stringify({figs, heat, x: Number(c.getAttribute('x1')),
     left: Number(c.dataset.left), width: Number(c.dataset.width), steps: Number(sec.querySelector('svg.curve').dataset.steps),
     position: sec.dataset.position}));
-  });
 });</script>"""
 
 
@@ -86,8 +90,10 @@ def _dom(page: Path, tmp_path: Path) -> dict:
 
 
 def test_the_slider_redraws_every_method_and_the_cursor(results_dir, tmp_path):
+    import imageio.v3 as iio
+
     from cvm_bench.coverage.pictures import episode_replay
-    from cvm_bench.suites.viewer import CURVE_POINTS, FRAMES, SCALE
+    from cvm_bench.suites.viewer import CURVE_POINTS, FRAMES, SCALE, _png_uri
 
     page = results_dir / "report" / "viewer.html"
     text = page.read_text()
@@ -98,7 +104,10 @@ def test_the_slider_redraws_every_method_and_the_cursor(results_dir, tmp_path):
     for f in probe["figs"]:
         rec = json.loads((results_dir / f"{EASY}__{f['method']}__s0" / "eval" / "episode_000.json").read_text())
         want = episode_replay(rec, FRAMES, CURVE_POINTS, SCALE)
-        assert f["drawn"] and f["index"] == 5
+        assert f["loaded"] and f["index"] == 5
+        assert f["src"] == _png_uri(want["frames"][5])  # the slider swapped in the report's frame 5
+        frame = iio.imread(base64.b64decode(f["src"].split(",", 1)[1]))
+        assert frame.ndim == 3 and frame.std() > 10  # a picture, not a blank fill
         assert f["step"] == want["frame_steps"][5]
         assert f["coverage"] == pytest.approx(want["frame_coverage"][5], abs=1e-4)
         assert f["text"] == f"{100 * want['frame_coverage'][5]:.1f}%"
