@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import argparse
+import gzip
 import json
 import sys
 from pathlib import Path
@@ -12,7 +13,8 @@ def add_parser(sub) -> None:
     p = sub.add_parser("export", help="every finished run of a results folder as one JSON file (a results bundle "
                                       "the leaderboard and report read like the folder)")
     p.add_argument("dir", help="a results folder (searched recursively for run folders)")
-    p.add_argument("--out", default=None, help="write the bundle here instead of to stdout")
+    p.add_argument("--out", default=None, help="write the bundle here instead of to stdout (a name ending .gz: "
+                                               "gzip-compressed, which the leaderboard and report read as well)")
     p.set_defaults(func=run)
 
 
@@ -30,7 +32,10 @@ def run(args: argparse.Namespace) -> int:
     text = json.dumps(data, sort_keys=True) + "\n"
     if args.out:
         Path(args.out).parent.mkdir(parents=True, exist_ok=True)
-        io.atomic_write_text(args.out, text)
+        if args.out.endswith(".gz"):  # mtime 0: the same runs give the same bytes
+            io.atomic_write_bytes(args.out, gzip.compress(text.encode("utf-8"), compresslevel=9, mtime=0))
+        else:
+            io.atomic_write_text(args.out, text)
         print(f"wrote {len(data['runs'])} run(s) to {args.out}", file=sys.stderr)
     else:
         sys.stdout.write(text)

@@ -6,7 +6,8 @@ A bundle is ``{"format": "cvm-bench-results", "version": 1, "source": ..., "runs
 run, its folder's name relative to the exported folder (``run``), ``config`` (config.json), ``final``
 (final.json), ``bench`` (bench.json or null), ``usage`` (the runner's usage.json or null) and ``curves``
 (metrics.jsonl as {key: values}, null where a row lacks the key). Every run of a bundle passes the checks
-of a run folder (``results.check_record``); a bad one is named as ``FILE: runs[i] (RUN)``.
+of a run folder (``results.check_record``); a bad one is named as ``FILE: runs[i] (RUN)``. A bundle may be
+gzip-compressed (``export --out FILE.json.gz``; read by its first bytes), as the larger shipped references are.
 """
 
 from __future__ import annotations
@@ -67,17 +68,31 @@ def export(root: str | Path) -> dict[str, Any]:
             "errors": [str(e) for e in loaded.errors]}
 
 
-def reference_names() -> list[str]:
-    """The reference results shipped with the package (``cvm_bench/suites/reference/<name>.json``)."""
+REFERENCE_SUFFIXES = (".json", ".json.gz")  # a shipped reference: NAME.json, or gzip-compressed NAME.json.gz
+
+
+def _reference_files() -> dict[str, Path]:
     folder = resources.files("cvm_bench.suites") / "reference"
-    return sorted(p.name[:-5] for p in folder.iterdir() if p.name.endswith(".json")) if folder.is_dir() else []
+    if not folder.is_dir():
+        return {}
+    out = {}
+    for p in folder.iterdir():
+        for suffix in REFERENCE_SUFFIXES:
+            if p.name.endswith(suffix):
+                out[p.name[:-len(suffix)]] = Path(str(p))
+    return out
+
+
+def reference_names() -> list[str]:
+    """The reference results shipped with the package (``cvm_bench/suites/reference/<name>.json[.gz]``)."""
+    return sorted(_reference_files())
 
 
 def load_reference(name: str) -> LoadResult:
-    names = reference_names()
-    if name not in names:
-        raise ValueError(f"unknown reference {name!r}; shipped references: {', '.join(names) or 'none'}")
-    return load_bundle(Path(str(resources.files("cvm_bench.suites") / "reference" / f"{name}.json")))
+    files = _reference_files()
+    if name not in files:
+        raise ValueError(f"unknown reference {name!r}; shipped references: {', '.join(sorted(files)) or 'none'}")
+    return load_bundle(files[name])
 
 
 # config fields a run may differ in from the reference's: the method's own, the seed, and bookkeeping

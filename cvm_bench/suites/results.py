@@ -20,8 +20,10 @@ summary key, e.g. ``success_rate``, when it lacks that key).
 
 from __future__ import annotations
 
+import gzip
 import json
 import math
+import zlib
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -322,6 +324,7 @@ def load_runs(root: str | Path) -> LoadResult:
     return res
 
 
+GZIP_MAGIC = b"\x1f\x8b"  # a bundle may be gzip-compressed (read by its first bytes, whatever its name)
 BUNDLE_FORMAT = "cvm-bench-results"  # results bundles: cvm_bench.suites.bundle writes them
 BUNDLE_VERSION = 1
 
@@ -330,7 +333,13 @@ def load_bundle(path: str | Path) -> LoadResult:
     """A bundle file's runs as a :class:`~cvm_bench.suites.results.LoadResult` (a run folder's equivalent)."""
     path = Path(path)
     try:
-        data = json.loads(path.read_text())
+        raw = path.read_bytes()
+        if raw[:2] == GZIP_MAGIC:  # `cvm-bench export --out FILE.json.gz`
+            raw = gzip.decompress(raw)
+        data = json.loads(raw.decode("utf-8"))
+    except (EOFError, UnicodeDecodeError, gzip.BadGzipFile, zlib.error) as e:  # BadGzipFile is an OSError: first
+        raise ValueError(f"{path}: a truncated or corrupt bundle ({e}); a results bundle is written by "
+                         f"`cvm-bench export DIR`") from None
     except OSError as e:
         raise ValueError(f"{path}: cannot read it ({e.strerror})") from None
     except json.JSONDecodeError as e:

@@ -73,6 +73,29 @@ def test_bad_bundles_are_named(tmp_path, make_run, capsys):
     assert "runs[0]" in str(loaded.errors[0]) and "success_rate" in str(loaded.errors[0])
 
 
+def test_a_gzip_bundle_reads_like_the_json_one_and_a_broken_one_is_named(tmp_path, make_run, capsys):
+    import gzip
+
+    runs = tmp_path / "runs"
+    for seed in range(3):
+        make_run(runs, EASY, "cvm", seed, 0.2 * seed, coverage=0.3 + 0.1 * seed)
+    assert main(["export", str(runs), "--out", str(tmp_path / "r.json")]) == 0
+    assert main(["export", str(runs), "--out", str(tmp_path / "r.json.gz")]) == 0
+    packed = (tmp_path / "r.json.gz").read_bytes()
+    assert gzip.decompress(packed) == (tmp_path / "r.json").read_bytes()  # the same bundle, compressed
+    assert main(["export", str(runs), "--out", str(tmp_path / "again.json.gz")]) == 0
+    assert (tmp_path / "again.json.gz").read_bytes() == packed  # no timestamp inside: the same runs, the same bytes
+    assert _md(tmp_path / "r.json.gz") == _md(tmp_path / "r.json")
+    (tmp_path / "cut.json.gz").write_bytes(packed[: len(packed) // 2])
+    (tmp_path / "bad.json.gz").write_bytes(packed[:2] + b"not deflate at all")
+    (tmp_path / "text.json.gz").write_bytes(gzip.compress(b"{oops"))
+    capsys.readouterr()
+    for name in ("cut.json.gz", "bad.json.gz", "text.json.gz"):
+        assert main(["leaderboard", str(tmp_path / name)]) == 2
+        err = capsys.readouterr().err
+        assert name in err and ("corrupt" in err if name != "text.json.gz" else "not valid JSON" in err), err
+
+
 def test_runs_are_placed_against_a_reference_and_refused_when_configured_otherwise(tmp_path, make_run,
                                                                                     monkeypatch, capsys):
     ref_runs = tmp_path / "ref"
