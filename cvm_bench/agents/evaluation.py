@@ -108,6 +108,7 @@ class Evaluator:
         env.reset_episode_counters()
         obs = env.reset()
         act = None if uniform_random else make_actor(ne, dev)
+        episode_done = getattr(act, "episode_done", None)  # an actor with per-env state (types.Actor)
         ar = torch.arange(ne, device=dev)
         quota = ((episodes - ar + ne - 1) // ne).clamp(min=0)  # episodes env i plays
         rounds = int(quota.max())
@@ -135,6 +136,8 @@ class Evaluator:
                 action = self._uniform_action(gen) if uniform_random else act(obs, gen)
                 res = env.step(action)
                 done = res.terminated | res.truncated
+                if episode_done is not None:
+                    episode_done(done)
                 newly = done & (finished < quota)
                 slot = finished.clamp(max=rounds - 1)
                 for k, v in stats.step(res.reward, res.info, done).items():

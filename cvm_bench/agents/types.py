@@ -17,7 +17,10 @@ import torch
 Obs = dict[str, torch.Tensor]
 Actor = Callable[[Obs, "torch.Generator | None"], torch.Tensor]
 """A policy as evaluation plays it: (obs of Ne envs, on their device; a generator or None) -> the (Ne, *A)
-actions on that device. A trainer builds one for an evaluation (``Trainer.actor(num_envs, device)``)."""
+actions on that device. A trainer builds one for an evaluation (``Trainer.actor(num_envs, device)``). An actor that
+keeps per-env state across steps (the temporal ensemble of an action-chunking learner) also has an
+``episode_done(done)`` attribute, which the evaluator calls after every env step with the (Ne,) bool of the envs
+whose episode ended there."""
 
 
 @dataclass(frozen=True)

@@ -74,6 +74,14 @@ class SACConfig:
     """Continuous actions: ``nll``, the dataset action's negative log-likelihood under the tanh-Gaussian (the
     paper's SAC+BC), or ``mse``, the squared error of the deterministic action tanh(mu) to it in the normalised
     action box (TD3+BC's form). Discrete actions: the log-likelihood either way."""
+    action_chunk: int = 1
+    """Continuous actions: how many actions the actor predicts at once, a_t ... a_{t+K-1} (ACT's action chunking).
+    The BC term fits all K to the dataset's next K actions of the same episode (steps past the episode's end are
+    masked out) and averages over them; the SAC terms (critic, Q, entropy, alpha) use the first. At execution the
+    action of a step is the temporal ensemble of every prediction made for it, weighted exp(chunk_decay * age) (the
+    older ones weigh more, as in ACT). 1: the paper's SAC+BC. Not for discrete actions."""
+    chunk_decay: float = 0.1
+    """The temporal ensemble's weight exponent m (weight exp(m * age)); 0 averages the predictions evenly."""
     q_normalize: bool = True
     """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
     shift_pad: int = 4
@@ -92,6 +100,11 @@ class SACConfig:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r} must be >= 1")
         if self.shift_pad < 0:
             raise ValueError(f"SACConfig.shift_pad={self.shift_pad!r} must be >= 0")
+        if self.action_chunk < 1:
+            raise ValueError(f"SACConfig.action_chunk={self.action_chunk!r} must be >= 1 (1: no chunking)")
+        if not 0.0 <= self.chunk_decay * (self.action_chunk - 1) <= 50.0:
+            raise ValueError(f"SACConfig.chunk_decay={self.chunk_decay!r} must be >= 0, and chunk_decay * "
+                             f"(action_chunk - 1) at most 50 (the ensemble's weights exp(chunk_decay * age) stay finite)")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0 or self.init_alpha <= 0:
             raise ValueError(f"SACConfig: tau in (0, 1], gamma in [0, 1], init_alpha > 0; got {self}")
 
@@ -182,9 +195,13 @@ class SACBC(nn.Module):
         self.spec, self.cfg = spec, cfg
         self.discrete = spec.num_actions is not None
         A = spec.num_actions if self.discrete else spec.action_dim
+        self.chunk = cfg.action_chunk
+        if self.discrete and self.chunk > 1:
+            raise ValueError(f"SACConfig.action_chunk={self.chunk} applies to continuous actions; this dataset's "
+                             f"actions are discrete ({A} of them): use action_chunk=1")
         self.encoder = ObsEncoder(spec)
         F_in = self.encoder.out_dim
-        self.actor = _mlp(F_in, cfg.hidden, A if self.discrete else 2 * A)
+        self.actor = _mlp(F_in, cfg.hidden, A if self.discrete else 2 * A * self.chunk)
         q_in = F_in if self.discrete else F_in + A
         q_out = A if self.discrete else 1
         self.critics = nn.ModuleList(_mlp(q_in, cfg.hidden, q_out) for _ in range(cfg.num_q))
@@ -232,7 +249,22 @@ class SACBC(nn.Module):
         if self.discrete:
             logp = F.log_softmax(out, dim=-1)
             return logp.exp(), logp
-        mean, log_std = out.chunk(2, dim=-1)
+        return self._gaussian(out, generator, deterministic)
+
+    def _chunk_split(self, out: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        """The actor's (B, 2 K A) output as the (B, K, A) means and (B, K, A) log-stds of the K chunk steps (for
+        K = 1 the same split as ``out.chunk(2, -1)``)."""
+        b = out.shape[0]
+        both = out.reshape(b, 2, self.chunk, -1)
+        return both[:, 0], both[:, 1]
+
+    def _gaussian(self, out: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False):
+        """``_policy``'s continuous part from the actor's output: the first chunk step's tanh-Gaussian."""
+        if self.chunk == 1:
+            mean, log_std = out.chunk(2, dim=-1)
+        else:
+            means, log_stds = self._chunk_split(out)
+            mean, log_std = means[:, 0], log_stds[:, 0]
         log_std = log_std.clamp(-5.0, 2.0)
         std = log_std.exp()
         eps = torch.zeros_like(mean) if deterministic else torch.randn(mean.shape, device=mean.device, generator=generator)
@@ -257,6 +289,37 @@ class SACBC(nn.Module):
             return sampling.categorical(probs, generator)  # no host read on an accelerator
         a, _, mean, _ = self._policy(feat, generator, deterministic)
         return self.act_center + self.act_half * (torch.tanh(mean) if deterministic else a)
+
+    @torch.no_grad()
+    def act_chunk(self, obs: Obs, deterministic: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(B, K, A) normalised actions (in [-1, 1]) of the K chunk steps: tanh of each step's mean; the first
+        step's drawn from the policy instead unless ``deterministic``."""
+        out = self.actor(self.features(obs))
+        means, _ = self._chunk_split(out)
+        chunk = torch.tanh(means)
+        if not deterministic:
+            a, _, _, _ = self._gaussian(out, generator)
+            chunk = torch.cat([a.unsqueeze(1), chunk[:, 1:]], dim=1)
+        return chunk
+
+    def _bc_chunk(self, out: torch.Tensor, bc_act: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The BC term of a chunked actor: per step the dataset action's squared error or likelihood (as for
+        K = 1), averaged over the valid steps of each sample's chunk, then over the batch."""
+        if bc_act.dim() != 3 or bc_act.shape[1] != self.chunk:
+            raise ValueError(f"action_chunk={self.chunk}: the batch's bc_actions must be (B, {self.chunk}, A), the "
+                             f"next {self.chunk} dataset actions of each sample; got {tuple(bc_act.shape)}")
+        means, log_stds = self._chunk_split(out)
+        target = self.to_norm(bc_act)
+        if self.cfg.bc_loss == "mse":
+            per = (torch.tanh(means) - target).pow(2).sum(-1)
+        else:
+            log_stds = log_stds.clamp(-5.0, 2.0)
+            u = torch.atanh(target.clamp(-1 + 1e-3, 1 - 1e-3))
+            per = (0.5 * ((u - means) / log_stds.exp()).pow(2) + log_stds + 0.5 * math.log(2 * math.pi)).sum(-1)
+        if mask is None:
+            return per.mean()
+        w = mask.float()
+        return ((per * w).sum(1) / w.sum(1).clamp_min(1.0)).mean()
 
     # ------------------------------------------------------------------ update
     def update(self, batch: dict[str, torch.Tensor | Obs], generator: torch.Generator) -> dict[str, torch.Tensor]:
@@ -300,6 +363,11 @@ class SACBC(nn.Module):
             probs, logp = self._policy(afeat)
             bc = F.nll_loss(logp, bc_act.long().reshape(-1))
             entropy = -(probs * logp).sum(-1)
+        elif self.chunk > 1:
+            out_a = self.actor(afeat)
+            a, logp, mu, log_std = self._gaussian(out_a, generator)
+            bc = self._bc_chunk(out_a, bc_act, batch.get("bc_mask"))
+            entropy = -logp
         else:
             a, logp, mu, log_std = self._policy(afeat, generator)
             # negative log-likelihood of the dataset action under the tanh-Gaussian (its constant
@@ -346,3 +414,34 @@ class SACBC(nn.Module):
     def load_optim_state(self, state: dict) -> None:
         for k, v in state.items():
             getattr(self, k).load_state_dict(v)
+
+
+class TemporalEnsemble:
+    """ACT's temporal ensembling of a chunked actor over N envs: the action of a step is the weighted mean of every
+    prediction made for it (by the chunks of the last K steps), weight exp(chunk_decay * age). Kept as running
+    (N, K, A) sums, shifted by one step per call: no Python loop over envs, no host sync. Call ``episode_done(done)``
+    after every env step with the (N,) bool of envs whose episode ended (the evaluator does): their predictions
+    are dropped, so a new episode starts from its own first chunk."""
+
+    def __init__(self, learner: SACBC, num_envs: int, deterministic: bool = True):
+        dev = learner.log_alpha.device
+        k, a = learner.chunk, learner.spec.action_dim
+        self.learner, self.deterministic = learner, deterministic
+        self.weights = torch.exp(learner.cfg.chunk_decay * torch.arange(k, device=dev, dtype=torch.float32))
+        self.sums = torch.zeros(num_envs, k, a, device=dev)
+        self.total = torch.zeros(num_envs, k, device=dev)
+
+    def __call__(self, obs: Obs, generator: torch.Generator | None = None) -> torch.Tensor:
+        """(N, A) env actions for a (N, ...) observation dict."""
+        chunk = self.learner.act_chunk(obs, self.deterministic, generator)  # (N, K, A) normalised
+        self.sums = self.sums + self.weights[None, :, None] * chunk
+        self.total = self.total + self.weights[None]
+        a = self.sums[:, 0] / self.total[:, :1]
+        self.sums = torch.cat([self.sums[:, 1:], torch.zeros_like(self.sums[:, :1])], dim=1)
+        self.total = torch.cat([self.total[:, 1:], torch.zeros_like(self.total[:, :1])], dim=1)
+        return self.learner.act_center + self.learner.act_half * a
+
+    def episode_done(self, done: torch.Tensor) -> None:
+        keep = ~done.to(self.sums.device).reshape(-1, 1)
+        self.sums = self.sums * keep.unsqueeze(-1)
+        self.total = self.total * keep

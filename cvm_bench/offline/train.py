@@ -51,7 +51,7 @@ from cvm_bench.agents.types import Actor, Obs, RolloutBatch
 from cvm_bench.divergence import PREFIX as GUARD
 from cvm_bench.divergence import health_scalars, nonfinite
 from cvm_bench.offline import data as offline_data
-from cvm_bench.offline.sac import SACBC, SACConfig
+from cvm_bench.offline.sac import SACBC, SACConfig, TemporalEnsemble
 from cvm_bench.seeding import rng_state, seed_globals, set_rng_state
 
 BONUS_UPDATES = 500  # module.update calls on the dataset over the run, spread evenly over its iterations
@@ -182,6 +182,13 @@ class OfflineTrainer:
         mean = state.float().mean(0) if state is not None else None
         std = state.float().std(0) if state is not None else None
         self.learner = SACBC(spec, self.sac_cfg, low, high, mean, std).to(self.device)
+        self._chunk_index = self._chunk_valid = None
+        if self.sac_cfg.action_chunk > 1:  # each transition's next K transitions of its episode (SACConfig.action_chunk)
+            d, k = self.data, self.sac_cfg.action_chunk
+            end = (d.starts + d.lengths - 1)[d.traj_id]  # (L,) the last transition of each one's episode
+            ahead = torch.arange(d.num_transitions, device=self.device).unsqueeze(1) + torch.arange(k, device=self.device)
+            self._chunk_valid = ahead <= end.unsqueeze(1)
+            self._chunk_index = torch.minimum(ahead, end.unsqueeze(1))
         self.intrinsic = intrinsic_registry.make(cfg.method, spec, **cfg.method_kwargs)
         self.no_bonus = registry.canonical(cfg.method) == registry.NO_BONUS  # plain SAC+BC
         self.generator = torch.Generator(device=self.device)
@@ -212,14 +219,18 @@ class OfflineTrainer:
         on another device than the learner's (a GPU-sim eval env, a CPU learner) travel to it, and the
         actions back; the evaluation's generator then stays unused (a generator draws on its own device)."""
         learner, own, deterministic = self.learner, self.learner.log_alpha.device, self.cfg.eval_deterministic
+        policy = (TemporalEnsemble(learner, num_envs, deterministic) if learner.chunk > 1
+                  else lambda obs, generator: learner.act(obs, deterministic=deterministic, generator=generator))
 
         def act(obs: Obs, generator: torch.Generator | None) -> torch.Tensor:
             dev = next(iter(obs.values())).device
             if dev != own:
                 obs = {k: v.to(own) for k, v in obs.items()}
                 generator = None
-            return learner.act(obs, deterministic=deterministic, generator=generator).to(dev)
+            return policy(obs, generator).to(dev)
 
+        if learner.chunk > 1:  # the ensemble's per-env state: the evaluator reports the episodes that ended
+            act.episode_done = policy.episode_done
         return act
 
     # --- the bonus ---------------------------------------------------------------------------
@@ -311,8 +322,12 @@ class OfflineTrainer:
             idx = torch.randint(0, d.num_transitions, (B,), device=self.device, generator=self.generator)
             mb = {"obs": d.obs(idx), "next_obs": d.obs(idx, next_=True), "actions": d.actions[idx],
                   "rewards": self._rewards[idx], "terminated": d.terminated[idx]}
-            if self.sac_cfg.bc_labels == "expert":
-                mb["bc_actions"] = d.expert_actions[idx]
+            labels = d.expert_actions if self.sac_cfg.bc_labels == "expert" else d.actions
+            if self._chunk_index is not None:
+                mb["bc_actions"] = labels[self._chunk_index[idx]]
+                mb["bc_mask"] = self._chunk_valid[idx]
+            elif self.sac_cfg.bc_labels == "expert":
+                mb["bc_actions"] = labels[idx]
             for k, v in self.learner.update(mb, self.generator).items():
                 sums[k] = sums.get(k, 0.0) + v
         dt = time.perf_counter() - t0
