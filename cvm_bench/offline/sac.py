@@ -20,7 +20,8 @@ reward scale; the paper states lambda_BC but not the Q scale), else 1.
 ``algo="bc"`` trains the same actor on the BC term only: the behaviour-cloning baseline.
 
 Image observations go through ``networks.ObsEncoder`` (the online conv encoder); it is trained
-by the critic loss and the actor reads its detached features (DrQ's convention), and every minibatch's images
+by the critic loss and the actor reads its detached features (DrQ's convention; BC alone, with no critic, trains
+it with the BC term), and every minibatch's images
 are randomly shifted by up to ``shift_pad`` (4) pixels (DrQ's augmentation, :func:`random_shift`). State
 vectors are standardised with the dataset's mean and std (dims the dataset never varies are
 zeroed, see ``_input_scale``). All tensors live on one device;
@@ -222,7 +223,9 @@ class SACBC(nn.Module):
             high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
             self.register_buffer("act_center", (high + low) / 2)
             self.register_buffer("act_half", ((high - low) / 2).clamp_min(1e-6))
-        self.actor_opt = torch.optim.Adam(self.actor.parameters(), lr=cfg.actor_lr)
+        # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it
+        actor_params = [*self.actor.parameters(), *(self.encoder.parameters() if cfg.algo == "bc" else ())]
+        self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
 
@@ -358,7 +361,7 @@ class SACBC(nn.Module):
             self.critic_opt.step()
             out["offline/critic_loss"] = critic_loss.detach()
             out["offline/q_mean"] = q.detach().mean()
-        afeat = feat.detach()
+        afeat = feat if cfg.algo == "bc" else feat.detach()  # SAC+BC: the critic trains the encoder, not the actor
         if self.discrete:
             probs, logp = self._policy(afeat)
             bc = F.nll_loss(logp, bc_act.long().reshape(-1))

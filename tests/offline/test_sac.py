@@ -282,6 +282,11 @@ def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented()
     out = fit(model, b, 3)
     assert all(torch.isfinite(v).all() for v in out.values())
     assert any(not torch.equal(p0, p) for p0, p in zip(before, model.encoder.parameters()))  # the conv learns
+    torch.manual_seed(0)  # BC alone (no critic): the BC term trains the encoder
+    bc = SACBC(spec, SACConfig(algo="bc", hidden=(32,), batch_size=8), -torch.ones(2), torch.ones(2))
+    before = [p.clone() for p in bc.encoder.parameters()]
+    fit(bc, b, 3)
+    assert any(not torch.equal(p0, p) for p0, p in zip(before, bc.encoder.parameters()))
     # state-only data: shift_pad changes nothing (no draw from the generator)
     sspec = EnvSpec({"state": (3,)}, (2,), None, 1, torch.device("cpu"), "manipulation")
     sb = {**b, "obs": {"state": b["obs"]["state"]}, "next_obs": {"state": b["next_obs"]["state"]}}
