@@ -44,6 +44,8 @@ from cvm_bench.agents.types import EnvSpec, Obs
 ALGOS = ("sac_bc", "bc")
 BC_LOSSES = ("nll", "mse")
 BC_LABELS = ("executed", "expert")
+CHUNK_PADS = ("mask", "repeat")
+ACTION_BOUNDS = ("data", "box")
 
 
 @dataclass(frozen=True)
@@ -83,6 +85,14 @@ class SACConfig:
     older ones weigh more, as in ACT). 1: the paper's SAC+BC. Not for discrete actions."""
     chunk_decay: float = 0.1
     """The temporal ensemble's weight exponent m (weight exp(m * age)); 0 averages the predictions evenly."""
+    chunk_pad: str = "mask"
+    """The chunk steps past an episode's end: ``mask`` (left out of the BC term, as ACT) or ``repeat`` (labelled with
+    the episode's last action: hold)."""
+    action_bounds: str = "data"
+    """Continuous actions: the box the tanh policy squashes into. ``data``: the dataset's action range widened by
+    10% each way, inside the env's Box (absolute joint targets span a small part of the joint range, and a
+    squashing over the whole range makes a small normalised error a large one in radians); ``box``: the env's
+    Box itself (where it is finite)."""
     q_normalize: bool = True
     """Divide the actor's Q term by mean |Q| of the batch (see the module docstring)."""
     shift_pad: int = 4
@@ -101,6 +111,9 @@ class SACConfig:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r} must be >= 1")
         if self.shift_pad < 0:
             raise ValueError(f"SACConfig.shift_pad={self.shift_pad!r} must be >= 0")
+        for name, valid in (("chunk_pad", CHUNK_PADS), ("action_bounds", ACTION_BOUNDS)):
+            if getattr(self, name) not in valid:
+                raise ValueError(f"SACConfig.{name}={getattr(self, name)!r}; valid values: {', '.join(valid)}")
         if self.action_chunk < 1:
             raise ValueError(f"SACConfig.action_chunk={self.action_chunk!r} must be >= 1 (1: no chunking)")
         if not 0.0 <= self.chunk_decay * (self.action_chunk - 1) <= 50.0:

@@ -136,11 +136,13 @@ def _check_matches(cfg: TrainConfig, dataset_dir: Path) -> None:
                          f"evaluation must use the dataset's env (leave these unset to take the dataset's)")
 
 
-def action_bounds(data: offline_data.OfflineData, margin: float = 0.1) -> tuple[torch.Tensor, torch.Tensor]:
-    """(A,) low, high of the tanh policy: the dataset's action range widened by ``margin`` of itself
-    on each side (at least 1e-3 of the Box), inside the env's Box.
+def action_bounds(data: offline_data.OfflineData, margin: float = 0.1,
+                  which: str = "data") -> tuple[torch.Tensor, torch.Tensor]:
+    """(A,) low, high of the tanh policy (``SACConfig.action_bounds``). ``data``: the dataset's action range widened
+    by ``margin`` of itself on each side (at least 1e-3 of the Box), inside the env's Box. ``box``: the env's Box,
+    with the ``data`` bounds on any dim where the Box is infinite.
 
-    Why not the Box itself: absolute joint targets span a small part of the joint range, and a
+    Why ``data`` by default: absolute joint targets span a small part of the joint range, and a
     squashing over the whole range makes a small normalised error a large one in radians.
     """
     space = data.card["action_space"]
@@ -148,7 +150,11 @@ def action_bounds(data: offline_data.OfflineData, margin: float = 0.1) -> tuple[
     box_high = torch.tensor(space["high"], dtype=torch.float32, device=data.actions.device)
     amin, amax = data.actions.min(0).values, data.actions.max(0).values
     pad = torch.maximum(margin * (amax - amin), 1e-3 * (box_high - box_low))
-    return torch.maximum(box_low, amin - pad), torch.minimum(box_high, amax + pad)
+    low, high = torch.maximum(box_low, amin - pad), torch.minimum(box_high, amax + pad)
+    if which == "box":
+        finite = torch.isfinite(box_low) & torch.isfinite(box_high)
+        low, high = torch.where(finite, box_low, low), torch.where(finite, box_high, high)
+    return low, high
 
 
 class OfflineTrainer:
@@ -177,7 +183,7 @@ class OfflineTrainer:
         seed_globals(cfg.seed)
         low = high = None
         if not self.data.discrete:
-            low, high = action_bounds(self.data)
+            low, high = action_bounds(self.data, which=self.sac_cfg.action_bounds)
         state = self.data.frames.get("state")
         mean = state.float().mean(0) if state is not None else None
         std = state.float().std(0) if state is not None else None
@@ -188,6 +194,8 @@ class OfflineTrainer:
             end = (d.starts + d.lengths - 1)[d.traj_id]  # (L,) the last transition of each one's episode
             ahead = torch.arange(d.num_transitions, device=self.device).unsqueeze(1) + torch.arange(k, device=self.device)
             self._chunk_valid = ahead <= end.unsqueeze(1)
+            if self.sac_cfg.chunk_pad == "repeat":  # past the end: the episode's last action, kept in the BC term
+                self._chunk_valid = torch.ones_like(self._chunk_valid)
             self._chunk_index = torch.minimum(ahead, end.unsqueeze(1))
         self.intrinsic = intrinsic_registry.make(cfg.method, spec, **cfg.method_kwargs)
         self.no_bonus = registry.canonical(cfg.method) == registry.NO_BONUS  # plain SAC+BC

@@ -50,13 +50,16 @@ def test_the_temporal_ensemble_is_acts_weighted_mean_per_env_and_forgets_ended_e
     assert done.any() and (~done).any()
 
 
-def test_chunk_labels_are_the_next_k_actions_of_the_same_episode(grasp_dataset):
+@pytest.mark.parametrize("pad", ["mask", "repeat"])
+def test_chunk_labels_are_the_next_k_actions_of_the_same_episode(grasp_dataset, pad):
+    """Past the episode's end: masked out, or the last action (``chunk_pad``); and ``action_bounds``."""
     from cvm_bench.agents.config import TrainConfig
     from cvm_bench.offline.train import OfflineTrainer
 
+    bounds = "box" if pad == "repeat" else "data"
     cfg = TrainConfig(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(grasp_dataset),
                       total_steps=10, env_kwargs={"control_mode": "pd_joint_pos"},
-                      offline_kwargs={"action_chunk": 5, "hidden": [16]})
+                      offline_kwargs={"action_chunk": 5, "hidden": [16], "chunk_pad": pad, "action_bounds": bounds})
     tr = OfflineTrainer(cfg)
     d = tr.data
     assert d.num_trajectories > 1
@@ -64,8 +67,18 @@ def test_chunk_labels_are_the_next_k_actions_of_the_same_episode(grasp_dataset):
         for t in range(start, start + length):
             for j in range(5):
                 inside = t + j < start + length
-                assert bool(tr._chunk_valid[t, j]) == inside
+                assert bool(tr._chunk_valid[t, j]) == (inside or pad == "repeat")
                 assert int(tr._chunk_index[t, j]) == (t + j if inside else start + length - 1)
+    box = d.card["action_space"]
+    low, high = torch.tensor(box["low"]), torch.tensor(box["high"])
+    center, half = tr.learner.act_center, tr.learner.act_half
+    if bounds == "box":
+        assert torch.allclose(center, (high + low) / 2) and torch.allclose(half, (high - low) / 2)
+    else:  # the dataset's range, 10% wider each way, inside the Box
+        amin, amax = d.actions.min(0).values, d.actions.max(0).values
+        assert bool(((center - half) >= low - 1e-6).all() and ((center + half) <= high + 1e-6).all())
+        assert bool(((center - half) <= amin).all() and ((center + half) >= amax).all())
+        assert float(half.sum()) < float(((high - low) / 2).sum())
 
 
 def test_a_chunked_bc_actor_predicts_each_of_the_next_k_actions():
@@ -126,6 +139,10 @@ def test_chunking_is_checked_by_name():
         SACConfig(action_chunk=0)
     with pytest.raises(ValueError, match="chunk_decay=-0.1 must be >= 0"):
         SACConfig(action_chunk=4, chunk_decay=-0.1)
+    with pytest.raises(ValueError, match="chunk_pad='zero'; valid values: mask, repeat"):
+        SACConfig(chunk_pad="zero")
+    with pytest.raises(ValueError, match="action_bounds='env'; valid values: data, box"):
+        SACConfig(action_bounds="env")
     nav = EnvSpec({"state": (3,)}, (), 5, 1, torch.device("cpu"), "navigation")
     with pytest.raises(ValueError, match="action_chunk=4 applies to continuous actions.*5 of them"):
         SACBC(nav, SACConfig(action_chunk=4))
