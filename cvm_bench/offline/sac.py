@@ -79,8 +79,8 @@ class SACConfig:
     action box (TD3+BC's form). Discrete actions: the log-likelihood either way."""
     action_chunk: int = 1
     """Continuous actions: how many actions the actor predicts at once, a_t ... a_{t+K-1} (ACT's action chunking).
-    The BC term fits all K to the dataset's next K actions of the same episode (steps past the episode's end are
-    masked out) and averages over them; the SAC terms (critic, Q, entropy, alpha) use the first. At execution the
+    The BC term fits all K to the dataset's next K actions of the same episode (steps past the episode's end:
+    ``chunk_pad``) and averages over them; the SAC terms (critic, Q, entropy, alpha) use the first. At execution the
     action of a step is the temporal ensemble of every prediction made for it, weighted exp(chunk_decay * age) (the
     older ones weigh more, as in ACT). 1: the paper's SAC+BC. Not for discrete actions."""
     chunk_decay: float = 0.1
@@ -116,7 +116,7 @@ class SACConfig:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r}; valid values: {', '.join(valid)}")
         if self.action_chunk < 1:
             raise ValueError(f"SACConfig.action_chunk={self.action_chunk!r} must be >= 1 (1: no chunking)")
-        if not 0.0 <= self.chunk_decay * (self.action_chunk - 1) <= 50.0:
+        if not self.chunk_decay >= 0.0 or self.chunk_decay * (self.action_chunk - 1) > 50.0:
             raise ValueError(f"SACConfig.chunk_decay={self.chunk_decay!r} must be >= 0, and chunk_decay * "
                              f"(action_chunk - 1) at most 50 (the ensemble's weights exp(chunk_decay * age) stay finite)")
         if not 0.0 < self.tau <= 1.0 or not 0.0 <= self.gamma <= 1.0 or self.init_alpha <= 0:

@@ -7,7 +7,7 @@ run, its folder's name relative to the exported folder (``run``), ``config`` (co
 (final.json), ``bench`` (bench.json or null), ``usage`` (the runner's usage.json or null) and ``curves``
 (metrics.jsonl as {key: values}, null where a row lacks the key). Every run of a bundle passes the checks
 of a run folder (``results.check_record``); a bad one is named as ``FILE: runs[i] (RUN)``. A bundle may be
-gzip-compressed (``export --out FILE.json.gz``; read by its first bytes), as the larger shipped references are.
+gzip-compressed (``export --out FILE.json.gz``; read by its first bytes), as a large shipped reference may be.
 """
 
 from __future__ import annotations

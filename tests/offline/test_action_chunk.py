@@ -139,6 +139,10 @@ def test_chunking_is_checked_by_name():
         SACConfig(action_chunk=0)
     with pytest.raises(ValueError, match="chunk_decay=-0.1 must be >= 0"):
         SACConfig(action_chunk=4, chunk_decay=-0.1)
+    with pytest.raises(ValueError, match="chunk_decay=-0.1 must be >= 0"):
+        SACConfig(chunk_decay=-0.1)  # refused without chunking too
+    with pytest.raises(ValueError, match="at most 50"):
+        SACConfig(action_chunk=101, chunk_decay=1.0)
     with pytest.raises(ValueError, match="chunk_pad='zero'; valid values: mask, repeat"):
         SACConfig(chunk_pad="zero")
     with pytest.raises(ValueError, match="action_bounds='env'; valid values: data, box"):
