@@ -164,7 +164,8 @@ class NextObs(Mapping):
         n = done.shape[0]
         self._reserve(n)
         done = done.bool()
-        slot = self._count + torch.cumsum(done.long(), 0) - 1
+        ends = done.long()
+        slot = self._count + torch.cumsum(ends, 0) - 1
         if self._spare_at != self.capacity:  # rebuilt only when the store grows
             self._spare, self._spare_at = self.capacity + torch.arange(n, device=done.device), self.capacity
         dest = torch.where(done, slot, self._spare)
@@ -173,7 +174,7 @@ class NextObs(Mapping):
             self._seq[k][t] = v
             fin = self._final[k]
             _wide(fin).index_copy_(0, dest, _wide(final_obs[k].to(fin.dtype).contiguous()))
-        self._count += done.long().sum()
+        self._count += ends.sum()
         self._bound += n
 
     def finish(self, last_obs: Obs) -> None:

@@ -326,11 +326,11 @@ class OfflineTrainer:
             self._rewards = self.rewards()
         d, B = self.data, self.sac_cfg.batch_size
         sums: dict[str, torch.Tensor] = {}
+        labels = d.expert_actions if self.sac_cfg.bc_labels == "expert" else d.actions  # the BC term's
         for _ in range(self.cfg.num_steps):
             idx = torch.randint(0, d.num_transitions, (B,), device=self.device, generator=self.generator)
             mb = {"obs": d.obs(idx), "next_obs": d.obs(idx, next_=True), "actions": d.actions[idx],
                   "rewards": self._rewards[idx], "terminated": d.terminated[idx]}
-            labels = d.expert_actions if self.sac_cfg.bc_labels == "expert" else d.actions
             if self._chunk_index is not None:
                 mb["bc_actions"] = labels[self._chunk_index[idx]]
                 mb["bc_mask"] = self._chunk_valid[idx]
