@@ -67,13 +67,24 @@ def datasets_root() -> Path:
 
 def default_dataset_dir(task: str, obs_mode: str = "state", action_noise: float = 0.0, seed: int = 0,
                         env_kwargs: dict | None = None, only_successes: bool = False) -> Path:
-    """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs, successes only)."""
+    """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs, successes only,
+    the task's scene version where it is past 1)."""
     name = f"{task}__{obs_mode}__noise{action_noise:g}__seed{seed}" + ("__successes" if only_successes else "")
+    version = scene_version(task)
+    if version != 1:  # an older scene's cached demos are not these: a new folder, collected again
+        name += f"__scene{version}"
     if env_kwargs:
         import hashlib
 
         name += "__" + hashlib.sha256(json.dumps(env_kwargs, sort_keys=True).encode()).hexdigest()[:8]
     return datasets_root() / name
+
+
+def scene_version(task: str) -> int:
+    """The task's ``SCENE_VERSION`` (1 for a task without one)."""
+    from cvm_bench.tasks import task_fact
+
+    return int(task_fact(task, "SCENE_VERSION"))
 
 
 def check_episodes(episodes: Any, name: str = "episodes") -> None:
@@ -409,7 +420,8 @@ def collect(
     if backend == "torch":  # one env on the CPU; the solver resets it itself, as the ManiSkill env
         make_kwargs = {"device": "cpu", **make_kwargs, "auto_reset": False}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
-              "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}"}
+              "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}",
+              "scene_version": scene_version(task)}
     if only_successes:  # (absent otherwise: datasets collected before the option keep their manifests)
         params["only_successes"] = True
     with _one_collector(out):
@@ -435,6 +447,7 @@ def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progres
         from cvm_bench.errors import read_json
 
         old = read_json(manifest, "the collection's settings (an object); delete it to start the dataset over")
+        old.setdefault("scene_version", 1)  # collected before scenes had versions: the first
         diff = sorted(k for k in params if old.get(k) != params[k])
         if diff:
             raise ValueError(f"{out} holds a dataset collected with other settings ({', '.join(diff)} differ); "
@@ -608,6 +621,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
         # per declared metric, the mean over the episodes that have a value (None: none has)
         "metrics": {name: _mean([v for v in vals if v is not None]) for name, vals in metric_values.items()},
         "only_successes": bool(params.get("only_successes", False)), "kept": episodes, "tried": episodes,
+        "scene_version": params["scene_version"],
     }
     if params.get("only_successes"):
         tries = json.loads((out / TRIES_NAME).read_text()) if (out / TRIES_NAME).exists() else {}

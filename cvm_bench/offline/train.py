@@ -134,6 +134,14 @@ def _check_matches(cfg: TrainConfig, dataset_dir: Path) -> None:
     if bad:
         raise ValueError(f"the run's {'; '.join(bad)} differ from dataset {dataset_dir}; "
                          f"evaluation must use the dataset's env (leave these unset to take the dataset's)")
+    from cvm_bench.offline.data import _read_card_and_meta
+    from cvm_bench.offline.datasets import scene_version
+
+    have = int(_read_card_and_meta(dataset_dir)[0].get("scene_version", 1))  # a card from before versions: 1
+    if have != scene_version(cfg.task):
+        raise ValueError(f"dataset {dataset_dir} was collected on scene version {have} of "
+                         f"{cfg.task}, which is at version {scene_version(cfg.task)} now (its objects' physics "
+                         f"changed): collect it again (`cvm-bench collect {cfg.task} ...`)")
 
 
 def action_bounds(data: offline_data.OfflineData, margin: float = 0.1,

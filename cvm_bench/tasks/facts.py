@@ -48,6 +48,10 @@ class TaskFacts:
     """The scripted solver, ``"module:function"`` (``cvm_bench.tasks.solutions``); empty: none."""
     SOLVER_KWARGS: MappingProxyType = MappingProxyType({})
     """The ``gym.make`` kwargs the solver needs (e.g. its control mode)."""
+    SCENE_VERSION: int = 1
+    """Raised whenever the task's scene changes its physics (objects, collision shapes): a dataset records the
+    version it was collected on, and an offline run refuses one of another version (its demos were played in
+    another scene)."""
 
 
 FACT_NAMES: tuple[str, ...] = tuple(k for k in vars(TaskFacts) if not k.startswith("_"))
@@ -74,6 +78,7 @@ class TargetedHandoverFacts(TaskFacts):
     DATASET_EPISODES = 200
     SOLVER = "cvm_bench.tasks.solutions.manipulation:solve_targeted_handover"
     SOLVER_KWARGS = {"control_mode": "pd_joint_pos"}
+    SCENE_VERSION = 2  # 2: the spheres' and capsules' collision pieces cut to 32 vertices (GPU-compatible)
 
 
 FACT_CLASSES: tuple[str, ...] = (

@@ -2,7 +2,7 @@
 
 Every object is generated deterministically from an integer ``variant`` (no downloads) and written
 once to a cache directory as mesh files that SAPIEN loads: ``$CVM_BENCH_CACHE`` if set, else
-``~/.cache/cvm_bench``, then ``objects/v1/<name>_<variant>/``. Writes are atomic (temp file + rename),
+``~/.cache/cvm_bench``, then ``objects/v2/<name>_<variant>/``. Writes are atomic (temp file + rename),
 so several processes may fill the cache at once.
 
 Object frame conventions (all lengths in metres):
@@ -12,6 +12,14 @@ Object frame conventions (all lengths in metres):
   its lowest point is ``rest_z`` below the origin. Collision: ``len(collision_files)`` convex pieces.
 - distractors: box, cylinder (upright), sphere, capsule (lying along x), random convex hull, each
   centred on its bounding box; one convex collision piece; ``rest_z`` = half height.
+
+GPU-compatible collision: PhysX's GPU collision takes convex meshes of at most 64 vertices and 64 polygons
+(``PxConvexMeshDesc``) and re-simplifies larger ones there, so the CPU and the GPU sim would collide different
+shapes. A distractor's collision piece is therefore its mesh's hull, cut down where it is larger (spheres,
+capsules: 94-137 vertices as PhysX cooked them) to ``GPU_HULL_POINTS`` (32) vertices by farthest-point sampling
+from its lowest vertex (:func:`gpu_hull`): at most 60 triangles, so at most 60 polygons, and the resting height
+is the mesh's own. The visual mesh stays the fine one. The pepper's six pieces cook to at most 64 vertices (20-58,
+checked in the tests); SAPIEN does not expose PhysX's polygon count of them.
 """
 
 from __future__ import annotations
@@ -25,7 +33,8 @@ import trimesh
 
 from cvm_bench.io import atomic_write, atomic_write_text, cache_dir
 
-CACHE_VERSION = "v1"
+CACHE_VERSION = "v2"  # v2: distractors have a GPU-compatible collision piece (collision.obj)
+GPU_HULL_POINTS = 32  # at most 2 x 32 - 4 = 60 triangles: within PhysX GPU's 64 vertices and 64 polygons
 DISTRACTOR_KINDS = ("box", "cylinder", "sphere", "capsule", "hull")
 PEPPER_RGBA = (0.78, 0.06, 0.04, 1.0)
 STEM_RGBA = (0.18, 0.45, 0.12, 1.0)
@@ -200,6 +209,30 @@ def _distractor_geometry(variant: int) -> tuple[str, trimesh.Trimesh, tuple]:
     return kind, mesh, color
 
 
+def _polygons(hull: trimesh.Trimesh) -> int:
+    """The polygons of a convex hull: its coplanar faces merged (trimesh's facets), the rest one each."""
+    merged = sum(len(f) for f in hull.facets)
+    return len(hull.facets) + len(hull.faces) - merged
+
+
+def gpu_hull(mesh: trimesh.Trimesh, max_points: int = GPU_HULL_POINTS) -> trimesh.Trimesh:
+    """The convex hull of ``mesh``, GPU-compatible: the hull itself where it has at most 64 vertices and 64
+    polygons (a box, a cylinder, a random hull), else the hull of ``max_points`` of its vertices chosen by
+    farthest-point sampling from the lowest one (the first lowest by index: deterministic), so the piece rests
+    at the mesh's height (a sphere, a capsule)."""
+    hull = trimesh.convex.convex_hull(mesh.vertices)
+    pts = np.asarray(hull.vertices, dtype=np.float64)
+    if len(pts) <= 64 and _polygons(hull) <= 64:
+        return hull
+    chosen = [int(np.argmin(pts[:, 2]))]
+    dist = np.linalg.norm(pts - pts[chosen[0]], axis=1)
+    for _ in range(max_points - 1):
+        nxt = int(np.argmax(dist))
+        chosen.append(nxt)
+        dist = np.minimum(dist, np.linalg.norm(pts - pts[nxt], axis=1))
+    return trimesh.convex.convex_hull(pts[np.sort(chosen)])
+
+
 def distractor_asset(variant: int) -> ObjectAsset:
     """Distractor number ``variant`` (int >= 0): its kind, size and colour follow from the variant."""
     variant = _check_variant(variant)
@@ -209,6 +242,7 @@ def distractor_asset(variant: int) -> ObjectAsset:
         d.mkdir(parents=True, exist_ok=True)
         kind, mesh, color = _distractor_geometry(variant)
         _atomic_export(mesh, d / "mesh.obj")
+        _atomic_export(gpu_hull(mesh), d / "collision.obj")
         meta = {
             "kind": kind,
             "rgba": list(color),
@@ -224,7 +258,7 @@ def distractor_asset(variant: int) -> ObjectAsset:
         kind=meta["kind"],
         variant=variant,
         visual=((mesh_file, tuple(meta["rgba"])),),
-        collision_files=(mesh_file,),
+        collision_files=(str(d / "collision.obj"),),
         rest_z=meta["rest_z"],
         radius_xy=meta["radius_xy"],
         meta=meta,

@@ -249,3 +249,36 @@ def test_expert_labels_from_a_dataset_without_them_are_refused_by_name(nav_datas
     with pytest.raises(ValueError, match="bc_labels='expert'.*expert_actions.*collect it again"):
         OfflineTrainer(cfg)
     OfflineTrainer(TrainConfig(**{**cfg.__dict__, "offline_kwargs": {"bc_labels": "expert"}, "dataset": str(nav_dataset)}))
+
+
+def test_a_dataset_of_another_scene_version_is_refused_by_name(grasp_dataset, tmp_path, monkeypatch):
+    """A task whose scene changed physics raises SCENE_VERSION: its datasets record the version they were played
+    in, a run refuses one of another version (naming both), the "auto" cache keeps the new version's demos in their
+    own folder, and a card from before versions (no field) reads as version 1; a corrupt field is named."""
+    import json
+    import shutil
+
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.errors import CorruptFileError
+    from cvm_bench.offline.datasets import default_dataset_dir
+    from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+    from cvm_bench.tasks import task_facts
+
+    card = json.loads((grasp_dataset / "card.json").read_text())
+    assert card["scene_version"] == 1
+    old = tmp_path / "old"
+    shutil.copytree(grasp_dataset, old)
+    del card["scene_version"]  # as collected before scenes had versions
+    (old / "card.json").write_text(json.dumps(card))
+    cfg = TrainConfig(**{**dict(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(old),
+                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
+                         **offline_defaults(old)})
+    OfflineTrainer(cfg)  # version 1 both
+    assert not default_dataset_dir("CVM-Grasp-v1").name.endswith("scene1")
+    monkeypatch.setattr(task_facts("CVM-Grasp-v1"), "SCENE_VERSION", 2)
+    with pytest.raises(ValueError, match="collected on scene version 1 of CVM-Grasp-v1, which is at version 2"):
+        OfflineTrainer(cfg)
+    assert default_dataset_dir("CVM-Grasp-v1", "state", 0.01).name.endswith("__scene2")
+    (old / "card.json").write_text(json.dumps({**card, "scene_version": "2"}))
+    with pytest.raises(CorruptFileError, match="scene_version.*'2'.*int >= 1"):
+        OfflineTrainer(cfg)

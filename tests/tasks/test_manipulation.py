@@ -201,6 +201,62 @@ def test_objects_deterministic_and_cached(tmp_path, monkeypatch):
         objs.pepper_asset(-1)
 
 
+def test_collision_pieces_are_gpu_compatible_and_rest_where_the_meshes_do():
+    """PhysX's GPU collision takes convex pieces of at most 64 vertices and 64 polygons; larger ones are
+    re-simplified there (the CPU and the GPU sim would collide different shapes). Cooked by SAPIEN, as the
+    scene builder loads them: every distractor piece has <= 64 vertices and <= 64 triangles (so <= 64 polygons)
+    or is a hull left as it was (boxes, cylinders, random hulls: the mesh's own hull, <= 64 of both); spheres and
+    capsules, 94-170 vertices before, are cut down; every piece's lowest point is its mesh's (the same resting
+    height); the pepper's pieces cook to <= 64 vertices."""
+    import sapien
+    import trimesh
+
+    from cvm_bench.tasks import objects as objs
+
+    material = sapien.physx.PhysxMaterial(0.5, 0.5, 0.0)
+
+    def cooked(f):
+        shape = sapien.physx.PhysxCollisionShapeConvexMesh(f, np.ones(3), material)
+        return len(shape.vertices), len(shape.triangles)
+
+    reduced = set()
+    for v in range(96):
+        a = objs.distractor_asset(v)
+        (piece,) = a.collision_files
+        mesh, hull = trimesh.load(a.visual[0][0], force="mesh"), trimesh.load(piece, force="mesh")
+        n_vert, n_tri = cooked(piece)
+        own = trimesh.convex.convex_hull(mesh.vertices)
+        if len(hull.vertices) == len(own.vertices):  # left as it was: GPU-compatible already
+            assert a.kind in ("box", "cylinder", "hull") and n_vert <= 64 and objs._polygons(own) <= 64, (v, a.kind)
+        else:
+            reduced.add(a.kind)
+            assert n_vert <= objs.GPU_HULL_POINTS and n_tri <= 64, (v, a.kind, n_vert, n_tri)
+        assert hull.is_convex and hull.bounds[0, 2] == pytest.approx(mesh.bounds[0, 2], abs=1e-7), v
+        assert a.rest_z == pytest.approx(-hull.bounds[0, 2], abs=1e-7)
+    assert reduced == {"sphere", "capsule"}
+    for v in range(0, 256, 16):
+        assert all(cooked(f)[0] <= 64 for f in objs.pepper_asset(v).collision_files), v
+
+
+def test_gpu_hull_keeps_small_hulls_and_cuts_large_ones_deterministically():
+    import trimesh
+
+    from cvm_bench.tasks.objects import gpu_hull
+
+    box = trimesh.creation.box(extents=(0.1, 0.2, 0.3))
+    assert np.allclose(np.sort(gpu_hull(box).vertices, axis=0), np.sort(box.vertices, axis=0))
+    ball = trimesh.creation.icosphere(subdivisions=3, radius=0.02)  # 642 vertices
+    a, b = gpu_hull(ball), gpu_hull(ball.copy())
+    assert len(a.vertices) == 32 and len(a.faces) <= 60 and a.is_convex
+    assert np.array_equal(a.vertices, b.vertices)  # deterministic
+    assert a.vertices[:, 2].min() == pytest.approx(ball.vertices[:, 2].min())  # the lowest vertex kept
+    assert np.isin(a.vertices.round(9), ball.vertices.round(9)).all()  # a subset of the mesh's points
+    # farthest-point sampling spreads them: the sphere sticks out of the piece by at most 15% of r (3 mm of 2 cm),
+    # and the piece keeps over 80% of the volume
+    outside = (ball.vertices @ a.face_normals.T - (a.triangles[:, 0] * a.face_normals).sum(axis=1)).max(axis=1)
+    assert outside.max() < 0.15 * 0.02 and a.volume > 0.8 * ball.volume
+
+
 @pytest.mark.parametrize(
     "task,seeds",
     [("CVM-Grasp-v1", [0, 1]), ("CVM-Handover-v1", [0]), ("CVM-TargetedHandover-v1", [0])],
