@@ -206,7 +206,7 @@ def test_collision_pieces_are_gpu_compatible_and_rest_where_the_meshes_do():
     re-simplified there (the CPU and the GPU sim would collide different shapes). Cooked by SAPIEN, as the
     scene builder loads them: every distractor piece has <= 64 vertices and <= 64 triangles (so <= 64 polygons)
     or is a hull left as it was (boxes, cylinders, random hulls: the mesh's own hull, <= 64 of both); spheres and
-    capsules, 94-170 vertices before, are cut down; every piece's lowest point is its mesh's (the same resting
+    capsules, 75-137 vertices before, are cut down; every piece's lowest point is its mesh's (the same resting
     height); the pepper's pieces cook to <= 64 vertices."""
     import sapien
     import trimesh
