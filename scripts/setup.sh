@@ -59,7 +59,8 @@ fi
 [ -x "$VENV/bin/python" ] || "$PYTHON" -m venv "$VENV"
 PIP=("$VENV/bin/python" -m pip install -q --disable-pip-version-check)
 "${PIP[@]}" --upgrade pip
-# torch first, pinned: a bare `torch` could pull a multi-GB CUDA build on a CPU machine
+# torch first, pinned to the version the tests are measured with (the build is the index's: PyPI's Linux wheel
+# is the CUDA one, which runs on a CPU; a pip config pointing at the CPU wheels gives the small one)
 "${PIP[@]}" torch==2.13.0
 "${PIP[@]}" -e ".[${EXTRAS}]"
 touch "$STAMP"

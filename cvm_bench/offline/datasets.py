@@ -498,10 +498,7 @@ def _make_env(task, make_kwargs, obs_mode):
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import gymnasium as gym
 
-    try:  # the trainers' wrapping, so observations have the keys and layout their VecEnv gives
-        from cvm_bench.agents.env_worker import wrap_maniskill
-    except ImportError:
-        from cvm_bench.agents.envs import _wrap_maniskill as wrap_maniskill
+    from cvm_bench.agents.env_worker import wrap_maniskill  # the trainers' wrapping: their VecEnv's keys and layout
     return wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
 
 
