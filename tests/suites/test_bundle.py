@@ -128,16 +128,16 @@ def test_runs_are_placed_against_a_reference_and_refused_when_configured_otherwi
         bundle.load_reference("nope")
 
 
-@pytest.mark.parametrize("name", ["quick", "offline-quick"])
+@pytest.mark.parametrize("name", ["quick", "offline-quick", "paper-cpu"])
 def test_the_shipped_references_are_their_suites_as_defined_now(name):
     """cvm_bench/suites/reference/NAME.json holds one finished run of every run of suite NAME, each with the
     config hash the suite gives it today (a changed suite must be measured again and re-exported)."""
     from cvm_bench.suites.suite import load_suite
 
-    assert set(bundle.reference_names()) == {"quick", "offline-quick"}
+    assert set(bundle.reference_names()) == {"quick", "offline-quick", "paper-cpu"}
     ref = bundle.load_reference(name)
     assert not ref.errors and len(ref.finished) == len(ref.records)
-    got = {(r.task, r.label, r.seed): r.final["config_hash"] for r in ref.finished}
+    got = {(r.task, r.bench["entry"], r.seed): r.final["config_hash"] for r in ref.finished}  # (labels may differ)
     want = {(s.task, s.entry, s.seed): s.config_hash for s in load_suite(name).runs()}
     assert got == want
     assert {r.suite for r in ref.finished} == {name}
