@@ -498,7 +498,9 @@ def _make_env(task, make_kwargs, obs_mode):
     os.environ.setdefault("MS_SKIP_ASSET_DOWNLOAD_PROMPT", "1")
     import gymnasium as gym
 
-    from cvm_bench.agents.env_worker import wrap_maniskill  # the trainers' wrapping: their VecEnv's keys and layout
+    from cvm_bench.agents.env_worker import (
+        wrap_maniskill,  # the trainers' wrapping: their VecEnv's keys and layout
+    )
     return wrap_maniskill(gym.make(task, num_envs=1, **make_kwargs), obs_mode)
 
 
