@@ -18,8 +18,8 @@ GPU-compatible collision: PhysX's GPU collision takes convex meshes of at most 6
 shapes. A distractor's collision piece is therefore its mesh's hull, cut down where it is larger (spheres,
 capsules: 75-137 vertices as PhysX cooked them) to ``GPU_HULL_POINTS`` (32) vertices by farthest-point sampling
 from its lowest vertex (:func:`gpu_hull`): at most 60 triangles, so at most 60 polygons, and the resting height
-is the mesh's own. The visual mesh stays the fine one. The pepper's six pieces cook to at most 64 vertices (20-58,
-checked in the tests); SAPIEN does not expose PhysX's polygon count of them.
+is the mesh's own. The visual mesh stays the fine one. The pepper's six pieces cook to at most 64 vertices (20-58 over
+the first 64 variants; the tests check every 16th of the 256); SAPIEN does not expose PhysX's polygon count.
 """
 
 from __future__ import annotations
