@@ -93,6 +93,10 @@ def offline_defaults(dataset_dir: str | Path) -> dict[str, Any]:
     from cvm_bench.offline.data import _read_card_and_meta
 
     card, _ = _read_card_and_meta(Path(dataset_dir))  # CorruptFileError naming the file and field
+    return _defaults_of(card)
+
+
+def _defaults_of(card: dict) -> dict[str, Any]:
     env_kwargs = {k: v for k, v in card["env_kwargs"].items() if k not in _ENV_KEYS_IGNORED}
     return {"task": card["task"], "obs_mode": card["obs_mode"], "env_kwargs": env_kwargs}
 
@@ -126,18 +130,19 @@ def resolve_dataset(cfg: TrainConfig, episodes: int | None = None, noise: float 
     return out
 
 
-def _check_matches(cfg: TrainConfig, dataset_dir: Path) -> None:
-    want = offline_defaults(dataset_dir)
+def _check_matches(cfg: TrainConfig, card: dict, dataset_dir: Path) -> None:
+    """ValueError unless the run's task, obs mode, env kwargs and scene version are those of the dataset whose
+    (loaded, checked) ``card`` this is."""
+    want = _defaults_of(card)
     bad = [f"{k} {getattr(cfg, k)!r} (dataset: {want[k]!r})" for k in ("task", "obs_mode") if getattr(cfg, k) != want[k]]
     bad += [f"env_kwargs[{k!r}] {cfg.env_kwargs.get(k)!r} (dataset: {v!r})" for k, v in want["env_kwargs"].items()
             if cfg.env_kwargs.get(k) != v]
     if bad:
         raise ValueError(f"the run's {'; '.join(bad)} differ from dataset {dataset_dir}; "
                          f"evaluation must use the dataset's env (leave these unset to take the dataset's)")
-    from cvm_bench.offline.data import _read_card_and_meta
     from cvm_bench.offline.datasets import scene_version
 
-    have = int(_read_card_and_meta(dataset_dir)[0].get("scene_version", 1))  # a card from before versions: 1
+    have = card["scene_version"]  # (1 for a card from before versions: the loader fills it in)
     if have != scene_version(cfg.task):
         raise ValueError(f"dataset {dataset_dir} was collected on scene version {have} of "
                          f"{cfg.task}, which is at version {scene_version(cfg.task)} now (its objects' physics "
@@ -178,7 +183,7 @@ class OfflineTrainer:
         self.dataset_dir = resolve_dataset(cfg, kwargs.pop("dataset_episodes", None),
                                            kwargs.pop("dataset_noise", 0.0), kwargs.pop("dataset_only_successes", False))
         self.data = offline_data.load(self.dataset_dir, self.device)
-        _check_matches(cfg, self.dataset_dir)
+        _check_matches(cfg, self.data.card, self.dataset_dir)
         self.bonus_updates = int(kwargs.pop("bonus_updates", BONUS_UPDATES))  # checked by check_offline_kwargs
         spec = self.data.spec(1, self.device)
         self.sac_cfg = SACConfig.preset(spec.domain, **kwargs)
