@@ -60,6 +60,31 @@ def test_the_command_line_exits_130_when_the_interrupt_was_swallowed(monkeypatch
     assert "interrupted" in capsys.readouterr().err
 
 
+def test_an_error_after_an_interrupt_exits_130(monkeypatch, capsys):
+    """A Ctrl-C that lands inside a binding's argument conversion comes back as another exception (pybind's
+    TypeError): after the interrupt, the verb's failure is the interrupt's."""
+    from cvm_bench.commands import doctor, main
+
+    old = signal.getsignal(signal.SIGINT)
+    monkeypatch.setattr(process, "_interrupted", False)
+
+    def fake_run(args):
+        monkeypatch.setattr(process, "_interrupted", True)  # as the SIGINT handler does
+        raise TypeError("incompatible function arguments")
+
+    monkeypatch.setattr(doctor, "run", fake_run)
+    try:
+        assert main(["doctor"]) == 130
+    finally:
+        signal.signal(signal.SIGINT, old)
+    assert "interrupted" in capsys.readouterr().err
+    monkeypatch.setattr(process, "_interrupted", False)
+    monkeypatch.setattr(doctor, "run", lambda args: (_ for _ in ()).throw(TypeError("a bug")))
+    with pytest.raises(TypeError, match="a bug"):  # no interrupt: a bug stays a traceback
+        main(["doctor"])
+    signal.signal(signal.SIGINT, old)
+
+
 @pytest.mark.slow  # a real collect subprocess and its SIGINT (CI: `make test-slow`)
 def test_collect_stops_promptly_on_sigint_with_exit_130(tmp_path):
     env = {**os.environ, "MS_SKIP_ASSET_DOWNLOAD_PROMPT": "1"}

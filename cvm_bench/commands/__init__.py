@@ -74,10 +74,27 @@ def main(argv: list[str] | None = None) -> int:
     parser = build_parser()
     args = parser.parse_args(argv)  # unknown command/option: usage + exit 2 (argparse)
     debug = bool(os.environ.get("CVM_BENCH_DEBUG"))
-    from cvm_bench.errors import DIVERGED_EXIT, INTERRUPTED_EXIT, CorruptFileError, DivergenceError
+    from cvm_bench.errors import INTERRUPTED_EXIT
     from cvm_bench.process import install_sigint_handler, interrupted
 
     install_sigint_handler()  # a Ctrl-C swallowed inside a destructor still stops the verb
+    try:
+        rc = _dispatch(args, debug)
+    except Exception:  # after a Ctrl-C, whatever broke (e.g. a binding's interrupted argument conversion) broke by it
+        if debug or not interrupted():
+            raise
+        rc = 1
+    if rc != INTERRUPTED_EXIT and interrupted():
+        print("interrupted", file=sys.stderr)
+        return INTERRUPTED_EXIT
+    return rc
+
+
+def _dispatch(args, debug: bool) -> int:
+    """Run the verb; its exit code, each kind of error as one line (see the CLI contract)."""
+    from cvm_bench.errors import DIVERGED_EXIT, INTERRUPTED_EXIT, CorruptFileError, DivergenceError
+    from cvm_bench.process import interrupted
+
     try:
         if getattr(args, "json", False):  # stdout holds the one JSON object alone; the human report goes to stderr
             args.json_stream = sys.stdout
