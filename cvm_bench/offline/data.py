@@ -120,9 +120,10 @@ def _read_card_and_meta(d: Path) -> tuple[dict, dict]:
     if card["obs_mode"] not in _OBS_KEYS:
         raise CorruptFileError(card_path, f"field 'obs_mode' is {card['obs_mode']!r}; valid values: "
                                           f"{', '.join(_OBS_KEYS)}")
-    version = card.setdefault("scene_version", 1)  # absent: collected before scenes had versions, the first
-    if isinstance(version, bool) or not isinstance(version, int) or version < 1:
-        raise CorruptFileError(card_path, f"field 'scene_version' is {version!r}, expected an int >= 1")
+    for field in ("scene_version", "solver_version"):  # absent: collected before they had versions, the first
+        version = card.setdefault(field, 1)
+        if isinstance(version, bool) or not isinstance(version, int) or version < 1:
+            raise CorruptFileError(card_path, f"field {field!r} is {version!r}, expected an int >= 1")
     meta = read_json(json_path, "ManiSkill trajectory metadata (an object with env_info and episodes)")
     env_info, episodes = meta.get("env_info"), meta.get("episodes")
     if not isinstance(env_info, dict) or "env_id" not in env_info:

@@ -68,11 +68,13 @@ def datasets_root() -> Path:
 def default_dataset_dir(task: str, obs_mode: str = "state", action_noise: float = 0.0, seed: int = 0,
                         env_kwargs: dict | None = None, only_successes: bool = False) -> Path:
     """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs, successes only,
-    the task's scene version where it is past 1)."""
+    the task's scene and solver versions where they are past 1)."""
     name = f"{task}__{obs_mode}__noise{action_noise:g}__seed{seed}" + ("__successes" if only_successes else "")
     version = scene_version(task)
     if version != 1:  # an older scene's cached demos are not these: a new folder, collected again
         name += f"__scene{version}"
+    if solver_version(task) != 1:  # nor an older solver's
+        name += f"__solver{solver_version(task)}"
     if env_kwargs:
         import hashlib
 
@@ -85,6 +87,13 @@ def scene_version(task: str) -> int:
     from cvm_bench.tasks import task_fact
 
     return int(task_fact(task, "SCENE_VERSION"))
+
+
+def solver_version(task: str) -> int:
+    """The task's ``SOLVER_VERSION`` (1 for a task without one)."""
+    from cvm_bench.tasks import task_fact
+
+    return int(task_fact(task, "SOLVER_VERSION"))
 
 
 def check_episodes(episodes: Any, name: str = "episodes") -> None:
@@ -421,7 +430,7 @@ def collect(
         make_kwargs = {"device": "cpu", **make_kwargs, "auto_reset": False}
     params = {"format": FORMAT, "version": VERSION, "task": task, "seed": seed, "action_noise": float(action_noise),
               "obs_mode": obs_mode, "env_kwargs": make_kwargs, "episode_seeds": episode_seeds, "solver": f"{solve_episode.__module__}.{solve_episode.__name__}",
-              "scene_version": scene_version(task)}
+              "scene_version": scene_version(task), "solver_version": solver_version(task)}
     if only_successes:  # (absent otherwise: datasets collected before the option keep their manifests)
         params["only_successes"] = True
     with _one_collector(out):
@@ -447,7 +456,8 @@ def _collect_into(out: Path, params: dict, episodes: int, solve_episode, progres
         from cvm_bench.errors import read_json
 
         old = read_json(manifest, "the collection's settings (an object); delete it to start the dataset over")
-        old.setdefault("scene_version", 1)  # collected before scenes had versions: the first
+        old.setdefault("scene_version", 1)  # collected before scenes / solvers had versions: the first
+        old.setdefault("solver_version", 1)
         diff = sorted(k for k in params if old.get(k) != params[k])
         if diff:
             raise ValueError(f"{out} holds a dataset collected with other settings ({', '.join(diff)} differ); "
@@ -620,7 +630,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
         # per declared metric, the mean over the episodes that have a value (None: none has)
         "metrics": {name: _mean([v for v in vals if v is not None]) for name, vals in metric_values.items()},
         "only_successes": bool(params.get("only_successes", False)), "kept": episodes, "tried": episodes,
-        "scene_version": params["scene_version"],
+        "scene_version": params["scene_version"], "solver_version": params.get("solver_version", 1),
     }
     if params.get("only_successes"):
         tries = json.loads((out / TRIES_NAME).read_text()) if (out / TRIES_NAME).exists() else {}

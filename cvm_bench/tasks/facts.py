@@ -52,6 +52,11 @@ class TaskFacts:
     """Raised whenever the task's scene changes its physics (objects, collision shapes): a dataset records the
     version it was collected on, and an offline run refuses one of another version (its demos were played in
     another scene)."""
+    SOLVER_VERSION: int = 1
+    """Raised whenever the scripted solver's demos change (its waypoints, grasps, retries): a dataset records the
+    version that played it, and the cache (``dataset = "auto"``) keeps each version's demos in their own folder,
+    so a suite never trains on an older solver's cached demos. A dataset of another version still loads (its
+    demos are of the same task and scene)."""
 
 
 FACT_NAMES: tuple[str, ...] = tuple(k for k in vars(TaskFacts) if not k.startswith("_"))
@@ -70,6 +75,7 @@ class HandoverFacts(TaskFacts):
     LEADERBOARD_COLUMN = "Handover"
     DATASET_EPISODES = 150
     SOLVER, SOLVER_KWARGS = "cvm_bench.tasks.solutions.manipulation:solve_handover", {"control_mode": "pd_joint_pos"}
+    SOLVER_VERSION = 2  # 2: the right hand grips 5 cm from the tip, not 3.5 (86% -> 91% solved under 1% noise)
 
 
 class TargetedHandoverFacts(TaskFacts):
@@ -79,6 +85,7 @@ class TargetedHandoverFacts(TaskFacts):
     SOLVER = "cvm_bench.tasks.solutions.manipulation:solve_targeted_handover"
     SOLVER_KWARGS = {"control_mode": "pd_joint_pos"}
     SCENE_VERSION = 2  # 2: the spheres' and capsules' collision pieces cut to 32 vertices (GPU-compatible)
+    SOLVER_VERSION = 2  # 2: the right hand grips 5 cm from the tip, not 3.5 (88% -> 92% solved under 1% noise)
 
 
 FACT_CLASSES: tuple[str, ...] = (

@@ -282,3 +282,40 @@ def test_a_dataset_of_another_scene_version_is_refused_by_name(grasp_dataset, tm
     (old / "card.json").write_text(json.dumps({**card, "scene_version": "2"}))
     with pytest.raises(CorruptFileError, match="scene_version.*'2'.*int >= 1"):
         OfflineTrainer(cfg)
+
+
+def test_a_new_solver_version_gets_its_own_cache_folder_and_an_old_one_still_loads(grasp_dataset, tmp_path,
+                                                                                   monkeypatch):
+    """SOLVER_VERSION: a dataset's card records the solver version that played it, the "auto" cache keeps a newer
+    version's demos in their own folder (a suite never trains on an older solver's cached demos), a dataset of
+    another version still loads (same task, same scene), a card without the field reads as 1, a corrupt one is
+    named. The bimanual solvers are at version 2."""
+    import json
+    import shutil
+
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.errors import CorruptFileError
+    from cvm_bench.offline.datasets import default_dataset_dir, solver_version
+    from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+    from cvm_bench.tasks import task_facts
+
+    card = json.loads((grasp_dataset / "card.json").read_text())
+    assert card["solver_version"] == 1
+    assert solver_version("CVM-Handover-v1") == solver_version("CVM-TargetedHandover-v1") == 2
+    assert default_dataset_dir("CVM-Handover-v1", "state", 0.01).name.endswith("__solver2")
+    assert default_dataset_dir("CVM-TargetedHandover-v1", "state", 0.01).name.endswith("__scene2__solver2")
+    before = default_dataset_dir("CVM-Grasp-v1", "state", 0.01)
+    assert "solver" not in before.name
+    old = tmp_path / "old"
+    shutil.copytree(grasp_dataset, old)
+    del card["solver_version"]  # as collected before solvers had versions
+    (old / "card.json").write_text(json.dumps(card))
+    cfg = TrainConfig(**{**dict(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(old),
+                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
+                         **offline_defaults(old)})
+    monkeypatch.setattr(task_facts("CVM-Grasp-v1"), "SOLVER_VERSION", 3)
+    assert default_dataset_dir("CVM-Grasp-v1", "state", 0.01) == before.with_name(before.name + "__solver3")
+    OfflineTrainer(cfg)  # version 1's demos load under version 3
+    (old / "card.json").write_text(json.dumps({**card, "solver_version": 0}))
+    with pytest.raises(CorruptFileError, match="solver_version.*0.*int >= 1"):
+        OfflineTrainer(cfg)

@@ -32,7 +32,8 @@ from transforms3d.quaternions import mat2quat
 
 OPEN, CLOSED = 1.0, -1.0
 RIGHT_TILT_DEG = 50.0
-RIGHT_GRIP_FROM_TIP = 0.035  # m along the spine from the tip: where the right fingers close (less taper than 0.025)
+RIGHT_GRIP_FROM_TIP = 0.05  # m along the spine from the tip: where the right fingers close (0.035 before solver v2:
+# a shorter lever that the pepper slipped out of as the left hand let go)
 RETRIES = 3  # attempts at each grasp
 HANDOVER_SERVO_GAIN = 1.0  # the handovers' joint servo (see _Arm.command)
 HOLD_STEPS = 4  # control steps the right grip settles before the left opens
