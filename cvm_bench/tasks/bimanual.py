@@ -482,6 +482,9 @@ class BimanualPepperEnv(BaseEnv):
                 left_tcp_to_target=self.pepper.pose.p - left_tcp.p,
                 right_tcp_to_target=self.pepper.pose.p - right_tcp.p,
             )
+            if self.distractors:  # the target's pose itself, as ManiSkill's states give the task's object (its
+                # orientation is otherwise only in the shuffled object_poses, behind the one-hot)
+                obs["target_pose"] = self.pepper.pose.raw_pose
         return obs
 
     # ------------------------------------------------------------- evaluation

@@ -158,6 +158,11 @@ def test_target_identity_in_state():
     assert extra["object_present"].sum().item() == 4  # pepper + 3 distractors on the table
     poses = extra["object_poses"].reshape(1, -1, 7)
     assert torch.allclose(poses[0, onehot[0].argmax()], base.pepper.pose.raw_pose[0])
+    assert torch.equal(extra["target_pose"], base.pepper.pose.raw_pose)  # and the target's pose itself
+    env.close()
+    env = _make("CVM-Grasp-v1", obs_mode="state_dict")  # no distractors: the one object's pose is the target's
+    obs, _ = env.reset(seed=2)
+    assert "target_pose" not in obs["extra"] and obs["extra"]["object_poses"].shape == (1, 7)
     env.close()
 
 
