@@ -251,28 +251,39 @@ def test_expert_labels_from_a_dataset_without_them_are_refused_by_name(nav_datas
     OfflineTrainer(TrainConfig(**{**cfg.__dict__, "offline_kwargs": {"bc_labels": "expert"}, "dataset": str(nav_dataset)}))
 
 
+def _versionless_copy(grasp_dataset, tmp_path, field: str):
+    """A copy of the Grasp dataset whose card lacks ``field`` (as collected before it existed; the card checked
+    to hold 1 first), the card without it and an offline config on the copy."""
+    import json
+    import shutil
+
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.offline.train import offline_defaults
+
+    card = json.loads((grasp_dataset / "card.json").read_text())
+    assert card[field] == 1
+    old = tmp_path / "old"
+    shutil.copytree(grasp_dataset, old)
+    del card[field]
+    (old / "card.json").write_text(json.dumps(card))
+    cfg = TrainConfig(**{**dict(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(old),
+                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
+                         **offline_defaults(old)})
+    return old, card, cfg
+
+
 def test_a_dataset_of_another_scene_version_is_refused_by_name(grasp_dataset, tmp_path, monkeypatch):
     """A task whose scene changed physics raises SCENE_VERSION: its datasets record the version they were played
     in, a run refuses one of another version (naming both), the "auto" cache keeps the new version's demos in their
     own folder, and a card from before versions (no field) reads as version 1; a corrupt field is named."""
     import json
-    import shutil
 
-    from cvm_bench.agents.config import TrainConfig
     from cvm_bench.errors import CorruptFileError
     from cvm_bench.offline.datasets import default_dataset_dir
-    from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+    from cvm_bench.offline.train import OfflineTrainer
     from cvm_bench.tasks import task_facts
 
-    card = json.loads((grasp_dataset / "card.json").read_text())
-    assert card["scene_version"] == 1
-    old = tmp_path / "old"
-    shutil.copytree(grasp_dataset, old)
-    del card["scene_version"]  # as collected before scenes had versions
-    (old / "card.json").write_text(json.dumps(card))
-    cfg = TrainConfig(**{**dict(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(old),
-                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
-                         **offline_defaults(old)})
+    old, card, cfg = _versionless_copy(grasp_dataset, tmp_path, "scene_version")
     OfflineTrainer(cfg)  # version 1 both
     assert not default_dataset_dir("CVM-Grasp-v1").name.endswith("scene1")
     monkeypatch.setattr(task_facts("CVM-Grasp-v1"), "SCENE_VERSION", 2)
@@ -291,28 +302,18 @@ def test_a_new_solver_version_gets_its_own_cache_folder_and_an_old_one_still_loa
     another version still loads (same task, same scene), a card without the field reads as 1, a corrupt one is
     named. The bimanual solvers are at version 2."""
     import json
-    import shutil
 
-    from cvm_bench.agents.config import TrainConfig
     from cvm_bench.errors import CorruptFileError
     from cvm_bench.offline.datasets import default_dataset_dir, solver_version
-    from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+    from cvm_bench.offline.train import OfflineTrainer
     from cvm_bench.tasks import task_facts
 
-    card = json.loads((grasp_dataset / "card.json").read_text())
-    assert card["solver_version"] == 1
     assert solver_version("CVM-Handover-v1") == solver_version("CVM-TargetedHandover-v1") == 2
     assert default_dataset_dir("CVM-Handover-v1", "state", 0.01).name.endswith("__solver2")
     assert default_dataset_dir("CVM-TargetedHandover-v1", "state", 0.01).name.endswith("__scene2__solver2")
     before = default_dataset_dir("CVM-Grasp-v1", "state", 0.01)
     assert "solver" not in before.name
-    old = tmp_path / "old"
-    shutil.copytree(grasp_dataset, old)
-    del card["solver_version"]  # as collected before solvers had versions
-    (old / "card.json").write_text(json.dumps(card))
-    cfg = TrainConfig(**{**dict(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(old),
-                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
-                         **offline_defaults(old)})
+    old, card, cfg = _versionless_copy(grasp_dataset, tmp_path, "solver_version")
     monkeypatch.setattr(task_facts("CVM-Grasp-v1"), "SOLVER_VERSION", 3)
     assert default_dataset_dir("CVM-Grasp-v1", "state", 0.01) == before.with_name(before.name + "__solver3")
     OfflineTrainer(cfg)  # version 1's demos load under version 3

@@ -6,6 +6,7 @@ import json
 
 import pytest
 
+from cvm_bench.agents.config import TrainConfig
 from cvm_bench.commands import main
 from cvm_bench.suites.suite import SuiteError, builtin_suites, load_suite, parse_suite
 
@@ -52,6 +53,11 @@ def test_builtin_suites_parse_with_the_documented_shapes():
     assert "CVM (EMA-free)" in labels and "E3B with PM" in labels and len(labels) == len(abl.methods)
     assert abl.base_method("cvm-beta0.1") == "cvm"
     assert load_suite("quick", steps=7).runs()[0].config["total_steps"] == 7
+    bim = load_suite("offline-bimanual")  # the bimanual offline tasks' CPU suite: the chunked learner on solved demos
+    assert set(bim.tasks) == {"CVM-Handover-v1", "CVM-TargetedHandover-v1"} and len(bim.runs()) == 12
+    for r in bim.runs():
+        kw = TrainConfig.from_dict(r.config).offline_kwargs
+        assert kw["dataset_only_successes"] is True and kw["action_chunk"] == 8 and kw["bc_weight"] == 20.0
 
 
 def test_overrides_merge_defaults_then_task_then_method():
