@@ -92,8 +92,8 @@ def test_the_observation_rows_match_the_envs(envs):
     obs, _ = envs("CVM-RoomCoverage-Easy-v1", sim_backend="torch", obs_mode="egocentric").reset(seed=0)
     assert _flat_dims(obs) == 39 and "sensor_data" not in obs
     # manipulation: the privileged state of each task, and the proprio vector of the image mode
-    stated = dict(zip(("Grasp", "Handover", "TargetedHandover"), (65, 65, 137)))
-    assert "Grasp and Handover 65-d, TargetedHandover 137-d" in manip_state
+    stated = dict(zip(("Grasp", "Handover", "TargetedHandover"), (65, 65, 144)))
+    assert "Grasp and Handover 65-d, TargetedHandover 144-d" in manip_state
     for name, dim in stated.items():
         obs, _ = envs(f"CVM-{name}-v1", sim_backend="cpu", obs_mode="state").reset(seed=0)
         assert int(obs.shape[-1]) == dim, name
