@@ -286,9 +286,9 @@ def test_solver_succeeds(task, seeds):
 
 @pytest.mark.slow
 def test_the_handover_solver_retries_a_missed_grasp_under_noise():
-    """Closed loop: with the datasets' 1% action noise (episode 4 of `solve --seed 5000 --action-noise 0.01`)
+    """Closed loop: with the datasets' 1% action noise (episode 0 of `solve --seed 5000 --action-noise 0.01`; solver version 2)
     the right hand's first grasp misses; the solver sees it (the env's grasp flag), backs off, re-plans from
-    the pepper's pose then and succeeds on the second try (the open-loop solver of before failed here)."""
+    the pepper's pose then and succeeds on the second try."""
     from cvm_bench.offline.datasets import NoisyActions
     from cvm_bench.tasks.solutions import get_solver
 
@@ -296,7 +296,7 @@ def test_the_handover_solver_retries_a_missed_grasp_under_noise():
     from mani_skill.utils.wrappers import FlattenActionSpaceWrapper
 
     env = FlattenActionSpaceWrapper(gym.make("CVM-Handover-v1", obs_mode="state", **env_kwargs))  # as solve does
-    result = solve(NoisyActions(env, 0.01, seed=5000, first_episode=4), 5004)
+    result = solve(NoisyActions(env, 0.01, seed=5000, first_episode=0), 5000)
     env.close()
     assert result["success"] and result["grasp_attempts_left"] == 1 and result["grasp_attempts_right"] == 2, result
 
