@@ -24,7 +24,7 @@ import torch
 
 from cvm_bench.agents.config import TrainConfig
 from cvm_bench.agents.envs import VecEnv, make_vec_env
-from cvm_bench.agents.types import Actor
+from cvm_bench.agents.types import Actor, EnvSpec
 from cvm_bench.metrics import EpisodeStats, Metric
 from cvm_bench.seeding import derive_seed, isolated_rngs
 
@@ -96,9 +96,25 @@ class Evaluator:
         host floats, averaged over the episodes; the room-coverage episode records in episode order).
         """
         with isolated_rngs():
-            if self.env is None:
-                self.env = self.make_env(max(1, min(self.cfg.num_envs, episodes)))
+            self.ensure_env(episodes)
             return self._play(make_actor, episodes, iteration, uniform_random, progress)
+
+    def ensure_env(self, episodes: int) -> VecEnv:
+        """The evaluation envs, built for ``episodes`` episodes (min(cfg.num_envs, episodes) envs) unless built."""
+        if self.env is None:
+            with isolated_rngs():
+                self.env = self.make_env(max(1, min(self.cfg.num_envs, episodes)))
+        return self.env
+
+    def env_spec(self, episodes: int) -> EnvSpec:
+        """The evaluation envs' EnvSpec (observation and action shapes), from one reset if they never had one
+        (every evaluation resets them first, so this changes no evaluated episode)."""
+        env = self.ensure_env(episodes)
+        if env.spec is None:
+            with isolated_rngs():
+                env.reset_episode_counters()
+                env.reset()
+        return env.spec
 
     def _play(self, make_actor, episodes, iteration, uniform_random, progress):
         env, dev = self.env, self.env.device

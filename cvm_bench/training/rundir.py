@@ -176,6 +176,9 @@ def _run_loop(trainer: Trainer, evaluator: Evaluator, out: Path, progress: bool)
     last_row: dict[str, Any] = json.loads(kept[-1]) if kept else {}
     horizon = _eval_horizon(cfg, trainer)
     eval_episodes, eval_its = eval_schedule(cfg, horizon)
+    check_env = getattr(trainer, "check_eval_env", None)  # offline: the dataset against the envs, before training
+    if check_env is not None and eval_its and eval_episodes:
+        check_env(evaluator.env_spec(eval_episodes))
     writer = bar = None
     if cfg.tensorboard:
         from torch.utils.tensorboard import SummaryWriter

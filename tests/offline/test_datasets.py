@@ -320,3 +320,27 @@ def test_a_new_solver_version_gets_its_own_cache_folder_and_an_old_one_still_loa
     (old / "card.json").write_text(json.dumps({**card, "solver_version": 0}))
     with pytest.raises(CorruptFileError, match="solver_version.*0.*int >= 1"):
         OfflineTrainer(cfg)
+
+
+def test_a_dataset_whose_shapes_the_evaluation_env_does_not_give_is_refused_before_training(grasp_dataset):
+    """A dataset collected before a task's observations changed (TargetedHandover's state: 137 -> 144-d) is refused
+    before any update, naming both shapes (the run loop calls check_eval_env with the evaluation envs' spec), not
+    by a shape error at the first evaluation."""
+    import dataclasses
+
+    from cvm_bench.agents.config import TrainConfig
+    from cvm_bench.offline.train import OfflineTrainer, offline_defaults
+
+    cfg = TrainConfig(**{**dict(task="CVM-Grasp-v1", method="sac+bc", regime="offline", dataset=str(grasp_dataset),
+                                total_steps=10, num_steps=10, eval_episodes=0, tensorboard=False),
+                         **offline_defaults(grasp_dataset)})
+    trainer = OfflineTrainer(cfg)
+    spec = trainer.data.spec(1)
+    trainer.check_eval_env(spec)  # the dataset's own shapes: fine
+    (dim,) = spec.obs_shapes["state"]
+    wider = dataclasses.replace(spec, obs_shapes={"state": (dim + 7,)})
+    with pytest.raises(ValueError, match=rf"holds observations \{{'state': \({dim},\)\}}.*gives observations "
+                                         rf"\{{'state': \({dim + 7},\)\}}.*collect the dataset again"):
+        trainer.check_eval_env(wider)
+    with pytest.raises(ValueError, match="actions"):
+        trainer.check_eval_env(dataclasses.replace(spec, action_shape=(3,)))
