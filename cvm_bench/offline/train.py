@@ -228,14 +228,13 @@ class OfflineTrainer:
         """ValueError naming both unless the evaluation env's observations and actions (``env_spec``, an EnvSpec)
         have the dataset's shapes: a dataset collected before the task's observations changed would otherwise
         train to the end and fail at the first evaluation. The run loop calls it before training."""
-        mine = self.data.spec(1, self.device)
-        have = ({k: tuple(v) for k, v in mine.obs_shapes.items()}, tuple(mine.action_shape), mine.num_actions)
-        want = ({k: tuple(v) for k, v in env_spec.obs_shapes.items()}, tuple(env_spec.action_shape),
-                env_spec.num_actions)
+        mine = self.data.spec(1, self.device)  # (the discrete action count is the card's, checked at loading)
+        have = ({k: tuple(v) for k, v in mine.obs_shapes.items()}, tuple(mine.action_shape))
+        want = ({k: tuple(v) for k, v in env_spec.obs_shapes.items()}, tuple(env_spec.action_shape))
         if have != want:
-            raise ValueError(f"dataset {str(self.dataset_dir)!r} holds observations {have[0]} and actions "
-                             f"{have[1] or have[2]}, but the evaluation env of {self.cfg.task} gives observations "
-                             f"{want[0]} and actions {want[1] or want[2]} (collected by an older version of the task's "
+            raise ValueError(f"dataset {str(self.dataset_dir)!r} holds observations {have[0]} and actions of shape "
+                             f"{have[1]}, but the evaluation env of {self.cfg.task} gives observations {want[0]} and "
+                             f"actions of shape {want[1]} (collected by an older version of the task's "
                              f"observations?): collect the dataset again")
 
     # --- what the run loop reads -------------------------------------------------------------
