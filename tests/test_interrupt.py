@@ -39,12 +39,22 @@ def test_a_sigint_swallowed_in_a_destructor_is_still_seen(monkeypatch):
         signal.signal(signal.SIGINT, old)
 
 
-def test_the_command_line_exits_130_when_the_interrupt_was_swallowed(monkeypatch, capsys):
-    """A verb that returns normally after a swallowed Ctrl-C is not a success."""
+def _doctor_exit(monkeypatch, fake_run) -> int:
+    """``cvm-bench doctor``'s exit code with ``fake_run`` as the verb, no interrupt before it; the SIGINT handler
+    that ``main`` installs is put back."""
     from cvm_bench.commands import doctor, main
 
     old = signal.getsignal(signal.SIGINT)
     monkeypatch.setattr(process, "_interrupted", False)
+    monkeypatch.setattr(doctor, "run", fake_run)
+    try:
+        return main(["doctor"])
+    finally:
+        signal.signal(signal.SIGINT, old)
+
+
+def test_the_command_line_exits_130_when_the_interrupt_was_swallowed(monkeypatch, capsys):
+    """A verb that returns normally after a swallowed Ctrl-C is not a success."""
 
     def fake_run(args):
         obj = _InterruptedInTeardown()
@@ -52,37 +62,22 @@ def test_the_command_line_exits_130_when_the_interrupt_was_swallowed(monkeypatch
         gc.collect()
         return 0
 
-    monkeypatch.setattr(doctor, "run", fake_run)
-    try:
-        assert main(["doctor"]) == 130
-    finally:
-        signal.signal(signal.SIGINT, old)
+    assert _doctor_exit(monkeypatch, fake_run) == 130
     assert "interrupted" in capsys.readouterr().err
 
 
 def test_an_error_after_an_interrupt_exits_130(monkeypatch, capsys):
     """A Ctrl-C that lands inside a binding's argument conversion comes back as another exception (pybind's
     TypeError): after the interrupt, the verb's failure is the interrupt's."""
-    from cvm_bench.commands import doctor, main
-
-    old = signal.getsignal(signal.SIGINT)
-    monkeypatch.setattr(process, "_interrupted", False)
 
     def fake_run(args):
         monkeypatch.setattr(process, "_interrupted", True)  # as the SIGINT handler does
         raise TypeError("incompatible function arguments")
 
-    monkeypatch.setattr(doctor, "run", fake_run)
-    try:
-        assert main(["doctor"]) == 130
-    finally:
-        signal.signal(signal.SIGINT, old)
+    assert _doctor_exit(monkeypatch, fake_run) == 130
     assert "interrupted" in capsys.readouterr().err
-    monkeypatch.setattr(process, "_interrupted", False)
-    monkeypatch.setattr(doctor, "run", lambda args: (_ for _ in ()).throw(TypeError("a bug")))
     with pytest.raises(TypeError, match="a bug"):  # no interrupt: a bug stays a traceback
-        main(["doctor"])
-    signal.signal(signal.SIGINT, old)
+        _doctor_exit(monkeypatch, lambda args: (_ for _ in ()).throw(TypeError("a bug")))
 
 
 @pytest.mark.slow  # a real collect subprocess and its SIGINT (CI: `make test-slow`)

@@ -95,8 +95,8 @@ class Evaluator:
         env's ``metrics`` (``eval/success_once``, ...; None when the env never reported it), as
         host floats, averaged over the episodes; the room-coverage episode records in episode order).
         """
+        self.ensure_env(episodes)
         with isolated_rngs():
-            self.ensure_env(episodes)
             return self._play(make_actor, episodes, iteration, uniform_random, progress)
 
     def ensure_env(self, episodes: int) -> VecEnv:

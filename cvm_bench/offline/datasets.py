@@ -70,11 +70,9 @@ def default_dataset_dir(task: str, obs_mode: str = "state", action_noise: float 
     """The cache location of a dataset: one folder per (task, obs mode, noise, seed, env kwargs, successes only,
     the task's scene and solver versions where they are past 1)."""
     name = f"{task}__{obs_mode}__noise{action_noise:g}__seed{seed}" + ("__successes" if only_successes else "")
-    version = scene_version(task)
-    if version != 1:  # an older scene's cached demos are not these: a new folder, collected again
-        name += f"__scene{version}"
-    if solver_version(task) != 1:  # nor an older solver's
-        name += f"__solver{solver_version(task)}"
+    for what, version in (("scene", scene_version(task)), ("solver", solver_version(task))):
+        if version != 1:  # an older scene's or solver's cached demos are not these: a new folder, collected again
+            name += f"__{what}{version}"
     if env_kwargs:
         import hashlib
 
@@ -630,7 +628,7 @@ def _assemble(out: Path, params: dict, episodes: int) -> dict:
         # per declared metric, the mean over the episodes that have a value (None: none has)
         "metrics": {name: _mean([v for v in vals if v is not None]) for name, vals in metric_values.items()},
         "only_successes": bool(params.get("only_successes", False)), "kept": episodes, "tried": episodes,
-        "scene_version": params["scene_version"], "solver_version": params.get("solver_version", 1),
+        "scene_version": params["scene_version"], "solver_version": params["solver_version"],
     }
     if params.get("only_successes"):
         tries = json.loads((out / TRIES_NAME).read_text()) if (out / TRIES_NAME).exists() else {}
