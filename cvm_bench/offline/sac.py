@@ -21,7 +21,7 @@ reward scale; the paper states lambda_BC but not the Q scale), else 1.
 
 Image observations go through ``networks.ObsEncoder`` (the online conv encoder); it is trained
 by the critic loss and the actor reads its detached features (DrQ's convention; BC alone, with no critic, trains
-it with the BC term), and every minibatch's images
+it with the BC term; ``encoder_grad="critic+bc"`` adds the BC term's gradient to the critic's), and every minibatch's images
 are randomly shifted by up to ``shift_pad`` (4) pixels (DrQ's augmentation, :func:`random_shift`). State
 vectors are standardised with the dataset's mean and std (dims the dataset never varies are
 zeroed, see ``_input_scale``). All tensors live on one device;
@@ -46,6 +46,7 @@ BC_LOSSES = ("nll", "mse")
 BC_LABELS = ("executed", "expert")
 CHUNK_PADS = ("mask", "repeat")
 ACTION_BOUNDS = ("data", "box")
+ENCODER_GRADS = ("critic", "critic+bc")
 
 
 @dataclass(frozen=True)
@@ -98,6 +99,11 @@ class SACConfig:
     shift_pad: int = 4
     """Image observations: DrQ's random shift, each image of a minibatch moved by up to ``shift_pad`` pixels each
     way (replicate padding), obs and next obs independently; 0 turns it off. State-only data: no effect (no draw)."""
+    encoder_grad: str = "critic"
+    """SAC+BC on images: what trains the image encoder (and its proprio layer). ``critic``: the critic loss alone, the
+    actor reading detached features (DrQ's convention, the paper's learner); ``critic+bc``: the BC term's gradient
+    too, through a second encoder pass (the actor's Q term still reads detached features, so it cannot shape them).
+    State-only observations (no encoder parameters): no effect. BC alone always trains it with the BC term."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -111,7 +117,8 @@ class SACConfig:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r} must be >= 1")
         if self.shift_pad < 0:
             raise ValueError(f"SACConfig.shift_pad={self.shift_pad!r} must be >= 0")
-        for name, valid in (("chunk_pad", CHUNK_PADS), ("action_bounds", ACTION_BOUNDS)):
+        for name, valid in (("chunk_pad", CHUNK_PADS), ("action_bounds", ACTION_BOUNDS),
+                            ("encoder_grad", ENCODER_GRADS)):
             if getattr(self, name) not in valid:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r}; valid values: {', '.join(valid)}")
         if self.action_chunk < 1:
@@ -236,8 +243,12 @@ class SACBC(nn.Module):
             high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
             self.register_buffer("act_center", (high + low) / 2)
             self.register_buffer("act_half", ((high - low) / 2).clamp_min(1e-6))
-        # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it
-        actor_params = [*self.actor.parameters(), *(self.encoder.parameters() if cfg.algo == "bc" else ())]
+        # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it; so it
+        # does beside the critic with encoder_grad "critic+bc" (the encoder is then in both optimizers)
+        self._bc_trains_encoder = (cfg.algo == "sac_bc" and cfg.encoder_grad == "critic+bc"
+                                   and any(True for _ in self.encoder.parameters()))
+        actor_params = [*self.actor.parameters(),
+                        *(self.encoder.parameters() if cfg.algo == "bc" or self._bc_trains_encoder else ())]
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
@@ -375,17 +386,22 @@ class SACBC(nn.Module):
             out["offline/critic_loss"] = critic_loss.detach()
             out["offline/q_mean"] = q.detach().mean()
         afeat = feat if cfg.algo == "bc" else feat.detach()  # SAC+BC: the critic trains the encoder, not the actor
+        # encoder_grad "critic+bc": the BC term reads a fresh encoder pass (the critic's graph is spent), so its
+        # gradient reaches the encoder; the Q and entropy terms keep the detached features
+        bfeat = self.features(obs) if self._bc_trains_encoder else afeat
         if self.discrete:
             probs, logp = self._policy(afeat)
-            bc = F.nll_loss(logp, bc_act.long().reshape(-1))
+            bc = F.nll_loss(logp if bfeat is afeat else self._policy(bfeat)[1], bc_act.long().reshape(-1))
             entropy = -(probs * logp).sum(-1)
         elif self.chunk > 1:
             out_a = self.actor(afeat)
             a, logp, mu, log_std = self._gaussian(out_a, generator)
-            bc = self._bc_chunk(out_a, bc_act, batch.get("bc_mask"))
+            bc = self._bc_chunk(out_a if bfeat is afeat else self.actor(bfeat), bc_act, batch.get("bc_mask"))
             entropy = -logp
         else:
             a, logp, mu, log_std = self._policy(afeat, generator)
+            if bfeat is not afeat:  # the BC term's mean and log-std from the encoder-training pass (no draw)
+                _, _, mu, log_std = self._gaussian(self.actor(bfeat), deterministic=True)
             # negative log-likelihood of the dataset action under the tanh-Gaussian (its constant
             # change-of-variables term dropped); clamped off +-1 so atanh stays finite
             if cfg.bc_loss == "mse":

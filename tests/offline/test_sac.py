@@ -297,3 +297,41 @@ def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented()
         fit(m, sb, 3)
         results.append([p.clone() for p in m.parameters()])
     assert all(torch.equal(a, c) for a, c in zip(*results))
+
+
+@pytest.mark.parametrize("chunk", [1, 4])
+def test_encoder_grad_critic_bc_lets_the_bc_term_train_the_encoder_and_nothing_else_changes(chunk):
+    """With the critic's learning rate 0, only the BC term can move the image encoder: it stays put under "critic"
+    (DrQ: the actor reads detached features) and moves under "critic+bc". On state-only data the option changes no
+    bit."""
+    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
+    g = torch.Generator().manual_seed(1)
+    acts = torch.rand(8, 2, generator=g) * 2 - 1
+    b = {"obs": {"state": torch.randn(8, 3, generator=g), "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g,
+                                                                              dtype=torch.uint8)},
+         "actions": acts, "rewards": torch.randn(8, generator=g), "terminated": torch.zeros(8, dtype=torch.bool)}
+    if chunk > 1:
+        b["bc_actions"] = acts[:, None].expand(8, chunk, 2).contiguous()
+    b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
+    moved = {}
+    for grad in ("critic", "critic+bc"):
+        torch.manual_seed(0)
+        m = SACBC(spec, SACConfig(hidden=(32,), batch_size=8, critic_lr=0.0, encoder_grad=grad, action_chunk=chunk,
+                                  bc_loss="mse" if chunk > 1 else "nll"), -torch.ones(2), torch.ones(2))
+        before = [p.clone() for p in m.encoder.parameters()]
+        out = fit(m, b, 2)
+        assert all(torch.isfinite(v).all() for v in out.values())
+        moved[grad] = any(not torch.equal(p0, p) for p0, p in zip(before, m.encoder.parameters()))
+    assert moved == {"critic": False, "critic+bc": True}
+    sspec = EnvSpec({"state": (3,)}, (2,), None, 1, torch.device("cpu"), "manipulation")
+    sb = {**b, "obs": {"state": b["obs"]["state"]}, "next_obs": {"state": b["next_obs"]["state"]}}
+    results = []
+    for grad in ("critic", "critic+bc"):
+        torch.manual_seed(0)
+        m = SACBC(sspec, SACConfig(hidden=(32,), batch_size=8, encoder_grad=grad, action_chunk=chunk,
+                                   bc_loss="mse" if chunk > 1 else "nll"), -torch.ones(2), torch.ones(2))
+        fit(m, sb, 3)
+        results.append([p.clone() for p in m.parameters()])
+    assert all(torch.equal(a, c) for a, c in zip(*results))
+    with pytest.raises(ValueError, match="encoder_grad='actor'.*critic, critic\\+bc"):
+        SACConfig(encoder_grad="actor")
