@@ -102,7 +102,8 @@ class SACConfig:
     encoder_grad: str = "critic"
     """SAC+BC on images: what trains the image encoder (and its proprio layer). ``critic``: the critic loss alone, the
     actor reading detached features (DrQ's convention, the paper's learner); ``critic+bc``: the BC term's gradient
-    too, through a second encoder pass (the actor's Q term still reads detached features, so it cannot shape them).
+    too: the critic's optimiser steps the encoder on critic loss + lambda_BC * BC (one Adam, so lambda_BC sets the
+    balance), while the actor's own update, Q term included, still reads detached features.
     State-only observations (no encoder parameters): no effect. BC alone always trains it with the BC term."""
 
     def __post_init__(self) -> None:
@@ -243,12 +244,11 @@ class SACBC(nn.Module):
             high = torch.as_tensor(action_high, dtype=torch.float32).reshape(-1)
             self.register_buffer("act_center", (high + low) / 2)
             self.register_buffer("act_half", ((high - low) / 2).clamp_min(1e-6))
-        # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it; so it
-        # does beside the critic with encoder_grad "critic+bc" (the encoder is then in both optimizers)
+        # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it; with
+        # encoder_grad "critic+bc" the critic's optimiser steps it on the critic loss + lambda_BC * BC
         self._bc_trains_encoder = (cfg.algo == "sac_bc" and cfg.encoder_grad == "critic+bc"
                                    and any(True for _ in self.encoder.parameters()))
-        actor_params = [*self.actor.parameters(),
-                        *(self.encoder.parameters() if cfg.algo == "bc" or self._bc_trains_encoder else ())]
+        actor_params = [*self.actor.parameters(), *(self.encoder.parameters() if cfg.algo == "bc" else ())]
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)
         self.alpha_opt = torch.optim.Adam([self.log_alpha], lr=cfg.alpha_lr)
@@ -329,6 +329,24 @@ class SACBC(nn.Module):
             chunk = torch.cat([a.unsqueeze(1), chunk[:, 1:]], dim=1)
         return chunk
 
+    def _bc_term(self, out: torch.Tensor, bc_act: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
+        """The BC term of the actor's output ``out``: the dataset action's cross-entropy (discrete); the chunk's
+        (K > 1, ``_bc_chunk``); else the squared error of tanh(mean) (``mse``) or the negative log-likelihood under
+        the tanh-Gaussian (its constant change-of-variables term dropped; clamped off +-1 so atanh stays finite)."""
+        if self.discrete:
+            return F.nll_loss(F.log_softmax(out, dim=-1), bc_act.long().reshape(-1))
+        if self.chunk > 1:
+            return self._bc_chunk(out, bc_act, mask)
+        mu, log_std = out.chunk(2, dim=-1)
+        return self._bc_single(mu, log_std.clamp(-5.0, 2.0), bc_act)
+
+    def _bc_single(self, mu: torch.Tensor, log_std: torch.Tensor, bc_act: torch.Tensor) -> torch.Tensor:
+        """One-step continuous BC term from the pre-squash mean and (clamped) log-std."""
+        if self.cfg.bc_loss == "mse":
+            return (torch.tanh(mu) - self.to_norm(bc_act)).pow(2).sum(-1).mean()
+        u = torch.atanh(self.to_norm(bc_act).clamp(-1 + 1e-3, 1 - 1e-3))
+        return (0.5 * ((u - mu) / log_std.exp()).pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
+
     def _bc_chunk(self, out: torch.Tensor, bc_act: torch.Tensor, mask: torch.Tensor | None) -> torch.Tensor:
         """The BC term of a chunked actor: per step the dataset action's squared error or likelihood (as for
         K = 1), averaged over the valid steps of each sample's chunk, then over the batch."""
@@ -380,36 +398,30 @@ class SACBC(nn.Module):
             else:
                 q = self._q(self.critics, feat, self.to_norm(act))
             critic_loss = (q - y.unsqueeze(0)).pow(2).mean(1).sum()
+            loss = critic_loss
+            if self._bc_trains_encoder:  # the encoder's step follows the critic loss + lambda_BC * BC (one optimiser;
+                # the actor's gradients of this pass are cleared before its own update)
+                loss = loss + cfg.bc_weight * self._bc_term(self.actor(feat), bc_act, batch.get("bc_mask"))
             self.critic_opt.zero_grad(set_to_none=True)
-            critic_loss.backward()
+            loss.backward()
             self.critic_opt.step()
             out["offline/critic_loss"] = critic_loss.detach()
             out["offline/q_mean"] = q.detach().mean()
         afeat = feat if cfg.algo == "bc" else feat.detach()  # SAC+BC: the critic trains the encoder, not the actor
-        # encoder_grad "critic+bc": the BC term reads a fresh encoder pass (the critic's graph is spent), so its
-        # gradient reaches the encoder; the Q and entropy terms keep the detached features
-        bfeat = self.features(obs) if self._bc_trains_encoder else afeat
+        out_a = self.actor(afeat)
         if self.discrete:
-            probs, logp = self._policy(afeat)
-            bc = F.nll_loss(logp if bfeat is afeat else self._policy(bfeat)[1], bc_act.long().reshape(-1))
+            logp = F.log_softmax(out_a, dim=-1)
+            probs = logp.exp()
             entropy = -(probs * logp).sum(-1)
-        elif self.chunk > 1:
-            out_a = self.actor(afeat)
-            a, logp, mu, log_std = self._gaussian(out_a, generator)
-            bc = self._bc_chunk(out_a if bfeat is afeat else self.actor(bfeat), bc_act, batch.get("bc_mask"))
-            entropy = -logp
         else:
-            a, logp, mu, log_std = self._policy(afeat, generator)
-            if bfeat is not afeat:  # the BC term's mean and log-std from the encoder-training pass (no draw)
-                _, _, mu, log_std = self._gaussian(self.actor(bfeat), deterministic=True)
-            # negative log-likelihood of the dataset action under the tanh-Gaussian (its constant
-            # change-of-variables term dropped); clamped off +-1 so atanh stays finite
-            if cfg.bc_loss == "mse":
-                bc = (torch.tanh(mu) - self.to_norm(bc_act)).pow(2).sum(-1).mean()
-            else:
-                u = torch.atanh(self.to_norm(bc_act).clamp(-1 + 1e-3, 1 - 1e-3))
-                bc = (0.5 * ((u - mu) / log_std.exp()).pow(2) + log_std + 0.5 * math.log(2 * math.pi)).sum(-1).mean()
+            a, logp, mu, log_std = self._gaussian(out_a, generator)
             entropy = -logp
+        if self.discrete:  # the BC term from the same tensors as the SAC terms
+            bc = F.nll_loss(logp, bc_act.long().reshape(-1))
+        elif self.chunk > 1:
+            bc = self._bc_chunk(out_a, bc_act, batch.get("bc_mask"))
+        else:
+            bc = self._bc_single(mu, log_std, bc_act)
         actor_loss = cfg.bc_weight * bc
         if cfg.algo == "sac_bc":
             if self.discrete:

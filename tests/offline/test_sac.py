@@ -300,10 +300,11 @@ def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented()
 
 
 @pytest.mark.parametrize("chunk", [1, 4])
-def test_encoder_grad_critic_bc_lets_the_bc_term_train_the_encoder_and_nothing_else_changes(chunk):
-    """With the critic's learning rate 0, only the BC term can move the image encoder: it stays put under "critic"
-    (DrQ: the actor reads detached features) and moves under "critic+bc". On state-only data the option changes no
-    bit."""
+def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_only(chunk):
+    """One update: "critic+bc" steps the image encoder on critic loss + lambda_BC * BC, so the encoder moves
+    differently from "critic" (DrQ: the actor reads detached features) while the critics and the actor, whose
+    gradients the BC term does not reach through the encoder's step, move the same; with lambda_BC = 0 the two
+    settings give the same bits. On state-only data (no encoder parameters) the option changes no bit."""
     spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
     g = torch.Generator().manual_seed(1)
     acts = torch.rand(8, 2, generator=g) * 2 - 1
@@ -313,25 +314,27 @@ def test_encoder_grad_critic_bc_lets_the_bc_term_train_the_encoder_and_nothing_e
     if chunk > 1:
         b["bc_actions"] = acts[:, None].expand(8, chunk, 2).contiguous()
     b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
-    moved = {}
-    for grad in ("critic", "critic+bc"):
+
+    def one_update(grad: str, bc_weight: float, data: dict = b, sp: EnvSpec = spec) -> dict[str, list[torch.Tensor]]:
         torch.manual_seed(0)
-        m = SACBC(spec, SACConfig(hidden=(32,), batch_size=8, critic_lr=0.0, encoder_grad=grad, action_chunk=chunk,
-                                  bc_loss="mse" if chunk > 1 else "nll"), -torch.ones(2), torch.ones(2))
-        before = [p.clone() for p in m.encoder.parameters()]
-        out = fit(m, b, 2)
+        m = SACBC(sp, SACConfig(hidden=(32,), batch_size=8, encoder_grad=grad, action_chunk=chunk,
+                                bc_weight=bc_weight, bc_loss="mse" if chunk > 1 else "nll"),
+                  -torch.ones(2), torch.ones(2))
+        out = fit(m, data, 1)
         assert all(torch.isfinite(v).all() for v in out.values())
-        moved[grad] = any(not torch.equal(p0, p) for p0, p in zip(before, m.encoder.parameters()))
-    assert moved == {"critic": False, "critic+bc": True}
+        return {k: [p.detach().clone() for p in getattr(m, k).parameters()] for k in ("encoder", "critics", "actor")}
+
+    def same(x: list[torch.Tensor], y: list[torch.Tensor]) -> bool:
+        return all(torch.equal(p, q) for p, q in zip(x, y, strict=True))
+
+    drq, both = one_update("critic", 1.0), one_update("critic+bc", 1.0)
+    assert same(drq["critics"], both["critics"]) and same(drq["actor"], both["actor"])
+    assert not same(drq["encoder"], both["encoder"])
+    drq0, both0 = one_update("critic", 0.0), one_update("critic+bc", 0.0)
+    assert all(same(drq0[k], both0[k]) for k in drq0)
     sspec = EnvSpec({"state": (3,)}, (2,), None, 1, torch.device("cpu"), "manipulation")
     sb = {**b, "obs": {"state": b["obs"]["state"]}, "next_obs": {"state": b["next_obs"]["state"]}}
-    results = []
-    for grad in ("critic", "critic+bc"):
-        torch.manual_seed(0)
-        m = SACBC(sspec, SACConfig(hidden=(32,), batch_size=8, encoder_grad=grad, action_chunk=chunk,
-                                   bc_loss="mse" if chunk > 1 else "nll"), -torch.ones(2), torch.ones(2))
-        fit(m, sb, 3)
-        results.append([p.clone() for p in m.parameters()])
-    assert all(torch.equal(a, c) for a, c in zip(*results))
+    s1, s2 = one_update("critic", 1.0, sb, sspec), one_update("critic+bc", 1.0, sb, sspec)
+    assert all(same(s1[k], s2[k]) for k in s1)
     with pytest.raises(ValueError, match="encoder_grad='actor'.*critic, critic\\+bc"):
         SACConfig(encoder_grad="actor")
