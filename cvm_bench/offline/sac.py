@@ -409,19 +409,15 @@ class SACBC(nn.Module):
             out["offline/q_mean"] = q.detach().mean()
         afeat = feat if cfg.algo == "bc" else feat.detach()  # SAC+BC: the critic trains the encoder, not the actor
         out_a = self.actor(afeat)
-        if self.discrete:
+        if self.discrete:  # the BC term from the same tensors as the SAC terms
             logp = F.log_softmax(out_a, dim=-1)
             probs = logp.exp()
             entropy = -(probs * logp).sum(-1)
+            bc = F.nll_loss(logp, bc_act.long().reshape(-1))
         else:
             a, logp, mu, log_std = self._gaussian(out_a, generator)
             entropy = -logp
-        if self.discrete:  # the BC term from the same tensors as the SAC terms
-            bc = F.nll_loss(logp, bc_act.long().reshape(-1))
-        elif self.chunk > 1:
-            bc = self._bc_chunk(out_a, bc_act, batch.get("bc_mask"))
-        else:
-            bc = self._bc_single(mu, log_std, bc_act)
+            bc = self._bc_chunk(out_a, bc_act, batch.get("bc_mask")) if self.chunk > 1 else self._bc_single(mu, log_std, bc_act)
         actor_loss = cfg.bc_weight * bc
         if cfg.algo == "sac_bc":
             if self.discrete:
