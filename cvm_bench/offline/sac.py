@@ -247,7 +247,7 @@ class SACBC(nn.Module):
         # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it; with
         # encoder_grad "critic+bc" the critic's optimiser steps it on the critic loss + lambda_BC * BC
         self._bc_trains_encoder = (cfg.algo == "sac_bc" and cfg.encoder_grad == "critic+bc"
-                                   and any(True for _ in self.encoder.parameters()))
+                                   and next(self.encoder.parameters(), None) is not None)
         actor_params = [*self.actor.parameters(), *(self.encoder.parameters() if cfg.algo == "bc" else ())]
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)

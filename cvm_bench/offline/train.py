@@ -228,9 +228,10 @@ class OfflineTrainer:
         """ValueError naming both unless the evaluation env's observations and actions (``env_spec``, an EnvSpec)
         have the dataset's shapes: a dataset collected before the task's observations changed would otherwise
         train to the end and fail at the first evaluation. The run loop calls it before training."""
-        mine = self.data.spec(1, self.device)  # (the discrete action count is the card's, checked at loading)
-        have = ({k: tuple(v) for k, v in mine.obs_shapes.items()}, tuple(mine.action_shape))
-        want = ({k: tuple(v) for k, v in env_spec.obs_shapes.items()}, tuple(env_spec.action_shape))
+        def shapes(spec) -> tuple[dict, tuple]:  # (the discrete action count is the card's, checked at loading)
+            return {k: tuple(v) for k, v in spec.obs_shapes.items()}, tuple(spec.action_shape)
+
+        have, want = shapes(self.data.spec(1, self.device)), shapes(env_spec)
         if have != want:
             raise ValueError(f"dataset {str(self.dataset_dir)!r} holds observations {have[0]} and actions of shape "
                              f"{have[1]}, but the evaluation env of {self.cfg.task} gives observations {want[0]} and "
