@@ -7,8 +7,8 @@ them. Images stay in their integer dtype until :class:`ImageEncoder` (the only p
 turns pixels into floats), so rollouts and replay buffers hold uint8/int16.
 
 - :func:`mlp`: the one MLP builder (policy heads, latent encoders, dynamics heads).
-- :class:`ImageEncoder`: the one conv encoder (NatureCNN, as ManiSkill's PPO rgb baseline)
-  over all cameras' rgb and depth channels.
+- :class:`ImageEncoder`: the one conv encoder (NatureCNN, as ManiSkill's PPO rgb baseline, or
+  keypoints through a spatial softmax) over all cameras' rgb and depth channels.
 - :class:`ObsEncoder`: the policy's trunk; :class:`ActorCritic`: the PPO policy and value.
 - :class:`PhiNet` / :func:`make_phi`: the latent encoder phi(s) of the intrinsic rewards.
 """
@@ -90,17 +90,44 @@ def image_planes(obs: Obs, keys: list[str]) -> torch.Tensor:
     return torch.cat(planes, dim=-1).permute(0, 3, 1, 2)
 
 
+IMAGE_ARCHS = ("nature", "spatial_softmax")
+
+
+class SpatialSoftmax(nn.Module):
+    """(B, K, H, W) maps -> (B, 2K) expected image coordinates (x, y in [-1, 1]) of each map's softmax over H x W,
+    with one learned temperature (Levine et al., 2016; robomimic's image policies)."""
+
+    def __init__(self, h: int, w: int):
+        super().__init__()
+        ys, xs = torch.meshgrid(torch.linspace(-1.0, 1.0, h), torch.linspace(-1.0, 1.0, w), indexing="ij")
+        self.register_buffer("grid", torch.stack([xs.reshape(-1), ys.reshape(-1)], dim=1))  # (H*W, 2)
+        self.log_temperature = nn.Parameter(torch.zeros(()))
+
+    def forward(self, maps: torch.Tensor) -> torch.Tensor:
+        b, k = maps.shape[:2]
+        attention = torch.softmax(maps.reshape(b, k, -1) / self.log_temperature.exp(), dim=-1)  # (B, K, H*W)
+        return (attention @ self.grid).reshape(b, 2 * k)
+
+
 class ImageEncoder(nn.Module):
     """The conv encoder: all cameras' rgb + depth (B, H, W, C) -> (B, out_dim) float32, ReLU features.
 
-    NatureCNN (Mnih et al., 2015; ManiSkill's PPO rgb baseline): conv 32 8x8/4, 64 4x4/2,
-    64 3x3/1, then Linear + ReLU. Images smaller than 36 px (down to 12 px) use the same three
-    layers with 4x4/2, 3x3/1, 3x3/1 kernels so tiny cameras still work. Orthogonal init.
+    ``arch="nature"`` (the default): NatureCNN (Mnih et al., 2015; ManiSkill's PPO rgb baseline): conv 32 8x8/4,
+    64 4x4/2, 64 3x3/1, then Linear + ReLU. Images smaller than 36 px (down to 12 px) use the same three layers with
+    4x4/2, 3x3/1, 3x3/1 kernels so tiny cameras still work.
+    ``arch="spatial_softmax"``: conv 32 5x5/2 (3x3/1 below 36 px), conv 32 3x3/1, a 1x1 conv to 32 keypoint maps,
+    a :class:`SpatialSoftmax` (each map's expected x, y), then Linear + ReLU: features that say where things are
+    (the standard image encoder of behaviour cloning from few demos), at about 3x NatureCNN's cost at 64x64.
+    Orthogonal init.
     """
 
-    def __init__(self, spec: EnvSpec, out_dim: int = 256):
+    KEYPOINTS = 32
+
+    def __init__(self, spec: EnvSpec, out_dim: int = 256, arch: str = "nature"):
         super().__init__()
         check_obs_shapes(spec, "ImageEncoder")
+        if arch not in IMAGE_ARCHS:
+            raise ValueError(f"ImageEncoder: arch={arch!r}; valid values: {', '.join(IMAGE_ARCHS)}")
         self.keys = [k for k in IMAGE_KEYS if k in spec.obs_shapes]
         if not self.keys:
             raise ValueError(f"ImageEncoder: spec has no image key {list(IMAGE_KEYS)}: {spec.obs_shapes}")
@@ -108,13 +135,23 @@ class ImageEncoder(nn.Module):
         channels = sum(spec.obs_shapes[k][2] for k in self.keys)
         if min(h, w) < 12:
             raise ValueError(f"ImageEncoder: images must be at least 12x12, got {h}x{w}")
-        kernels = ((8, 4), (4, 2), (3, 1)) if min(h, w) >= 36 else ((4, 2), (3, 1), (3, 1))
+        self.arch = arch
+        if arch == "nature":
+            kernels, widths = ((8, 4), (4, 2), (3, 1)) if min(h, w) >= 36 else ((4, 2), (3, 1), (3, 1)), (32, 64, 64)
+        else:
+            kernels, widths = ((5, 2), (3, 1)) if min(h, w) >= 36 else ((3, 1), (3, 1)), (32, 32)
         layers: list[nn.Module] = []
         c = channels
-        for out_c, (k, s) in zip((32, 64, 64), kernels):
+        for out_c, (k, s) in zip(widths, kernels):
             layers += [layer_init(nn.Conv2d(c, out_c, k, stride=s)), nn.ReLU()]
             c = out_c
-        self.cnn = nn.Sequential(*layers, nn.Flatten())
+        if arch == "nature":
+            self.cnn = nn.Sequential(*layers, nn.Flatten())
+        else:
+            layers.append(layer_init(nn.Conv2d(c, self.KEYPOINTS, 1)))
+            with torch.no_grad():
+                mh, mw = nn.Sequential(*layers)(torch.zeros(1, channels, h, w)).shape[2:]
+            self.cnn = nn.Sequential(*layers, SpatialSoftmax(mh, mw))
         with torch.no_grad():
             n_flat = self.cnn(torch.zeros(1, channels, h, w)).shape[1]
         self.proj = nn.Sequential(layer_init(nn.Linear(n_flat, out_dim)), nn.ReLU())
@@ -128,15 +165,16 @@ class ObsEncoder(nn.Module):
     """The policy's trunk: observation dict -> feature (B, out_dim) float32.
 
     State-only: identity on ``state`` (out_dim = D), the MLP heads do the work.
-    Images: :class:`ImageEncoder` to ``image_dim``; with ``state`` present it is fused with a
+    Images: :class:`ImageEncoder` (``image_arch``) to ``image_dim``; with ``state`` present it is fused with a
     one-layer state MLP (``state_dim``).
     """
 
-    def __init__(self, spec: EnvSpec, image_dim: int = 256, state_dim: int = 256):
+    def __init__(self, spec: EnvSpec, image_dim: int = 256, state_dim: int = 256, image_arch: str = "nature"):
         super().__init__()
         check_obs_shapes(spec, "ObsEncoder")
         self.has_state = "state" in spec.obs_shapes
-        self.image = ImageEncoder(spec, image_dim) if any(k in spec.obs_shapes for k in IMAGE_KEYS) else None
+        has_images = any(k in spec.obs_shapes for k in IMAGE_KEYS)
+        self.image = ImageEncoder(spec, image_dim, image_arch) if has_images else None
         if self.image is None:
             (self.out_dim,) = spec.obs_shapes["state"]
             return

@@ -38,7 +38,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from cvm_bench.agents import sampling
-from cvm_bench.agents.networks import IMAGE_KEYS, ObsEncoder
+from cvm_bench.agents.networks import IMAGE_ARCHS, IMAGE_KEYS, ObsEncoder
 from cvm_bench.agents.types import EnvSpec, Obs
 
 ALGOS = ("sac_bc", "bc")
@@ -99,6 +99,9 @@ class SACConfig:
     shift_pad: int = 4
     """Image observations: DrQ's random shift, each image of a minibatch moved by up to ``shift_pad`` pixels each
     way (replicate padding), obs and next obs independently; 0 turns it off. State-only data: no effect (no draw)."""
+    image_encoder: str = "nature"
+    """Image observations: the image encoder's architecture (``networks.ImageEncoder``): ``nature`` (NatureCNN, the
+    project's default) or ``spatial_softmax`` (keypoints: each of 32 feature maps' expected image position)."""
     encoder_grad: str = "critic"
     """SAC+BC on images: what trains the image encoder (and its proprio layer). ``critic``: the critic loss alone, the
     actor reading detached features (DrQ's convention, the paper's learner); ``critic+bc``: the BC term's gradient
@@ -119,7 +122,7 @@ class SACConfig:
         if self.shift_pad < 0:
             raise ValueError(f"SACConfig.shift_pad={self.shift_pad!r} must be >= 0")
         for name, valid in (("chunk_pad", CHUNK_PADS), ("action_bounds", ACTION_BOUNDS),
-                            ("encoder_grad", ENCODER_GRADS)):
+                            ("encoder_grad", ENCODER_GRADS), ("image_encoder", IMAGE_ARCHS)):
             if getattr(self, name) not in valid:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r}; valid values: {', '.join(valid)}")
         if self.action_chunk < 1:
@@ -221,7 +224,7 @@ class SACBC(nn.Module):
         if self.discrete and self.chunk > 1:
             raise ValueError(f"SACConfig.action_chunk={self.chunk} applies to continuous actions; this dataset's "
                              f"actions are discrete ({A} of them): use action_chunk=1")
-        self.encoder = ObsEncoder(spec)
+        self.encoder = ObsEncoder(spec, image_arch=cfg.image_encoder)
         F_in = self.encoder.out_dim
         self.actor = _mlp(F_in, cfg.hidden, A if self.discrete else 2 * A * self.chunk)
         q_in = F_in if self.discrete else F_in + A
@@ -229,7 +232,7 @@ class SACBC(nn.Module):
         self.critics = nn.ModuleList(_mlp(q_in, cfg.hidden, q_out) for _ in range(cfg.num_q))
         self.target_critics = nn.ModuleList(_mlp(q_in, cfg.hidden, q_out) for _ in range(cfg.num_q))
         self.target_critics.load_state_dict(self.critics.state_dict())
-        self.target_encoder = ObsEncoder(spec)
+        self.target_encoder = ObsEncoder(spec, image_arch=cfg.image_encoder)
         self.target_encoder.load_state_dict(self.encoder.state_dict())
         for p in (*self.target_critics.parameters(), *self.target_encoder.parameters()):
             p.requires_grad_(False)

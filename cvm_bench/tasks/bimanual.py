@@ -26,7 +26,8 @@ privileged:
   depth. No pose of the pepper or the distractors, nor which object is the target, is in any of them.
 - ``"state"``/``"state_dict"`` (privileged ground truth): as above without images, plus
   ``extra.object_poses`` (pepper and distractors in a per-episode random order), ``object_present``,
-  ``target_onehot`` and the TCP-to-pepper vectors.
+  ``target_onehot`` and the TCP-to-pepper vectors. ``state_objects="target"`` keeps the pepper's pose alone
+  (a scene without distractors' layout: CVM-TargetedHandover-v1's 144-d state becomes Handover's 65-d one).
 
 Camera size: ``camera_size=128`` by default; the paper's manipulation runs use 224 (``camera_size=224``).
 On a CPU the cost is the number of cameras, not their size (lavapipe, `benchmarks/task_speed.py --groups
@@ -158,8 +159,14 @@ class BimanualPepperEnv(BaseEnv):
             ``("panda", "panda")`` (the same arms without wrist cameras: the top camera alone, the CPU
             camera option, about 7x the steps/s of three cameras on lavapipe); a list is accepted;
             anything else is a ValueError.
+        state_objects: which objects the ``state`` observations describe: ``"all"`` (the default: the pepper
+            and every distractor slot, in a per-episode random order behind a one-hot, plus the target's own
+            pose where there are distractors) or ``"target"`` (the pepper alone: the layout of a scene without
+            distractors, the same vector as CVM-Handover-v1's; the scripted solvers never read the distractors,
+            so their demos are a function of this state). Privileged either way; no effect on images.
     """
 
+    STATE_OBJECTS = ("all", "target")
     SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam"), ("panda", "panda")]
     agent: MultiAgent[tuple[PandaWristCam, PandaWristCam]]
 
@@ -188,12 +195,14 @@ class BimanualPepperEnv(BaseEnv):
         robot_init_qpos_noise: float = 0.02,
         num_distractors: int | tuple[int, int] | list[int] | None = None,
         camera_size: int = 128,
+        state_objects: str = "all",
         **kwargs,
     ):
         unknown = sorted(set(kwargs) - _BASE_ENV_KWARGS)
         if unknown:
             valid = sorted(
-                _BASE_ENV_KWARGS | {"robot_uids", "robot_init_qpos_noise", "num_distractors", "camera_size"}
+                _BASE_ENV_KWARGS
+                | {"robot_uids", "robot_init_qpos_noise", "num_distractors", "camera_size", "state_objects"}
             )
             raise TypeError(f"{type(self).__name__}: unknown keyword argument(s) {unknown}; valid: {valid}")
         if not isinstance(robot_init_qpos_noise, (int, float)) or not 0 <= robot_init_qpos_noise <= 0.5:
@@ -207,6 +216,9 @@ class BimanualPepperEnv(BaseEnv):
         if isinstance(camera_size, bool) or not isinstance(camera_size, int) or not 16 <= camera_size <= 1024:
             raise ValueError(f"camera_size must be an int in [16, 1024], got {camera_size!r}")
         self.camera_size = camera_size
+        if state_objects not in self.STATE_OBJECTS:
+            raise ValueError(f"state_objects must be one of {list(self.STATE_OBJECTS)}, got {state_objects!r}")
+        self.state_objects = state_objects
         # width/height given without a camera name apply to every camera, the agents' wrist cameras too.
         sensor_configs = dict(kwargs.pop("sensor_configs", None) or {})
         sensor_configs.setdefault("width", camera_size)
@@ -468,21 +480,25 @@ class BimanualPepperEnv(BaseEnv):
         left_tcp, right_tcp = self.left_agent.tcp.pose, self.right_agent.tcp.pose
         obs = dict(left_tcp_pose=left_tcp.raw_pose, right_tcp_pose=right_tcp.raw_pose)
         if "state" in self.obs_mode:
-            # Objects in a per-episode random order, so the target's identity is carried by the one-hot.
-            n, m = self.num_envs, 1 + len(self.distractors)
-            order = self.object_order
-            poses = torch.gather(self._object_poses(), 1, order[..., None].expand(n, m, 7))
-            present = torch.cat(
-                [torch.ones((n, 1), dtype=torch.bool, device=self.device), self.distractor_active], 1
-            )
+            n = self.num_envs
+            if self.state_objects == "target":  # the pepper alone: a scene without distractors' layout
+                ones = torch.ones((n, 1), device=self.device)
+                poses, present, onehot = self.pepper.pose.raw_pose, ones, ones
+            else:  # objects in a per-episode random order, so the target's identity is carried by the one-hot
+                m, order = 1 + len(self.distractors), self.object_order
+                poses = torch.gather(self._object_poses(), 1, order[..., None].expand(n, m, 7)).reshape(n, m * 7)
+                present = torch.cat(
+                    [torch.ones((n, 1), dtype=torch.bool, device=self.device), self.distractor_active], 1
+                )
+                present, onehot = torch.gather(present, 1, order).float(), (order == 0).float()
             obs.update(
-                object_poses=poses.reshape(n, m * 7),
-                object_present=torch.gather(present, 1, order).float(),
-                target_onehot=(order == 0).float(),
+                object_poses=poses,
+                object_present=present,
+                target_onehot=onehot,
                 left_tcp_to_target=self.pepper.pose.p - left_tcp.p,
                 right_tcp_to_target=self.pepper.pose.p - right_tcp.p,
             )
-            if self.distractors:  # the target's pose itself, as ManiSkill's states give the task's object (its
+            if self.distractors and self.state_objects == "all":  # the target's pose itself, as ManiSkill's states give the task's object (its
                 # orientation is otherwise only in the shuffled object_poses, behind the one-hot)
                 obs["target_pose"] = self.pepper.pose.raw_pose
         return obs

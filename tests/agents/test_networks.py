@@ -7,7 +7,15 @@ import torch
 from torch import nn
 
 from cvm_bench.agents.intrinsic import make, names
-from cvm_bench.agents.networks import ActorCritic, ImageEncoder, encode_chunked, make_phi, mlp
+from cvm_bench.agents.networks import (
+    ActorCritic,
+    ImageEncoder,
+    ObsEncoder,
+    SpatialSoftmax,
+    encode_chunked,
+    make_phi,
+    mlp,
+)
 from cvm_bench.agents.types import EnvSpec
 
 STATE_SPEC = EnvSpec(obs_shapes={"state": (6,)}, action_shape=(2,), num_actions=None, num_envs=4)
@@ -58,6 +66,52 @@ def test_image_encoder_nature_cnn_and_small_images():
         assert not torch.allclose(small(alt), out), key
     with pytest.raises(ValueError, match="12x12"):
         ImageEncoder(EnvSpec({"depth": (8, 8, 1)}, (2,), None, 1))
+
+
+def test_spatial_softmax_gives_each_maps_expected_position():
+    ss = SpatialSoftmax(5, 9)
+    maps = torch.full((2, 3, 5, 9), -1e4)
+    maps[0, 0, 0, 0] = maps[0, 1, 4, 8] = maps[0, 2, 2, 4] = 0.0  # one peak each: corners and centre
+    maps[1] = 0.0  # flat maps: the image centre
+    maps[1, 1, 1, 2] = maps[1, 1, 3, 6] = 10.0  # two equal peaks: their midpoint (x = 0, y = 0)
+    out = ss(maps).reshape(2, 3, 2)  # (x, y) in [-1, 1], x along the width
+    want = torch.tensor([[[-1.0, -1.0], [1.0, 1.0], [0.0, 0.0]], [[0.0, 0.0], [0.0, 0.0], [0.0, 0.0]]])
+    torch.testing.assert_close(out, want, atol=1e-3, rtol=0)
+    # a lower temperature sharpens a soft peak towards its argmax
+    soft = torch.zeros(1, 1, 5, 9)
+    soft[0, 0, 4, 8] = 2.0
+    far = ss(soft)[0, 0].item()
+    with torch.no_grad():
+        ss.log_temperature.fill_(-3.0)
+    assert ss(soft)[0, 0].item() > far + 0.5 and ss(soft)[0, 0].item() == pytest.approx(1.0, abs=1e-3)
+
+
+@pytest.mark.parametrize("spec", [EnvSpec({"rgb": (64, 48, 6)}, (2,), None, 1), TINY])
+def test_image_encoder_spatial_softmax_arch(spec):
+    enc = ImageEncoder(spec, out_dim=24, arch="spatial_softmax")
+    convs = [m for m in enc.cnn if isinstance(m, nn.Conv2d)]
+    big = min(spec.obs_shapes["rgb"][:2]) >= 36
+    assert [(c.kernel_size[0], c.stride[0], c.out_channels) for c in convs] == [
+        (5 if big else 3, 2 if big else 1, 32), (3, 1, 32), (1, 1, ImageEncoder.KEYPOINTS)]
+    assert isinstance(enc.cnn[-1], SpatialSoftmax) and enc.proj[0].in_features == 2 * ImageEncoder.KEYPOINTS
+    obs = image_obs(spec)
+    out = enc(obs)
+    assert out.shape == (3, 24) and out.dtype == torch.float32 and torch.all(out >= 0)
+    keypoints = enc.cnn(torch.cat([obs[k].float() for k in enc.keys], -1).permute(0, 3, 1, 2))
+    assert keypoints.abs().max() <= 1.0  # expected positions lie in the image
+    out.sum().backward()  # every parameter, the temperature too, gets a gradient
+    assert all(p.grad is not None and torch.isfinite(p.grad).all() for p in enc.parameters())
+    assert enc.cnn[-1].log_temperature.grad != 0
+    # the same init draws as NatureCNN's up to its layers: the default arch is unchanged by the option
+    torch.manual_seed(0)
+    a = ImageEncoder(spec, 24)
+    torch.manual_seed(0)
+    b = ImageEncoder(spec, 24, arch="nature")
+    assert all(torch.equal(x, y) for x, y in zip(a.state_dict().values(), b.state_dict().values()))
+    with pytest.raises(ValueError, match="arch='resnet'; valid values: nature, spatial_softmax"):
+        ImageEncoder(spec, arch="resnet")
+    fused = ObsEncoder(spec, image_arch="spatial_softmax")
+    assert fused.image.arch == "spatial_softmax" and fused(obs).shape[0] == 3
 
 
 def test_depth_millimetres_and_metres_are_the_same_input():

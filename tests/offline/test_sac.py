@@ -299,6 +299,31 @@ def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented()
     assert all(torch.equal(a, c) for a, c in zip(*results))
 
 
+def test_image_encoder_option_builds_both_encoders_with_it_and_they_learn():
+    from cvm_bench.agents.networks import SpatialSoftmax
+    from cvm_bench.agents.types import EnvSpec
+    from cvm_bench.offline.sac import SACBC, SACConfig
+
+    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
+    g = torch.Generator().manual_seed(1)
+    b = {"obs": {"state": torch.randn(8, 3, generator=g), "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g,
+                                                                              dtype=torch.uint8)},
+         "actions": torch.rand(8, 2, generator=g) * 2 - 1, "rewards": torch.randn(8, generator=g),
+         "terminated": torch.zeros(8, dtype=torch.bool)}
+    b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
+    torch.manual_seed(0)
+    model = SACBC(spec, SACConfig(hidden=(32,), batch_size=8, image_encoder="spatial_softmax"), -torch.ones(2),
+                  torch.ones(2))
+    for enc in (model.encoder, model.target_encoder):
+        assert enc.image.arch == "spatial_softmax" and isinstance(enc.image.cnn[-1], SpatialSoftmax)
+    before = [p.clone() for p in model.encoder.parameters()]
+    out = fit(model, b, 3)
+    assert all(torch.isfinite(v).all() for v in out.values())
+    assert all(not torch.equal(p0, p) for p0, p in zip(before, model.encoder.parameters()))  # temperature too
+    with pytest.raises(ValueError, match="image_encoder='vit'; valid values: nature, spatial_softmax"):
+        SACConfig(image_encoder="vit")
+
+
 @pytest.mark.parametrize("chunk", [1, 4])
 def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_only(chunk):
     """One update: "critic+bc" steps the image encoder on critic loss + lambda_BC * BC, so the encoder moves

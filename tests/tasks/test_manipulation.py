@@ -166,6 +166,32 @@ def test_target_identity_in_state():
     env.close()
 
 
+def test_state_objects_target_is_the_scene_without_distractors_layout():
+    """state_objects="target": the pepper alone in the state (Handover's 65-d layout), the same scene and draws as
+    the default, and the same values as the default's target block; a bad value is named with the valid ones."""
+    obs, bases = {}, {}
+    for mode in ("all", "target"):
+        env = _make("CVM-TargetedHandover-v1", obs_mode="state_dict", state_objects=mode)
+        obs[mode], _ = env.reset(seed=4)
+        bases[mode] = env.unwrapped
+        obs[mode]["flat"] = _make("CVM-TargetedHandover-v1", state_objects=mode).reset(seed=4)[0]
+    handover = _make("CVM-Handover-v1").reset(seed=4)[0]
+    assert obs["target"]["flat"].shape == handover.shape == (1, 65) and obs["all"]["flat"].shape == (1, 144)
+    tgt, full = obs["target"]["extra"], obs["all"]["extra"]
+    assert list(tgt) == list(_make("CVM-Handover-v1", obs_mode="state_dict").reset(seed=4)[0]["extra"])
+    assert torch.equal(tgt["object_poses"], full["target_pose"])  # the pepper's own pose
+    assert torch.equal(tgt["object_present"], torch.ones(1, 1)) and torch.equal(tgt["target_onehot"], torch.ones(1, 1))
+    for k in ("left_tcp_pose", "right_tcp_pose", "left_tcp_to_target", "right_tcp_to_target"):
+        assert torch.equal(tgt[k], full[k]), k
+    assert torch.equal(obs["target"]["agent"]["panda_wristcam-0"]["qpos"], obs["all"]["agent"]["panda_wristcam-0"]["qpos"])
+    # the same scene: distractors placed alike (the observation choice draws nothing)
+    assert torch.equal(bases["target"].distractor_active, bases["all"].distractor_active)
+    for a, b in zip(bases["target"].distractors, bases["all"].distractors):
+        assert torch.equal(a.pose.raw_pose, b.pose.raw_pose)
+    with pytest.raises(ValueError, match=r"state_objects must be one of \['all', 'target'\], got 'pepper'"):
+        _make("CVM-TargetedHandover-v1", state_objects="pepper")
+
+
 def test_clutter_layout():
     """4-8 distractors around the pepper each episode, the rest parked far off the table."""
     env = _make("CVM-TargetedHandover-v1")
