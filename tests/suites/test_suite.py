@@ -58,6 +58,8 @@ def test_builtin_suites_parse_with_the_documented_shapes():
     for r in bim.runs():
         kw = TrainConfig.from_dict(r.config).offline_kwargs
         assert kw["dataset_only_successes"] is True and kw["action_chunk"] == 8 and kw["bc_weight"] == 20.0
+        targeted = r.config["task"] == "CVM-TargetedHandover-v1"  # the target's pose alone in its state
+        assert r.config["env_kwargs"] == {"control_mode": "pd_joint_pos", **({"state_objects": "target"} if targeted else {})}
 
 
 def test_overrides_merge_defaults_then_task_then_method():
