@@ -115,9 +115,10 @@ class ImageEncoder(nn.Module):
     ``arch="nature"`` (the default): NatureCNN (Mnih et al., 2015; ManiSkill's PPO rgb baseline): conv 32 8x8/4,
     64 4x4/2, 64 3x3/1, then Linear + ReLU. Images smaller than 36 px (down to 12 px) use the same three layers with
     4x4/2, 3x3/1, 3x3/1 kernels so tiny cameras still work.
-    ``arch="spatial_softmax"``: conv 32 5x5/2 (3x3/1 below 36 px), conv 32 3x3/1, a 1x1 conv to 32 keypoint maps,
-    a :class:`SpatialSoftmax` (each map's expected x, y), then Linear + ReLU: features that say where things are
-    (the standard image encoder of behaviour cloning from few demos), at about 3x NatureCNN's cost at 64x64.
+    ``arch="spatial_softmax"``: conv 32 8x8/4 (3x3/1 below 36 px), conv 32 3x3/1, a 1x1 conv to 32 keypoint maps,
+    a :class:`SpatialSoftmax` (each map's expected x, y: sub-cell positions from the coarse maps), then Linear +
+    ReLU: features that say where things are (the standard image encoder of behaviour cloning from few demos), at
+    about NatureCNN's cost (a 5x5/2 stem costs about 3x more at 64x64).
     Orthogonal init.
     """
 
@@ -139,7 +140,7 @@ class ImageEncoder(nn.Module):
         if arch == "nature":
             kernels, widths = ((8, 4), (4, 2), (3, 1)) if min(h, w) >= 36 else ((4, 2), (3, 1), (3, 1)), (32, 64, 64)
         else:
-            kernels, widths = ((5, 2), (3, 1)) if min(h, w) >= 36 else ((3, 1), (3, 1)), (32, 32)
+            kernels, widths = ((8, 4), (3, 1)) if min(h, w) >= 36 else ((3, 1), (3, 1)), (32, 32)
         layers: list[nn.Module] = []
         c = channels
         for out_c, (k, s) in zip(widths, kernels):

@@ -92,7 +92,7 @@ def test_image_encoder_spatial_softmax_arch(spec):
     convs = [m for m in enc.cnn if isinstance(m, nn.Conv2d)]
     big = min(spec.obs_shapes["rgb"][:2]) >= 36
     assert [(c.kernel_size[0], c.stride[0], c.out_channels) for c in convs] == [
-        (5 if big else 3, 2 if big else 1, 32), (3, 1, 32), (1, 1, ImageEncoder.KEYPOINTS)]
+        (8 if big else 3, 4 if big else 1, 32), (3, 1, 32), (1, 1, ImageEncoder.KEYPOINTS)]
     assert isinstance(enc.cnn[-1], SpatialSoftmax) and enc.proj[0].in_features == 2 * ImageEncoder.KEYPOINTS
     obs = image_obs(spec)
     out = enc(obs)
