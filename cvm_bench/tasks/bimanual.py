@@ -159,6 +159,10 @@ class BimanualPepperEnv(BaseEnv):
             ``("panda", "panda")`` (the same arms without wrist cameras: the top camera alone, the CPU
             camera option, about 7x the steps/s of three cameras on lavapipe); a list is accepted;
             anything else is a ValueError.
+        camera_view: where the top camera looks from (``CAMERA_VIEWS``): ``"table"`` (the default: high above the
+            table's near edge, the whole table in view) or ``"close"`` (nearer and narrower, over where the task's
+            hands work: Grasp's pick-up area; the handovers' pick-up area and hand-over point), so the pepper
+            covers several times the pixels; the same scene, state and rewards either way.
         state_objects: which objects the ``state`` observations describe: ``"all"`` (the default: the pepper
             and every distractor slot, in a per-episode random order behind a one-hot, plus the target's own
             pose where there are distractors) or ``"target"`` (the pepper alone: the layout of a scene without
@@ -167,6 +171,13 @@ class BimanualPepperEnv(BaseEnv):
     """
 
     STATE_OBJECTS = ("all", "target")
+    CAMERA_VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
+        # (eye, target, vertical fov in rad) of the top camera. "table": high above the near edge, looking down at the
+        # shared workspace (as ALOHA's high camera); straight down from above the centre, the left hand at rest hid
+        # the pepper in many episodes.
+        "table": ((0.6, 0.0, 0.8), (-0.05, 0.0, 0.0), 0.9),
+        "close": ((0.4, -0.06, 0.55), (-0.06, -0.08, 0.06), 0.8),  # pick-up area and hand-over point
+    }
     SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam"), ("panda", "panda")]
     agent: MultiAgent[tuple[PandaWristCam, PandaWristCam]]
 
@@ -195,6 +206,7 @@ class BimanualPepperEnv(BaseEnv):
         robot_init_qpos_noise: float = 0.02,
         num_distractors: int | tuple[int, int] | list[int] | None = None,
         camera_size: int = 128,
+        camera_view: str = "table",
         state_objects: str = "all",
         **kwargs,
     ):
@@ -202,7 +214,8 @@ class BimanualPepperEnv(BaseEnv):
         if unknown:
             valid = sorted(
                 _BASE_ENV_KWARGS
-                | {"robot_uids", "robot_init_qpos_noise", "num_distractors", "camera_size", "state_objects"}
+                | {"robot_uids", "robot_init_qpos_noise", "num_distractors", "camera_size", "camera_view",
+                   "state_objects"}
             )
             raise TypeError(f"{type(self).__name__}: unknown keyword argument(s) {unknown}; valid: {valid}")
         if not isinstance(robot_init_qpos_noise, (int, float)) or not 0 <= robot_init_qpos_noise <= 0.5:
@@ -216,6 +229,9 @@ class BimanualPepperEnv(BaseEnv):
         if isinstance(camera_size, bool) or not isinstance(camera_size, int) or not 16 <= camera_size <= 1024:
             raise ValueError(f"camera_size must be an int in [16, 1024], got {camera_size!r}")
         self.camera_size = camera_size
+        if camera_view not in self.CAMERA_VIEWS:
+            raise ValueError(f"camera_view must be one of {list(self.CAMERA_VIEWS)}, got {camera_view!r}")
+        self.camera_view = camera_view
         if state_objects not in self.STATE_OBJECTS:
             raise ValueError(f"state_objects must be one of {list(self.STATE_OBJECTS)}, got {state_objects!r}")
         self.state_objects = state_objects
@@ -255,10 +271,9 @@ class BimanualPepperEnv(BaseEnv):
 
     @property
     def _default_sensor_configs(self):
-        # High above the table's near edge, looking down at the shared workspace (as ALOHA's high camera).
-        # Straight down from above the centre, the left hand at rest hid the pepper in many episodes.
-        pose = sapien_utils.look_at(eye=[0.6, 0.0, 0.8], target=[-0.05, 0.0, 0.0])
-        return [CameraConfig("top_camera", pose, self.camera_size, self.camera_size, 0.9, 0.01, 10)]
+        eye, target, fov = self.CAMERA_VIEWS[self.camera_view]
+        pose = sapien_utils.look_at(eye=list(eye), target=list(target))
+        return [CameraConfig("top_camera", pose, self.camera_size, self.camera_size, fov, 0.01, 10)]
 
     @property
     def _default_human_render_camera_configs(self):

@@ -29,6 +29,8 @@ class GraspEnv(GraspFacts, BimanualPepperEnv):
     """
 
     MAX_DENSE_REWARD = 5.0
+    CAMERA_VIEWS = {  # "close": the pick-up area alone (one hand, no hand-over)
+        **BimanualPepperEnv.CAMERA_VIEWS, "close": ((0.35, -0.2, 0.55), (0.0, -0.2, 0.0), 0.7)}
 
     def evaluate(self):
         info = self._common_conditions()

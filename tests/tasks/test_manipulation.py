@@ -138,6 +138,30 @@ def test_the_cpu_camera_option_is_the_same_task_seen_by_the_top_camera_alone():
         gym.make("CVM-Grasp-v1", robot_uids=("panda", "panda_wristcam"))
 
 
+@pytest.mark.parametrize("task", ["CVM-Grasp-v1", "CVM-Handover-v1"])
+def test_camera_view_close_moves_the_top_camera_in_and_changes_nothing_else(task):
+    """camera_view="close": the top camera nearer and narrower over the task's workspace (Grasp its own view), so the
+    pepper covers more pixels; the same scene and state. A bad view is named with the valid ones."""
+    kw = dict(robot_uids=["panda", "panda"], camera_size=32)
+    pixels, states = {}, {}
+    for view in ("table", "close"):
+        env = gym.make(task, obs_mode="rgb+segmentation", camera_view=view, **kw)
+        obs, _ = env.reset(seed=1)
+        cam = obs["sensor_data"]["top_camera"]
+        pepper_ids = [int(i) for i in env.unwrapped.pepper.per_scene_id]
+        pixels[view] = int(torch.isin(cam["segmentation"][0, ..., 0].long(), torch.tensor(pepper_ids)).sum())
+        eye = env.unwrapped._sensor_configs["top_camera"].pose.raw_pose[0, :3].tolist()
+        assert eye == pytest.approx(list(type(env.unwrapped).CAMERA_VIEWS[view][0]), abs=1e-6)
+        env.close()
+        env = _make(task, camera_view=view)
+        states[view] = env.reset(seed=1)[0]
+        env.close()
+    assert pixels["close"] >= 2 * pixels["table"] > 0, pixels
+    assert torch.equal(states["close"], states["table"])
+    with pytest.raises(ValueError, match=r"camera_view must be one of \['table', 'close'\], got 'wrist'"):
+        gym.make(task, camera_view="wrist")
+
+
 @pytest.mark.parametrize("control_mode", ["pd_joint_delta_pos", "pd_joint_pos", "pd_ee_delta_pose"])
 def test_control_modes(control_mode):
     env = _make("CVM-Grasp-v1", control_mode=control_mode)
