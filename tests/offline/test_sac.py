@@ -265,9 +265,9 @@ def test_random_shift_is_a_replicate_padded_crop_drawn_per_image():
     assert len({tuple(m.flatten().tolist()) for m in many}) > 5  # the offsets vary
 
 
-def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented():
+def _image_batch():
+    """A tiny image + proprio spec (16x16 rgb, 3-d state, 2-d actions) and a batch of 8 transitions."""
     from cvm_bench.agents.types import EnvSpec
-    from cvm_bench.offline.sac import SACBC, SACConfig
 
     spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
     g = torch.Generator().manual_seed(1)
@@ -276,6 +276,14 @@ def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented()
          "actions": torch.rand(8, 2, generator=g) * 2 - 1, "rewards": torch.randn(8, generator=g),
          "terminated": torch.zeros(8, dtype=torch.bool)}
     b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
+    return spec, b
+
+
+def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented():
+    from cvm_bench.agents.types import EnvSpec
+    from cvm_bench.offline.sac import SACBC, SACConfig
+
+    spec, b = _image_batch()
     torch.manual_seed(0)
     model = SACBC(spec, SACConfig(hidden=(32,), batch_size=8), -torch.ones(2), torch.ones(2))
     before = [p.clone() for p in model.encoder.parameters()]
@@ -301,16 +309,9 @@ def test_image_sac_bc_updates_its_encoder_and_state_only_data_is_not_augmented()
 
 def test_image_encoder_option_builds_both_encoders_with_it_and_they_learn():
     from cvm_bench.agents.networks import SpatialSoftmax
-    from cvm_bench.agents.types import EnvSpec
     from cvm_bench.offline.sac import SACBC, SACConfig
 
-    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
-    g = torch.Generator().manual_seed(1)
-    b = {"obs": {"state": torch.randn(8, 3, generator=g), "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g,
-                                                                              dtype=torch.uint8)},
-         "actions": torch.rand(8, 2, generator=g) * 2 - 1, "rewards": torch.randn(8, generator=g),
-         "terminated": torch.zeros(8, dtype=torch.bool)}
-    b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
+    spec, b = _image_batch()
     torch.manual_seed(0)
     model = SACBC(spec, SACConfig(hidden=(32,), batch_size=8, image_encoder="spatial_softmax"), -torch.ones(2),
                   torch.ones(2))
