@@ -166,7 +166,7 @@ class BimanualPepperEnv(BaseEnv):
         state_objects: which objects the ``state`` observations describe: ``"all"`` (the default: the pepper
             and every distractor slot, in a per-episode random order behind a one-hot, plus the target's own
             pose where there are distractors) or ``"target"`` (the pepper alone: the layout of a scene without
-            distractors, the same vector as CVM-Handover-v1's; the scripted solvers never read the distractors,
+            distractors, CVM-Handover-v1's layout; the scripted solvers never read the distractors,
             so their demos are a function of this state). Privileged either way; no effect on images.
     """
 
