@@ -137,24 +137,23 @@ class ImageEncoder(nn.Module):
         if min(h, w) < 12:
             raise ValueError(f"ImageEncoder: images must be at least 12x12, got {h}x{w}")
         self.arch = arch
+        big = min(h, w) >= 36
         if arch == "nature":
-            kernels, widths = ((8, 4), (4, 2), (3, 1)) if min(h, w) >= 36 else ((4, 2), (3, 1), (3, 1)), (32, 64, 64)
+            kernels, widths = ((8, 4), (4, 2), (3, 1)) if big else ((4, 2), (3, 1), (3, 1)), (32, 64, 64)
         else:
-            kernels, widths = ((8, 4), (3, 1)) if min(h, w) >= 36 else ((3, 1), (3, 1)), (32, 32)
+            kernels, widths = ((8, 4), (3, 1)) if big else ((3, 1), (3, 1)), (32, 32)
         layers: list[nn.Module] = []
         c = channels
         for out_c, (k, s) in zip(widths, kernels):
             layers += [layer_init(nn.Conv2d(c, out_c, k, stride=s)), nn.ReLU()]
             c = out_c
-        if arch == "nature":
-            self.cnn = nn.Sequential(*layers, nn.Flatten())
-        else:
+        if arch == "spatial_softmax":
             layers.append(layer_init(nn.Conv2d(c, self.KEYPOINTS, 1)))
-            with torch.no_grad():
-                mh, mw = nn.Sequential(*layers)(torch.zeros(1, channels, h, w)).shape[2:]
-            self.cnn = nn.Sequential(*layers, SpatialSoftmax(mh, mw))
         with torch.no_grad():
-            n_flat = self.cnn(torch.zeros(1, channels, h, w)).shape[1]
+            maps = nn.Sequential(*layers)(torch.zeros(1, channels, h, w))  # (1, C, H', W')
+        head = nn.Flatten() if arch == "nature" else SpatialSoftmax(*maps.shape[2:])
+        self.cnn = nn.Sequential(*layers, head)
+        n_flat = maps[0].numel() if arch == "nature" else 2 * self.KEYPOINTS
         self.proj = nn.Sequential(layer_init(nn.Linear(n_flat, out_dim)), nn.ReLU())
         self.out_dim = out_dim
 
