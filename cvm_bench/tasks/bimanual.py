@@ -168,9 +168,14 @@ class BimanualPepperEnv(BaseEnv):
             pose where there are distractors) or ``"target"`` (the pepper alone: the layout of a scene without
             distractors, CVM-Handover-v1's layout; the scripted solvers never read the distractors,
             so their demos are a function of this state). Privileged either way; no effect on images.
+        proprio: what each arm's proprioception holds (the ``agent`` observations, in every obs mode):
+            ``"qpos+qvel"`` (the default, ManiSkill's: joint positions and velocities) or ``"qpos"`` (joint positions
+            alone, as the paper's ALOHA proprio vector; the TCP poses stay in ``extra``). With velocities an image
+            policy can read where the arm is heading off them instead of off the pixels.
     """
 
     STATE_OBJECTS = ("all", "target")
+    PROPRIO = ("qpos+qvel", "qpos")
     CAMERA_VIEWS: dict[str, tuple[tuple[float, float, float], tuple[float, float, float], float]] = {
         # (eye, target, vertical fov in rad) of the top camera. "table": high above the near edge, looking down at the
         # shared workspace (as ALOHA's high camera); straight down from above the centre, the left hand at rest hid
@@ -208,6 +213,7 @@ class BimanualPepperEnv(BaseEnv):
         camera_size: int = 128,
         camera_view: str = "table",
         state_objects: str = "all",
+        proprio: str = "qpos+qvel",
         **kwargs,
     ):
         unknown = sorted(set(kwargs) - _BASE_ENV_KWARGS)
@@ -215,7 +221,7 @@ class BimanualPepperEnv(BaseEnv):
             valid = sorted(
                 _BASE_ENV_KWARGS
                 | {"robot_uids", "robot_init_qpos_noise", "num_distractors", "camera_size", "camera_view",
-                   "state_objects"}
+                   "state_objects", "proprio"}
             )
             raise TypeError(f"{type(self).__name__}: unknown keyword argument(s) {unknown}; valid: {valid}")
         if not isinstance(robot_init_qpos_noise, (int, float)) or not 0 <= robot_init_qpos_noise <= 0.5:
@@ -235,6 +241,9 @@ class BimanualPepperEnv(BaseEnv):
         if state_objects not in self.STATE_OBJECTS:
             raise ValueError(f"state_objects must be one of {list(self.STATE_OBJECTS)}, got {state_objects!r}")
         self.state_objects = state_objects
+        if proprio not in self.PROPRIO:
+            raise ValueError(f"proprio must be one of {list(self.PROPRIO)}, got {proprio!r}")
+        self.proprio = proprio
         # width/height given without a camera name apply to every camera, the agents' wrist cameras too.
         sensor_configs = dict(kwargs.pop("sensor_configs", None) or {})
         sensor_configs.setdefault("width", camera_size)
@@ -490,6 +499,12 @@ class BimanualPepperEnv(BaseEnv):
     def _object_poses(self) -> torch.Tensor:
         """(N, 1+D, 7) raw poses of [pepper, distractor 0..D-1] on the env device."""
         return torch.stack([self.pepper.pose.raw_pose] + [d.pose.raw_pose for d in self.distractors], dim=1)
+
+    def _get_obs_agent(self):
+        obs = super()._get_obs_agent()  # {agent uid: {qpos, qvel}}
+        if self.proprio == "qpos":
+            obs = {uid: {k: v for k, v in arm.items() if k != "qvel"} for uid, arm in obs.items()}
+        return obs
 
     def _get_obs_extra(self, info: dict):
         left_tcp, right_tcp = self.left_agent.tcp.pose, self.right_agent.tcp.pose

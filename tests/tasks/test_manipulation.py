@@ -216,6 +216,32 @@ def test_state_objects_target_is_the_scene_without_distractors_layout():
         _make("CVM-TargetedHandover-v1", state_objects="pepper")
 
 
+@pytest.mark.parametrize("task", MANIP)
+def test_proprio_qpos_drops_the_joint_velocities_and_nothing_else(task):
+    """proprio="qpos": each arm's joint positions alone (the paper's proprio vector); the flat state is the
+    default's with the two qvel blocks cut out, the same scene and the same next observation after one step; a bad
+    value is named with the valid ones."""
+    dicts, flats = {}, {}
+    for mode in ("qpos+qvel", "qpos"):
+        env = _make(task, obs_mode="state_dict", proprio=mode)
+        dicts[mode] = env.reset(seed=5)[0]
+        flat_env = _make(task, proprio=mode)
+        flat0 = flat_env.reset(seed=5)[0]
+        flat1 = flat_env.step(_random_actions(flat_env, 1, 0)[0])[0]
+        flats[mode] = (flat0, flat1)
+        env.close()
+        flat_env.close()
+    for uid, arm in dicts["qpos+qvel"]["agent"].items():
+        assert list(arm) == ["qpos", "qvel"] and list(dicts["qpos"]["agent"][uid]) == ["qpos"]
+        assert torch.equal(dicts["qpos"]["agent"][uid]["qpos"], arm["qpos"])
+    for full, cut in zip(*flats.values()):
+        d = full.shape[1]
+        keep = torch.cat([torch.arange(0, 9), torch.arange(18, 27), torch.arange(36, d)])
+        assert cut.shape == (1, d - 18) and torch.equal(cut, full[:, keep])
+    with pytest.raises(ValueError, match=r"proprio must be one of \['qpos\+qvel', 'qpos'\], got 'qvel'"):
+        _make(task, proprio="qvel")
+
+
 def test_clutter_layout():
     """4-8 distractors around the pepper each episode, the rest parked far off the table."""
     env = _make("CVM-TargetedHandover-v1")
