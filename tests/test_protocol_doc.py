@@ -97,8 +97,10 @@ def test_the_observation_rows_match_the_envs(envs):
     for name, dim in stated.items():
         obs, _ = envs(f"CVM-{name}-v1", sim_backend="cpu", obs_mode="state").reset(seed=0)
         assert int(obs.shape[-1]) == dim, name
-    assert _dims(manip_rgb) == [50] and "three 128×128 RGB" in manip_rgb
+    assert _dims(manip_rgb) == [50, 32] and "three 128×128 RGB" in manip_rgb and '`proprio = "qpos"`' in manip_rgb
     obs, _ = envs("CVM-Grasp-v1", sim_backend="cpu", obs_mode="rgb").reset(seed=0)
     assert _flat_dims(obs) == 50
     cams = obs["sensor_data"]
     assert len(cams) == 3 and all(tuple(c["rgb"].shape[1:]) == (128, 128, 3) for c in cams.values())
+    obs, _ = envs("CVM-Grasp-v1", sim_backend="cpu", obs_mode="rgb", camera_size=16, proprio="qpos").reset(seed=0)
+    assert _flat_dims(obs) == 32

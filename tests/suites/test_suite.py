@@ -172,6 +172,16 @@ def test_paper_suites_fix_one_layout_per_tier_and_joint_position_control():
                 assert kw.get("control_mode") == "pd_joint_pos", (name, run.run_id)
 
 
+def test_offline_paper_suite_senses_as_the_paper():
+    """`offline`: egocentric sensing everywhere; manipulation on rgb + the joint-position proprio vector."""
+    for run in load_suite("offline").runs():
+        cfg = TrainConfig.from_dict(run.config)
+        if "RoomCoverage" in run.task:
+            assert cfg.obs_mode == "depth", run.run_id
+        else:
+            assert cfg.obs_mode == "rgb" and cfg.env_kwargs == {"control_mode": "pd_joint_pos", "proprio": "qpos"}
+
+
 def test_generalization_suite_evaluates_on_held_out_layouts():
     s = load_suite("generalization")
     assert set(s.tasks) == {"CVM-RoomCoverage-Easy-v1", "CVM-RoomCoverage-Medium-v1", "CVM-RoomCoverage-Hard-v1"}
