@@ -104,12 +104,22 @@ def main() -> None:
     ap.add_argument("--updates", type=int, default=1500, help="probe MLP updates")
     ap.add_argument("--json", action="store_true")
     args = ap.parse_args()
+    if not 0 < args.holdout < 1 or args.frames < 1 or args.updates < 1:
+        raise SystemExit(f"need 0 < --holdout < 1, --frames >= 1, --updates >= 1; got {args.holdout}, {args.frames}, "
+                         f"{args.updates}")
     torch.set_num_threads(1)
-    configs = [json.loads((r / "config.json").read_text()) for r in args.runs]
-    datasets = {c["dataset"] for c in configs}
+    configs = []
+    for r in args.runs:
+        if not (r / "config.json").is_file():
+            raise SystemExit(f"{r}: not a run directory (no config.json)")
+        configs.append(json.loads((r / "config.json").read_text()))
+    datasets = {str(c.get("dataset")) for c in configs}
     if len(datasets) != 1:
         raise SystemExit(f"the runs must share one dataset, got {sorted(datasets)}")
-    images, y, demo = _frames(Path(datasets.pop()), args.frames)
+    dataset = Path(datasets.pop())
+    if not (dataset / "trajectories.h5").is_file():
+        raise SystemExit(f"the runs' dataset {str(dataset)!r} has no trajectories.h5 (an offline run's dataset folder)")
+    images, y, demo = _frames(dataset, args.frames)
     train = demo < np.quantile(np.unique(demo), 1 - args.holdout)
     rows = {}
     archs = {(c.get("offline_kwargs") or {}).get("image_encoder", "nature") for c in configs}
@@ -120,9 +130,11 @@ def main() -> None:
         rows[f"random ({arch})"] = _probe(feats, y, train, args.updates)
     for run, cfg in zip(args.runs, configs):
         paths = checkpoint_paths(run)
-        if not paths:
-            raise SystemExit(f"{run}: no checkpoints")
+        if not -len(paths) <= args.checkpoint < len(paths):
+            raise SystemExit(f"{run}: no checkpoint {args.checkpoint}; it has {len(paths)}")
         state = load_checkpoint(paths[args.checkpoint])["learner"]
+        if PREFIX + "proj.0.weight" not in state:
+            raise SystemExit(f"{run}: its learner has no image encoder (trained on {cfg.get('obs_mode')!r})")
         arch = (cfg.get("offline_kwargs") or {}).get("image_encoder", "nature")
         with torch.no_grad():
             feats = _encoder(arch, images, state)(images)

@@ -21,9 +21,10 @@ privileged:
   ``camera_size`` x ``camera_size`` uint8 RGB images (``top_camera`` high above the table's near edge,
   ``panda_wristcam-0-hand_camera`` and ``panda_wristcam-1-hand_camera`` on the wrists) with their
   ``sensor_param`` (intrinsics/extrinsics); ``agent`` holds each arm's ``qpos`` (9: 7 joints + 2
-  gripper fingers) and ``qvel``; ``extra`` holds only ``left_tcp_pose``/``right_tcp_pose`` (forward
-  kinematics of ``qpos``). ``"depth"``, ``"rgbd"``, ``"rgb+depth"`` add/replace the images with
-  depth. No pose of the pepper or the distractors, nor which object is the target, is in any of them.
+  gripper fingers) and ``qvel`` (``proprio="qpos"``: ``qpos`` alone, the paper's proprio); ``extra`` holds
+  only ``left_tcp_pose``/``right_tcp_pose`` (forward kinematics of ``qpos``). ``"depth"``, ``"rgbd"``,
+  ``"rgb+depth"`` add/replace the images with depth. No pose of the pepper or the distractors, nor which
+  object is the target, is in any of them.
 - ``"state"``/``"state_dict"`` (privileged ground truth): as above without images, plus
   ``extra.object_poses`` (pepper and distractors in a per-episode random order), ``object_present``,
   ``target_onehot`` and the TCP-to-pepper vectors. ``state_objects="target"`` keeps the pepper's pose alone
