@@ -28,6 +28,8 @@ import torch
 
 from cvm_bench.agents.networks import IMAGE_KEYS, ImageEncoder
 from cvm_bench.agents.types import EnvSpec
+from cvm_bench.offline.datasets import H5_NAME
+from cvm_bench.offline.sac import SACConfig
 from cvm_bench.training.checkpoints import checkpoint_paths, load_checkpoint
 
 PREFIX = "encoder.image."
@@ -35,10 +37,10 @@ PREFIX = "encoder.image."
 
 def _frames(dataset: Path, frames: int) -> tuple[dict[str, torch.Tensor], np.ndarray, np.ndarray]:
     """(images per key (M, H, W, C) uint8, targets (M, 4): x, y, sin 2yaw, cos 2yaw, demo index (M,))."""
-    with h5py.File(dataset / "trajectories.h5", "r") as f:
+    with h5py.File(dataset / H5_NAME, "r") as f:
         names = sorted((k for k in f if k.startswith("traj_")), key=lambda k: int(k.split("_")[1]))
         if not names:
-            raise SystemExit(f"{dataset}: no traj_* groups in trajectories.h5")
+            raise SystemExit(f"{dataset}: no traj_* groups in {H5_NAME}")
         keys = [k for k in IMAGE_KEYS if f"obs/{k}" in f[names[0]]]
         if not keys or "env_states/actors/pepper" not in f[names[0]]:
             raise SystemExit(f"{dataset}: needs image observations ({', '.join(IMAGE_KEYS)}) and the pepper's env "
@@ -117,25 +119,24 @@ def main() -> None:
     if len(datasets) != 1:
         raise SystemExit(f"the runs must share one dataset, got {sorted(datasets)}")
     dataset = Path(datasets.pop())
-    if not (dataset / "trajectories.h5").is_file():
-        raise SystemExit(f"the runs' dataset {str(dataset)!r} has no trajectories.h5 (an offline run's dataset folder)")
+    if not (dataset / H5_NAME).is_file():
+        raise SystemExit(f"the runs' dataset {str(dataset)!r} has no {H5_NAME} (an offline run's dataset folder)")
     images, y, demo = _frames(dataset, args.frames)
     train = demo < np.quantile(np.unique(demo), 1 - args.holdout)
     rows = {}
-    archs = {(c.get("offline_kwargs") or {}).get("image_encoder", "nature") for c in configs}
-    for arch in sorted(archs):
+    archs = [(c.get("offline_kwargs") or {}).get("image_encoder", SACConfig.image_encoder) for c in configs]
+    for arch in sorted(set(archs)):
         torch.manual_seed(0)
         with torch.no_grad():
             feats = _encoder(arch, images, None)(images)
         rows[f"random ({arch})"] = _probe(feats, y, train, args.updates)
-    for run, cfg in zip(args.runs, configs):
+    for run, cfg, arch in zip(args.runs, configs, archs):
         paths = checkpoint_paths(run)
         if not -len(paths) <= args.checkpoint < len(paths):
             raise SystemExit(f"{run}: no checkpoint {args.checkpoint}; it has {len(paths)}")
         state = load_checkpoint(paths[args.checkpoint])["learner"]
         if PREFIX + "proj.0.weight" not in state:
             raise SystemExit(f"{run}: its learner has no image encoder (trained on {cfg.get('obs_mode')!r})")
-        arch = (cfg.get("offline_kwargs") or {}).get("image_encoder", "nature")
         with torch.no_grad():
             feats = _encoder(arch, images, state)(images)
         rows[f"{run.name} ({paths[args.checkpoint].stem})"] = _probe(feats, y, train, args.updates)

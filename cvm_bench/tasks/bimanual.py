@@ -77,6 +77,13 @@ from cvm_bench.tasks.objects import ObjectAsset, distractor_asset, pepper_asset
 _BASE_ENV_KWARGS = frozenset(inspect.signature(BaseEnv.__init__).parameters) - {"self"}
 
 
+def _one_of(name: str, value, valid) -> str:
+    """``value`` if it is one of ``valid`` (a tuple, or a dict's keys), else a ValueError naming both."""
+    if value not in valid:
+        raise ValueError(f"{name} must be one of {list(valid)}, got {value!r}")
+    return value
+
+
 def _yaw_quat(yaw: torch.Tensor) -> torch.Tensor:
     """(B,) yaw angles -> (B, 4) wxyz quaternions about +z (same device)."""
     q = torch.zeros((len(yaw), 4), device=yaw.device)
@@ -219,11 +226,8 @@ class BimanualPepperEnv(BaseEnv):
     ):
         unknown = sorted(set(kwargs) - _BASE_ENV_KWARGS)
         if unknown:
-            valid = sorted(
-                _BASE_ENV_KWARGS
-                | {"robot_uids", "robot_init_qpos_noise", "num_distractors", "camera_size", "camera_view",
-                   "state_objects", "proprio"}
-            )
+            own = set(inspect.signature(BimanualPepperEnv.__init__).parameters) - {"self", "args", "kwargs"}
+            valid = sorted(_BASE_ENV_KWARGS | own)
             raise TypeError(f"{type(self).__name__}: unknown keyword argument(s) {unknown}; valid: {valid}")
         if not isinstance(robot_init_qpos_noise, (int, float)) or not 0 <= robot_init_qpos_noise <= 0.5:
             raise ValueError(
@@ -236,15 +240,9 @@ class BimanualPepperEnv(BaseEnv):
         if isinstance(camera_size, bool) or not isinstance(camera_size, int) or not 16 <= camera_size <= 1024:
             raise ValueError(f"camera_size must be an int in [16, 1024], got {camera_size!r}")
         self.camera_size = camera_size
-        if camera_view not in self.CAMERA_VIEWS:
-            raise ValueError(f"camera_view must be one of {list(self.CAMERA_VIEWS)}, got {camera_view!r}")
-        self.camera_view = camera_view
-        if state_objects not in self.STATE_OBJECTS:
-            raise ValueError(f"state_objects must be one of {list(self.STATE_OBJECTS)}, got {state_objects!r}")
-        self.state_objects = state_objects
-        if proprio not in self.PROPRIO:
-            raise ValueError(f"proprio must be one of {list(self.PROPRIO)}, got {proprio!r}")
-        self.proprio = proprio
+        self.camera_view = _one_of("camera_view", camera_view, self.CAMERA_VIEWS)
+        self.state_objects = _one_of("state_objects", state_objects, self.STATE_OBJECTS)
+        self.proprio = _one_of("proprio", proprio, self.PROPRIO)
         # width/height given without a camera name apply to every camera, the agents' wrist cameras too.
         sensor_configs = dict(kwargs.pop("sensor_configs", None) or {})
         sensor_configs.setdefault("width", camera_size)
