@@ -46,7 +46,7 @@ BC_LOSSES = ("nll", "mse")
 BC_LABELS = ("executed", "expert")
 CHUNK_PADS = ("mask", "repeat")
 ACTION_BOUNDS = ("data", "box")
-ENCODER_GRADS = ("critic", "critic+bc")
+ENCODER_GRADS = ("critic", "critic+bc", "bc")
 
 
 @dataclass(frozen=True)
@@ -106,8 +106,10 @@ class SACConfig:
     """SAC+BC on images: what trains the image encoder (and its proprio layer). ``critic``: the critic loss alone, the
     actor reading detached features (DrQ's convention, the paper's learner); ``critic+bc``: the BC term's gradient
     too: the critic's optimiser steps the encoder on critic loss + lambda_BC * BC (one Adam, so lambda_BC sets the
-    balance), while the actor's own update, Q term included, still reads detached features.
-    State-only observations (no encoder parameters): no effect. BC alone always trains it with the BC term."""
+    balance), while the actor's own update, Q term included, still reads detached features; ``bc``: the BC term
+    alone (lambda_BC * BC, the same optimiser), the critics reading detached features as the actor does (what BC
+    alone does, with a critic on top). State-only observations (no encoder parameters): no effect. BC alone always
+    trains it with the BC term."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -249,8 +251,9 @@ class SACBC(nn.Module):
             self.register_buffer("act_half", ((high - low) / 2).clamp_min(1e-6))
         # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it; with
         # encoder_grad "critic+bc" the critic's optimiser steps it on the critic loss + lambda_BC * BC
-        self._bc_trains_encoder = (cfg.algo == "sac_bc" and cfg.encoder_grad == "critic+bc"
-                                   and next(self.encoder.parameters(), None) is not None)
+        has_encoder = next(self.encoder.parameters(), None) is not None
+        self._bc_trains_encoder = cfg.algo == "sac_bc" and cfg.encoder_grad in ("critic+bc", "bc") and has_encoder
+        self._critic_trains_encoder = cfg.encoder_grad != "bc"
         actor_params = [*self.actor.parameters(), *(self.encoder.parameters() if cfg.algo == "bc" else ())]
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)
@@ -396,14 +399,16 @@ class SACBC(nn.Module):
                     na, nlogp, _, _ = self._policy(nfeat_pi, generator)
                     vn = self._q(self.target_critics, nfeat_t, na).min(0).values - alpha * nlogp
                 y = batch["rewards"] + cfg.gamma * (~batch["terminated"]).float() * vn
+            cfeat = feat if self._critic_trains_encoder else feat.detach()
             if self.discrete:
-                q = self._q(self.critics, feat, None).gather(-1, act.long().reshape(1, -1, 1).expand(cfg.num_q, -1, 1)).squeeze(-1)
+                q = self._q(self.critics, cfeat, None).gather(-1, act.long().reshape(1, -1, 1).expand(cfg.num_q, -1, 1)).squeeze(-1)
             else:
-                q = self._q(self.critics, feat, self.to_norm(act))
+                q = self._q(self.critics, cfeat, self.to_norm(act))
             critic_loss = (q - y.unsqueeze(0)).pow(2).mean(1).sum()
             loss = critic_loss
-            if self._bc_trains_encoder:  # the encoder's step follows the critic loss + lambda_BC * BC (one optimiser;
-                # the actor's gradients of this pass are cleared before its own update)
+            if self._bc_trains_encoder:  # the encoder's step follows the critic loss + lambda_BC * BC ("critic+bc"),
+                # or lambda_BC * BC alone ("bc"; one optimiser; the actor's gradients of this pass are cleared before
+                # its own update)
                 loss = loss + cfg.bc_weight * self._bc_term(self.actor(feat), bc_act, batch.get("bc_mask"))
             self.critic_opt.zero_grad(set_to_none=True)
             loss.backward()

@@ -362,5 +362,14 @@ def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_
     sb = {**b, "obs": {"state": b["obs"]["state"]}, "next_obs": {"state": b["next_obs"]["state"]}}
     s1, s2 = one_update("critic", 1.0, sb, sspec), one_update("critic+bc", 1.0, sb, sspec)
     assert all(same(s1[k], s2[k]) for k in s1)
-    with pytest.raises(ValueError, match="encoder_grad='actor'.*critic, critic\\+bc"):
+    # "bc": the BC term alone steps the encoder; the critics read detached features, so they (and the actor) move
+    # as with the other settings, the encoder as with neither; with lambda_BC = 0 it does not move at all
+    bc_only, bc_only0 = one_update("bc", 1.0), one_update("bc", 0.0)
+    assert same(drq["critics"], bc_only["critics"]) and same(drq["actor"], bc_only["actor"])
+    assert not same(bc_only["encoder"], drq["encoder"]) and not same(bc_only["encoder"], both["encoder"])
+    torch.manual_seed(0)
+    fresh = SACBC(spec, SACConfig(hidden=(32,), batch_size=8, action_chunk=chunk), -torch.ones(2), torch.ones(2))
+    assert same(bc_only0["encoder"], [p.detach() for p in fresh.encoder.parameters()])
+    assert not same(drq0["encoder"], bc_only0["encoder"])
+    with pytest.raises(ValueError, match="encoder_grad='actor'.*critic, critic\\+bc, bc"):
         SACConfig(encoder_grad="actor")
