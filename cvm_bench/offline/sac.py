@@ -30,6 +30,7 @@ an update makes no host sync except the optional ``metrics`` read-out.
 
 from __future__ import annotations
 
+import copy
 import math
 from dataclasses import asdict, dataclass, fields
 
@@ -110,6 +111,11 @@ class SACConfig:
     alone (lambda_BC * BC, the same optimiser), the critics reading detached features as the actor does (what BC
     alone does, with a critic on top). State-only observations (no encoder parameters): no effect. BC alone always
     trains it with the BC term."""
+    policy_ema: float = 0.0
+    """Decay of an exponential moving average of the actor's and the encoder's weights, updated after every gradient
+    update (``ema = decay * ema + (1 - decay) * weights``); ``act`` and ``act_chunk`` (evaluation) read the average,
+    training reads the live weights (as diffusion policy and other imitation learners evaluate). 0: no average, the
+    live weights act (the paper's learner). In [0, 1)."""
 
     def __post_init__(self) -> None:
         if self.algo not in ALGOS:
@@ -127,6 +133,8 @@ class SACConfig:
                             ("encoder_grad", ENCODER_GRADS), ("image_encoder", IMAGE_ARCHS)):
             if getattr(self, name) not in valid:
                 raise ValueError(f"SACConfig.{name}={getattr(self, name)!r}; valid values: {', '.join(valid)}")
+        if not 0.0 <= self.policy_ema < 1.0:
+            raise ValueError(f"SACConfig.policy_ema={self.policy_ema!r} must be in [0, 1) (0: no average)")
         if self.action_chunk < 1:
             raise ValueError(f"SACConfig.action_chunk={self.action_chunk!r} must be >= 1 (1: no chunking)")
         if not self.chunk_decay >= 0.0 or self.chunk_decay * (self.action_chunk - 1) > 50.0:
@@ -254,6 +262,11 @@ class SACBC(nn.Module):
         has_encoder = next(self.encoder.parameters(), None) is not None
         self._bc_trains_encoder = cfg.algo == "sac_bc" and cfg.encoder_grad in ("critic+bc", "bc") and has_encoder
         self._critic_trains_encoder = cfg.encoder_grad != "bc"
+        # the evaluated policy: the live actor and encoder, or their weights' moving average (policy_ema)
+        self.ema = nn.ModuleDict({"encoder": copy.deepcopy(self.encoder), "actor": copy.deepcopy(self.actor)}) \
+            if cfg.policy_ema > 0 else None
+        if self.ema is not None:
+            self.ema.requires_grad_(False)
         actor_params = [*self.actor.parameters(), *(self.encoder.parameters() if cfg.algo == "bc" else ())]
         self.actor_opt = torch.optim.Adam(actor_params, lr=cfg.actor_lr)
         self.critic_opt = torch.optim.Adam([*self.critics.parameters(), *self.encoder.parameters()], lr=cfg.critic_lr)
@@ -313,21 +326,29 @@ class SACBC(nn.Module):
 
     @torch.no_grad()
     def act(self, obs: Obs, deterministic: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
-        """Env actions for a (B, ...) obs dict: (B,) int64 (discrete) or (B, A) in the Box bounds."""
-        feat = self.features(obs)
+        """Env actions for a (B, ...) obs dict: (B,) int64 (discrete) or (B, A) in the Box bounds (by the weights'
+        average with ``policy_ema``)."""
+        encoder, actor = self._acting()
+        feat = encoder(self._norm(obs))
         if self.discrete:
-            probs, _ = self._policy(feat)
+            logp = F.log_softmax(actor(feat), dim=-1)
+            probs = logp.exp()
             if deterministic:
                 return probs.argmax(-1)
             return sampling.categorical(probs, generator)  # no host read on an accelerator
-        a, _, mean, _ = self._policy(feat, generator, deterministic)
+        a, _, mean, _ = self._gaussian(actor(feat), generator, deterministic)
         return self.act_center + self.act_half * (torch.tanh(mean) if deterministic else a)
+
+    def _acting(self) -> tuple[nn.Module, nn.Module]:
+        """The (encoder, actor) that act: the weights' moving average with ``policy_ema``, else the live ones."""
+        return (self.ema["encoder"], self.ema["actor"]) if self.ema is not None else (self.encoder, self.actor)
 
     @torch.no_grad()
     def act_chunk(self, obs: Obs, deterministic: bool = True, generator: torch.Generator | None = None) -> torch.Tensor:
         """(B, K, A) normalised actions (in [-1, 1]) of the K chunk steps: tanh of each step's mean; the first
-        step's drawn from the policy instead unless ``deterministic``."""
-        out = self.actor(self.features(obs))
+        step's drawn from the policy instead unless ``deterministic`` (by the weights' average with ``policy_ema``)."""
+        encoder, actor = self._acting()
+        out = actor(encoder(self._norm(obs)))
         means, _ = self._chunk_split(out)
         chunk = torch.tanh(means)
         if not deterministic:
@@ -451,6 +472,11 @@ class SACBC(nn.Module):
                     for p, tp in zip(src.parameters(), dst.parameters()):
                         tp.lerp_(p, cfg.tau)
             out["offline/alpha"] = alpha
+        if self.ema is not None:
+            with torch.no_grad():
+                for src, dst in ((self.encoder, self.ema["encoder"]), (self.actor, self.ema["actor"])):
+                    for p, ep in zip(src.parameters(), dst.parameters()):
+                        ep.lerp_(p, 1.0 - cfg.policy_ema)
         out["offline/actor_loss"] = actor_loss.detach()
         out["offline/bc_loss"] = bc.detach()
         out["offline/entropy"] = entropy.detach().mean()

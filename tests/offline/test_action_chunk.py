@@ -160,7 +160,8 @@ def test_chunking_is_checked_by_name():
 
 def test_a_chunked_offline_run_evaluates_with_the_ensemble_and_resumes_exactly(grasp_dataset, tmp_path, monkeypatch):
     """`cvm-bench train --regime offline` with action_chunk = 4: the evaluation plays the temporal ensemble, told
-    of every env step's episode ends; an interrupted run resumes to the same numbers."""
+    of every env step's episode ends; an interrupted run resumes to the same numbers (the weights' moving average,
+    ``policy_ema``, which acts, included)."""
     import json
 
     from cvm_bench.commands import main
@@ -179,7 +180,8 @@ def test_a_chunked_offline_run_evaluates_with_the_ensemble_and_resumes_exactly(g
                 str(grasp_dataset), "--steps", "20", "--seed", "1", "--out", str(out), "--eval-episodes", "2",
                 "--checkpoint-every", "1", "--no-progress", "--set", "num_steps=10", "--set", "eval_every=2",
                 "--set", "env_kwargs={\"max_episode_steps\": 12, \"control_mode\": \"pd_joint_pos\"}",
-                "--set", 'offline_kwargs={"action_chunk": 4, "bc_loss": "mse", "hidden": [32, 32], "batch_size": 32}',
+                "--set", 'offline_kwargs={"action_chunk": 4, "bc_loss": "mse", "hidden": [32, 32], "batch_size": 32, '
+                '"policy_ema": 0.9}',
                 *extra]
         assert main(argv) == 0
 

@@ -373,3 +373,43 @@ def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_
     assert not same(drq0["encoder"], bc_only0["encoder"])
     with pytest.raises(ValueError, match="encoder_grad='actor'.*critic, critic\\+bc, bc"):
         SACConfig(encoder_grad="actor")
+
+
+def test_policy_ema_averages_the_acting_weights_and_training_reads_the_live_ones():
+    """policy_ema = d: after every update the average moves to d * average + (1 - d) * weights (actor and encoder);
+    act and act_chunk read the average, the updates the live weights, which move exactly as without it."""
+    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
+    g = torch.Generator().manual_seed(2)
+    acts = torch.rand(8, 2, generator=g) * 2 - 1
+    obs = {"state": torch.randn(8, 3, generator=g),
+           "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g, dtype=torch.uint8)}
+    b = {"obs": obs, "next_obs": {k: v.clone() for k, v in obs.items()}, "actions": acts,
+         "rewards": torch.randn(8, generator=g), "terminated": torch.zeros(8, dtype=torch.bool),
+         "bc_actions": acts[:, None].expand(8, 3, 2).contiguous()}
+
+    def model(ema: float) -> SACBC:
+        torch.manual_seed(0)
+        return SACBC(spec, SACConfig(hidden=(32,), action_chunk=3, bc_loss="mse", encoder_grad="critic+bc",
+                                     policy_ema=ema), -torch.ones(2), torch.ones(2))
+
+    live, avg = model(0.0), model(0.75)
+    assert live.ema is None and not any(k.startswith("ema.") for k in live.state_dict())
+    names = ("encoder", "actor")
+    expect = {k: [p.detach().clone() for p in getattr(avg, k).parameters()] for k in names}
+    gl, ga = torch.Generator().manual_seed(0), torch.Generator().manual_seed(0)
+    for _ in range(3):
+        live.update(b, gl)
+        avg.update(b, ga)
+        expect = {k: [e.lerp(p.detach(), 0.25) for e, p in zip(expect[k], getattr(avg, k).parameters())]
+                  for k in names}
+    for k in names:  # the live weights as without the average; the average by the recurrence
+        assert all(torch.equal(p, q) for p, q in zip(getattr(live, k).parameters(), getattr(avg, k).parameters()))
+        assert all(torch.allclose(e, p, atol=1e-7) for e, p in zip(expect[k], avg.ema[k].parameters()))
+        assert not all(torch.equal(e, p) for e, p in zip(avg.ema[k].parameters(), getattr(avg, k).parameters()))
+    acting = copy.deepcopy(live)  # the live model with the averaged weights put in: acts as the averaged one
+    acting.encoder.load_state_dict(avg.ema["encoder"].state_dict())
+    acting.actor.load_state_dict(avg.ema["actor"].state_dict())
+    assert torch.equal(avg.act_chunk(obs), acting.act_chunk(obs)) and torch.equal(avg.act(obs), acting.act(obs))
+    assert not torch.equal(avg.act(obs), live.act(obs))
+    with pytest.raises(ValueError, match=r"policy_ema=1.0 must be in \[0, 1\)"):
+        SACConfig(policy_ema=1.0)
