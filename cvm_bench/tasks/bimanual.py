@@ -165,8 +165,9 @@ class BimanualPepperEnv(BaseEnv):
             default, 224 in the paper's manipulation protocol.
         robot_uids: ``("panda_wristcam", "panda_wristcam")`` (the default: top + two wrist cameras) or
             ``("panda", "panda")`` (the same arms without wrist cameras: the top camera alone, the CPU
-            camera option, about 7x the steps/s of three cameras on lavapipe); a list is accepted;
-            anything else is a ValueError.
+            camera option, about 7x the steps/s of three cameras on lavapipe) or ``("panda_wristcam", "panda")``
+            (the top camera and the left hand's: the grasping hand's view, at about 1/5 of the top camera's
+            steps/s); a list is accepted; anything else is a ValueError.
         camera_view: where the top camera looks from (``CAMERA_VIEWS``): ``"table"`` (the default: high above the
             table's near edge, the whole table in view) or ``"close"`` (nearer and narrower, over where the task's
             hands work: Grasp's pick-up area; the handovers' pick-up area and hand-over point), so the pepper
@@ -191,7 +192,7 @@ class BimanualPepperEnv(BaseEnv):
         "table": ((0.6, 0.0, 0.8), (-0.05, 0.0, 0.0), 0.9),
         "close": ((0.4, -0.06, 0.55), (-0.06, -0.08, 0.06), 0.8),  # pick-up area and hand-over point
     }
-    SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam"), ("panda", "panda")]
+    SUPPORTED_ROBOTS = [("panda_wristcam", "panda_wristcam"), ("panda", "panda"), ("panda_wristcam", "panda")]
     agent: MultiAgent[tuple[PandaWristCam, PandaWristCam]]
 
     ROBOT_Y = ARM_BASE_Y

@@ -138,6 +138,25 @@ def test_the_cpu_camera_option_is_the_same_task_seen_by_the_top_camera_alone():
         gym.make("CVM-Grasp-v1", robot_uids=("panda", "panda_wristcam"))
 
 
+def test_the_left_wrist_camera_option_adds_the_grasping_hands_camera_to_the_top_one():
+    """robot_uids=("panda_wristcam", "panda"): the top camera and the left (grasping) hand's camera; the same
+    privileged state as the default robots' and the same action layout."""
+    env = gym.make("CVM-Grasp-v1", obs_mode="rgb", robot_uids=["panda_wristcam", "panda"], camera_size=16)
+    obs, _ = env.reset(seed=3)
+    assert list(obs["sensor_data"]) == ["top_camera", "panda_wristcam-0-hand_camera"]
+    assert all(v["rgb"].shape == (1, 16, 16, 3) for v in obs["sensor_data"].values())
+    assert list(obs["agent"]) == ["panda_wristcam-0", "panda-1"]
+    shape = env.action_space.shape
+    env.close()
+    states = []
+    for uids in (("panda_wristcam", "panda"), ("panda_wristcam", "panda_wristcam")):
+        env = gym.make("CVM-Grasp-v1", obs_mode="state", robot_uids=uids)
+        states.append(env.reset(seed=3)[0])
+        assert env.action_space.shape == shape
+        env.close()
+    assert torch.equal(states[0], states[1])
+
+
 @pytest.mark.parametrize("task", ["CVM-Grasp-v1", "CVM-Handover-v1"])
 def test_camera_view_close_moves_the_top_camera_in_and_changes_nothing_else(task):
     """camera_view="close": the top camera nearer and narrower over the task's workspace (Grasp its own view), so the
