@@ -15,7 +15,8 @@ Groups (each entry's ratio is over its group's reference, the first row):
 - ``cameras``: the small-camera option of the manipulation tasks on a CPU: CVM-Grasp-v1 in ``rgb`` with
   every camera (top + two wrists) at the first of ``--camera-sizes`` (reference, default 128 = the
   default size), then the smaller sizes, then the top camera alone (``robot_uids=("panda", "panda")``:
-  no wrist cameras), then ``state`` (no rendering) for scale.
+  no wrist cameras), the top camera and the left hand's (``("panda_wristcam", "panda")``), then ``state`` (no
+  rendering) for scale.
 - ``torch``: the batched torch simulator (``sim_backend="torch"``, ``--torch-envs`` envs on the CPU)
   against the ManiSkill CPU env of the same task: reference the ManiSkill env in ``state``, then
   ManiSkill ``depth`` (``--nav-image-size``), torch ``egocentric`` (odometry, forward scan, goal
@@ -92,6 +93,10 @@ def _entries(args) -> list[dict]:
         out.append(dict(group="cameras", label=f"CVM-Grasp-v1 rgb top only {args.camera_sizes[0]}", task="CVM-Grasp-v1",
                         steps=args.manip_steps, kwargs=dict(obs_mode="rgb", camera_size=args.camera_sizes[0],
                                                             robot_uids=("panda", "panda"))))
+        out.append(dict(group="cameras", label=f"CVM-Grasp-v1 rgb top + left wrist {args.camera_sizes[0]}",
+                        task="CVM-Grasp-v1", steps=args.manip_steps,
+                        kwargs=dict(obs_mode="rgb", camera_size=args.camera_sizes[0],
+                                    robot_uids=("panda_wristcam", "panda"))))
         out.append(dict(group="cameras", label="CVM-Grasp-v1 state", task="CVM-Grasp-v1", steps=args.manip_steps,
                         kwargs=dict(obs_mode="state")))
     if "manipulation" in args.groups:
