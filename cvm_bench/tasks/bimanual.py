@@ -166,7 +166,7 @@ class BimanualPepperEnv(BaseEnv):
         robot_uids: ``("panda_wristcam", "panda_wristcam")`` (the default: top + two wrist cameras) or
             ``("panda", "panda")`` (the same arms without wrist cameras: the top camera alone, the CPU
             camera option, about 7x the steps/s of three cameras on lavapipe) or ``("panda_wristcam", "panda")``
-            (the top camera and the left hand's: the grasping hand's view, at about 1/5 of the top camera's
+            (the top camera and the left hand's: the grasping hand's view, at about a third of the top camera's
             steps/s); a list is accepted; anything else is a ValueError.
         camera_view: where the top camera looks from (``CAMERA_VIEWS``): ``"table"`` (the default: high above the
             table's near edge, the whole table in view) or ``"close"`` (nearer and narrower, over where the task's
