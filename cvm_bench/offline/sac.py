@@ -258,7 +258,8 @@ class SACBC(nn.Module):
             self.register_buffer("act_center", (high + low) / 2)
             self.register_buffer("act_half", ((high - low) / 2).clamp_min(1e-6))
         # BC alone has no critic to train the image encoder (DrQ's convention, below): the BC term trains it; with
-        # encoder_grad "critic+bc" the critic's optimiser steps it on the critic loss + lambda_BC * BC
+        # encoder_grad "critic+bc" the critic's optimiser steps it on the critic loss + lambda_BC * BC, with "bc" on
+        # lambda_BC * BC alone (the critics then read detached features)
         has_encoder = next(self.encoder.parameters(), None) is not None
         self._bc_trains_encoder = cfg.algo == "sac_bc" and cfg.encoder_grad in ("critic+bc", "bc") and has_encoder
         self._critic_trains_encoder = cfg.encoder_grad != "bc"
