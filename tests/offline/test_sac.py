@@ -361,7 +361,8 @@ def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_
     sspec = EnvSpec({"state": (3,)}, (2,), None, 1, torch.device("cpu"), "manipulation")
     sb = {**b, "obs": {"state": b["obs"]["state"]}, "next_obs": {"state": b["next_obs"]["state"]}}
     s1, s2 = one_update("critic", 1.0, sb, sspec), one_update("critic+bc", 1.0, sb, sspec)
-    assert all(same(s1[k], s2[k]) for k in s1)
+    s3 = one_update("bc", 1.0, sb, sspec)
+    assert all(same(s1[k], s2[k]) and same(s1[k], s3[k]) for k in s1)
     # "bc": the BC term alone steps the encoder; the critics read detached features, so they (and the actor) move
     # as with the other settings, the encoder as with neither; with lambda_BC = 0 it does not move at all
     bc_only, bc_only0 = one_update("bc", 1.0), one_update("bc", 0.0)
