@@ -208,6 +208,15 @@ def _input_scale(std: torch.Tensor, floor: float = 1e-2) -> torch.Tensor:
     return torch.where(std > 1e-6, std.clamp_min(floor), torch.full_like(std, math.inf)).clone()
 
 
+@torch.no_grad()
+def _move_towards(pairs, weight: float) -> None:
+    """Every parameter of each ``(source, copy)`` module pair's copy moved ``weight`` of the way to the source's
+    (``copy += weight * (source - copy)``): the Polyak targets and the policy's weight average."""
+    for src, dst in pairs:
+        for p, q in zip(src.parameters(), dst.parameters(), strict=True):
+            q.lerp_(p, weight)
+
+
 def _mlp(in_dim: int, hidden: tuple[int, ...], out_dim: int) -> nn.Sequential:
     layers: list[nn.Module] = []
     for h in hidden:
@@ -289,10 +298,12 @@ class SACBC(nn.Module):
         q = torch.stack([c(x) for c in critics])
         return q if self.discrete else q.squeeze(-1)
 
-    def _policy(self, feat: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False):
+    def _policy(self, feat: torch.Tensor, generator: torch.Generator | None = None, deterministic: bool = False,
+                actor: nn.Module | None = None):
         """Discrete: (probs, log_probs) (B, A). Continuous: (a_norm (B, A) in (-1, 1), log_prob (B,), mean,
-        log_std), the last two of the pre-squash Gaussian (tanh(mean) is the deterministic action)."""
-        out = self.actor(feat)
+        log_std), the last two of the pre-squash Gaussian (tanh(mean) is the deterministic action). ``actor``: the
+        network to read (default the live actor; ``act`` passes the acting one)."""
+        out = (self.actor if actor is None else actor)(feat)
         if self.discrete:
             logp = F.log_softmax(out, dim=-1)
             return logp.exp(), logp
@@ -332,12 +343,11 @@ class SACBC(nn.Module):
         encoder, actor = self._acting()
         feat = encoder(self._norm(obs))
         if self.discrete:
-            logp = F.log_softmax(actor(feat), dim=-1)
-            probs = logp.exp()
+            probs, _ = self._policy(feat, actor=actor)
             if deterministic:
                 return probs.argmax(-1)
             return sampling.categorical(probs, generator)  # no host read on an accelerator
-        a, _, mean, _ = self._gaussian(actor(feat), generator, deterministic)
+        a, _, mean, _ = self._policy(feat, generator, deterministic, actor=actor)
         return self.act_center + self.act_half * (torch.tanh(mean) if deterministic else a)
 
     def _acting(self) -> tuple[nn.Module, nn.Module]:
@@ -468,16 +478,11 @@ class SACBC(nn.Module):
             self.alpha_opt.zero_grad(set_to_none=True)
             alpha_loss.backward()
             self.alpha_opt.step()
-            with torch.no_grad():  # target update interval 1
-                for src, dst in ((self.critics, self.target_critics), (self.encoder, self.target_encoder)):
-                    for p, tp in zip(src.parameters(), dst.parameters()):
-                        tp.lerp_(p, cfg.tau)
+            # target update interval 1
+            _move_towards(((self.critics, self.target_critics), (self.encoder, self.target_encoder)), cfg.tau)
             out["offline/alpha"] = alpha
         if self.ema is not None:
-            with torch.no_grad():
-                for src, dst in ((self.encoder, self.ema["encoder"]), (self.actor, self.ema["actor"])):
-                    for p, ep in zip(src.parameters(), dst.parameters()):
-                        ep.lerp_(p, 1.0 - cfg.policy_ema)
+            _move_towards(((self.encoder, self.ema["encoder"]), (self.actor, self.ema["actor"])), 1.0 - cfg.policy_ema)
         out["offline/actor_loss"] = actor_loss.detach()
         out["offline/bc_loss"] = bc.detach()
         out["offline/entropy"] = entropy.detach().mean()

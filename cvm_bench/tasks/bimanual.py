@@ -33,7 +33,8 @@ privileged:
 Camera size: ``camera_size=128`` by default; the paper's manipulation runs use 224 (``camera_size=224``).
 On a CPU the cost is the number of cameras, not their size (lavapipe, `benchmarks/task_speed.py --groups
 cameras`: 2.7 steps/s with three 128x128 cameras, 2.9 at 32x32, 20 with the top camera alone):
-``robot_uids=("panda", "panda")`` drops the wrist cameras (same arms, same proprio and state).
+``robot_uids=("panda", "panda")`` drops the wrist cameras (same arms, same proprio and state);
+``("panda_wristcam", "panda")`` keeps the left (grasping) hand's.
 
 Actions (``control_mode``): a Dict with one ``Box(-1, 1, (8,))`` per arm (7 joints + gripper). The
 suites use ``"pd_joint_pos"`` (absolute joint position targets, 2 x 8 = 16-d over both arms: the

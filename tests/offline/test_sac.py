@@ -331,15 +331,9 @@ def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_
     differently from "critic" (DrQ: the actor reads detached features) while the critics and the actor, whose
     gradients the BC term does not reach through the encoder's step, move the same; with lambda_BC = 0 the two
     settings give the same bits. On state-only data (no encoder parameters) the option changes no bit."""
-    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
-    g = torch.Generator().manual_seed(1)
-    acts = torch.rand(8, 2, generator=g) * 2 - 1
-    b = {"obs": {"state": torch.randn(8, 3, generator=g), "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g,
-                                                                              dtype=torch.uint8)},
-         "actions": acts, "rewards": torch.randn(8, generator=g), "terminated": torch.zeros(8, dtype=torch.bool)}
+    spec, b = _image_batch()
     if chunk > 1:
-        b["bc_actions"] = acts[:, None].expand(8, chunk, 2).contiguous()
-    b["next_obs"] = {k: v.clone() for k, v in b["obs"].items()}
+        b["bc_actions"] = b["actions"][:, None].expand(8, chunk, 2).contiguous()
 
     def one_update(grad: str, bc_weight: float, data: dict = b, sp: EnvSpec = spec) -> dict[str, list[torch.Tensor]]:
         torch.manual_seed(0)
@@ -379,14 +373,9 @@ def test_encoder_grad_critic_bc_adds_the_bc_terms_gradient_to_the_encoders_step_
 def test_policy_ema_averages_the_acting_weights_and_training_reads_the_live_ones():
     """policy_ema = d: after every update the average moves to d * average + (1 - d) * weights (actor and encoder);
     act and act_chunk read the average, the updates the live weights, which move exactly as without it."""
-    spec = EnvSpec({"state": (3,), "rgb": (16, 16, 3)}, (2,), None, 1, torch.device("cpu"), "manipulation")
-    g = torch.Generator().manual_seed(2)
-    acts = torch.rand(8, 2, generator=g) * 2 - 1
-    obs = {"state": torch.randn(8, 3, generator=g),
-           "rgb": torch.randint(0, 255, (8, 16, 16, 3), generator=g, dtype=torch.uint8)}
-    b = {"obs": obs, "next_obs": {k: v.clone() for k, v in obs.items()}, "actions": acts,
-         "rewards": torch.randn(8, generator=g), "terminated": torch.zeros(8, dtype=torch.bool),
-         "bc_actions": acts[:, None].expand(8, 3, 2).contiguous()}
+    spec, b = _image_batch()
+    b["bc_actions"] = b["actions"][:, None].expand(8, 3, 2).contiguous()
+    obs = b["obs"]
 
     def model(ema: float) -> SACBC:
         torch.manual_seed(0)
